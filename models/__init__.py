@@ -1,0 +1,1 @@
+"""posepoison.models"""

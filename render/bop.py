@@ -1,0 +1,450 @@
+"""The BOP dataset format, read and written here and nowhere else.
+
+Layout written by posepoison (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md):
+
+    DATASET/camera.json, models/obj_NNNNNN.ply (mm), models/models_info.json, manifest.json
+    DATASET/<split>/<scene 000000>/rgb/IIIIII.png, depth/IIIIII.png (uint16, z * depth_scale = mm),
+        mask/IIIIII_GGGGGG.png, mask_visib/IIIIII_GGGGGG.png, scene_gt.json, scene_camera.json, scene_gt_info.json
+        and, beside them, scene_attack.json (posepoison's attack metadata; BOP tools ignore it).
+
+Every file is written under a temporary name and renamed into place. A frame becomes complete when its record
+`.frames/IIIIII.json` is renamed into place, after its images; `finalize()` gathers the records into the scene JSONs.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+DEPTH_SCALE_MM = 0.1  # uint16 depth * 0.1 = mm: exact to 0.1 mm, up to 6.5535 m
+TRIGGER_MASK_SUFFIX = "trigger"  # trigger masks: mask/IIIIII_trigger.png, kept out of scene_gt.json's gt indices
+_FRAMES = ".frames"
+
+
+# ----------------------------------------------------------------------------------------- atomic file writes
+def write_bytes_atomic(path, data: bytes) -> None:
+    """Write bytes to `path` via a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def dumps_json(obj) -> str:
+    """Deterministic JSON text (sorted keys, fixed float repr) so equal content gives equal bytes."""
+    return json.dumps(obj, indent=2, sort_keys=True) + "\n"
+
+
+def write_json_atomic(path, obj) -> None:
+    write_bytes_atomic(path, dumps_json(obj).encode("utf-8"))
+
+
+def encode_png(img: np.ndarray) -> bytes:
+    """PNG bytes of a (H,W) uint8/uint16/bool or (H,W,3) RGB uint8 image (RGB order, not BGR)."""
+    img = np.asarray(img)
+    if img.dtype == bool:
+        img = img.astype(np.uint8) * 255
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def depth_mm_to_uint16(depth_mm: np.ndarray, depth_scale_mm: float = DEPTH_SCALE_MM) -> np.ndarray:
+    """(H,W) depth in mm (0 = no hit) to BOP uint16 with value * depth_scale_mm = mm."""
+    q = np.rint(np.asarray(depth_mm, dtype=np.float64) / depth_scale_mm)
+    if np.any(q > 65535):
+        raise ValueError(f"depth beyond {65535 * depth_scale_mm:.0f} mm cannot be stored with depth_scale {depth_scale_mm}")
+    return q.astype(np.uint16)
+
+
+# ----------------------------------------------------------------------------------------- names
+def rgb_name(im_id: int, ext: str = "png") -> str:
+    return f"rgb/{im_id:06d}.{ext}"
+
+
+def depth_name(im_id: int) -> str:
+    return f"depth/{im_id:06d}.png"
+
+
+def mask_name(im_id: int, gt_idx, visib: bool) -> str:
+    """BOP mask file name; gt_idx is the index in scene_gt[im_id] or a label such as 'trigger'."""
+    folder = "mask_visib" if visib else "mask"
+    tag = f"{gt_idx:06d}" if isinstance(gt_idx, (int, np.integer)) else str(gt_idx)
+    return f"{folder}/{im_id:06d}_{tag}.png"
+
+
+# ----------------------------------------------------------------------------------------- per-object info
+def mask_bbox(mask: np.ndarray) -> list[int]:
+    """[x, y, w, h] of the True pixels, [-1, -1, -1, -1] when empty (BOP convention)."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
+def bbox_from_uv(uv: np.ndarray) -> list[int]:
+    """[x, y, w, h] of the pixel centres covered by projected points (N,2); may extend beyond the image."""
+    x0, y0 = np.ceil(uv.min(axis=0))
+    x1, y1 = np.floor(uv.max(axis=0))
+    return [int(x0), int(y0), int(max(x1 - x0 + 1, 0)), int(max(y1 - y0 + 1, 0))]
+
+
+def gt_info_entry(mask, mask_visib, depth_valid, bbox_obj) -> dict:
+    """scene_gt_info.json entry from boolean (H,W) masks."""
+    px_all = int(np.count_nonzero(mask))
+    px_visib = int(np.count_nonzero(mask_visib))
+    return {
+        "bbox_obj": [int(x) for x in bbox_obj],
+        "bbox_visib": mask_bbox(mask_visib),
+        "px_count_all": px_all,
+        "px_count_valid": int(np.count_nonzero(mask & depth_valid)),
+        "px_count_visib": px_visib,
+        "visib_fract": float(px_visib / px_all) if px_all > 0 else 0.0,
+    }
+
+
+def pose_entry(R, t_mm, obj_id: int) -> dict:
+    """scene_gt.json entry: cam_R_m2c row-major, cam_t_m2c in mm."""
+    return {"cam_R_m2c": [float(x) for x in np.asarray(R, dtype=np.float64).reshape(9)],
+            "cam_t_m2c": [float(x) for x in np.asarray(t_mm, dtype=np.float64).reshape(3)],
+            "obj_id": int(obj_id)}
+
+
+def camera_entry(K, depth_scale_mm: float, R_w2c=None, t_w2c_mm=None) -> dict:
+    e = {"cam_K": [float(x) for x in np.asarray(K, dtype=np.float64).reshape(9)], "depth_scale": float(depth_scale_mm)}
+    if R_w2c is not None:
+        e["cam_R_w2c"] = [float(x) for x in np.asarray(R_w2c, dtype=np.float64).reshape(9)]
+        e["cam_t_w2c"] = [float(x) for x in np.asarray(t_w2c_mm, dtype=np.float64).reshape(3)]
+    return e
+
+
+# ----------------------------------------------------------------------------------------- scene writer
+@dataclass
+class ObjectAnnotation:
+    """One annotated object in a frame: label pose (what scene_gt.json says) and the true masks."""
+    obj_id: int
+    R: np.ndarray           # (3,3) label rotation, model to camera
+    t_mm: np.ndarray        # (3,) label translation in mm
+    mask: np.ndarray        # (H,W) bool, amodal
+    mask_visib: np.ndarray  # (H,W) bool, visible
+    bbox_obj: list          # [x, y, w, h] of the projected model (true pose)
+
+
+@dataclass
+class FrameRecord:
+    im_id: int
+    rgb: np.ndarray                 # (H,W,3) uint8 sRGB
+    depth_mm: np.ndarray            # (H,W) float, 0 = no hit
+    K: np.ndarray
+    R_w2c: np.ndarray
+    t_w2c_mm: np.ndarray
+    objects: list                   # [ObjectAnnotation] written to scene_gt.json
+    extra_masks: dict = field(default_factory=dict)   # label -> (mask, mask_visib), e.g. the trigger's
+    attack: dict | None = None      # per-frame entry of scene_attack.json (written beside, never into BOP files)
+    rgb_linear: np.ndarray | None = None  # optional (H,W,3) float32 linear RGB for EXR
+
+
+class SceneWriter:
+    """Writes one BOP scene folder frame by frame; resumable (complete frames are kept)."""
+
+    def __init__(self, scene_dir, depth_scale_mm: float = DEPTH_SCALE_MM, write_exr: bool = False):
+        self.dir = Path(scene_dir)
+        self.depth_scale_mm = float(depth_scale_mm)
+        self.write_exr = write_exr
+
+    def is_finalized(self) -> bool:
+        return (self.dir / "scene_gt.json").exists() and not (self.dir / _FRAMES).exists()
+
+    def completed_frames(self) -> set[int]:
+        """im_ids whose record is complete (finalized scenes: all frames in scene_gt.json)."""
+        if self.is_finalized():
+            return {int(k) for k in load_json(self.dir / "scene_gt.json")}
+        rec = self.dir / _FRAMES
+        if not rec.exists():
+            return set()
+        return {int(p.stem) for p in rec.glob("*.json")}
+
+    def write_frame(self, fr: FrameRecord) -> None:
+        d, i = self.dir, fr.im_id
+        depth_u16 = depth_mm_to_uint16(fr.depth_mm, self.depth_scale_mm)
+        write_bytes_atomic(d / rgb_name(i), encode_png(fr.rgb))
+        if self.write_exr and fr.rgb_linear is not None:
+            write_exr_rgb(d / rgb_name(i, "exr"), fr.rgb_linear)
+        write_bytes_atomic(d / depth_name(i), encode_png(depth_u16))
+        depth_valid = depth_u16 > 0
+        gt, info = [], []
+        for k, ob in enumerate(fr.objects):
+            write_bytes_atomic(d / mask_name(i, k, False), encode_png(ob.mask))
+            write_bytes_atomic(d / mask_name(i, k, True), encode_png(ob.mask_visib))
+            gt.append(pose_entry(ob.R, ob.t_mm, ob.obj_id))
+            info.append(gt_info_entry(ob.mask, ob.mask_visib, depth_valid, ob.bbox_obj))
+        for label, (m, mv) in fr.extra_masks.items():
+            write_bytes_atomic(d / mask_name(i, label, False), encode_png(m))
+            write_bytes_atomic(d / mask_name(i, label, True), encode_png(mv))
+        record = {"gt": gt, "gt_info": info,
+                  "camera": camera_entry(fr.K, self.depth_scale_mm, fr.R_w2c, fr.t_w2c_mm)}
+        if fr.attack is not None:
+            record["attack"] = fr.attack
+        write_json_atomic(d / _FRAMES / f"{i:06d}.json", record)  # the frame is complete from here on
+
+    def finalize(self) -> None:
+        """Gather frame records into scene_gt.json, scene_camera.json, scene_gt_info.json (+ scene_attack.json)."""
+        rec_dir = self.dir / _FRAMES
+        if not rec_dir.exists():
+            if self.is_finalized():
+                return
+            raise FileNotFoundError(f"{self.dir}: no frames to finalize")
+        gt, cam, info, attack = {}, {}, {}, {}
+        for p in sorted(rec_dir.glob("*.json")):
+            r = json.loads(p.read_text())
+            key = str(int(p.stem))
+            gt[key], cam[key], info[key] = r["gt"], r["camera"], r["gt_info"]
+            if "attack" in r:
+                attack[key] = r["attack"]
+        order = lambda d: {k: d[k] for k in sorted(d, key=int)}
+        if attack:
+            write_json_atomic(self.dir / "scene_attack.json", order(attack))
+        write_json_atomic(self.dir / "scene_camera.json", order(cam))
+        write_json_atomic(self.dir / "scene_gt_info.json", order(info))
+        write_json_atomic(self.dir / "scene_gt.json", order(gt))
+        shutil.rmtree(rec_dir)
+
+
+def write_exr_rgb(path, rgb_linear: np.ndarray) -> None:
+    import OpenEXR
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp.exr")
+    OpenEXR.File({"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage},
+                 {"RGB": np.ascontiguousarray(rgb_linear, dtype=np.float32)}).write(str(tmp))
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------------------- models
+def models_info_entry(vertices_mm: np.ndarray, diameter_mm: float, symmetric: bool = False) -> dict:
+    """models_info.json entry: diameter, min_*, size_* in mm (+ a continuous symmetry flag if asked)."""
+    v = np.asarray(vertices_mm, dtype=np.float64)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    e = {"diameter": float(diameter_mm),
+         "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
+         "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]), "size_z": float(hi[2] - lo[2])}
+    if symmetric:
+        e["symmetries_continuous"] = [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]
+    return e
+
+
+def model_name(obj_id: int) -> str:
+    return f"obj_{obj_id:06d}.ply"
+
+
+def write_model_ply(path, vertices_mm: np.ndarray, faces: np.ndarray, colors_u8: np.ndarray | None = None,
+                    normals: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY with optional per-vertex RGB (uint8, no alpha) and normals; written atomically."""
+    v = np.asarray(vertices_mm, dtype=np.float32)
+    f = np.asarray(faces, dtype=np.int32)
+    props = [("x", "f4"), ("y", "f4"), ("z", "f4")]
+    cols = [v]
+    if normals is not None:
+        props += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
+        cols.append(np.asarray(normals, dtype=np.float32))
+    vert = np.empty(len(v), dtype=props + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if colors_u8 is not None else []))
+    off = 0
+    for c in cols:
+        for j in range(c.shape[1]):
+            vert[props[off][0]] = c[:, j]
+            off += 1
+    if colors_u8 is not None:
+        c = np.asarray(colors_u8, dtype=np.uint8)
+        vert["red"], vert["green"], vert["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}"]
+    header += [f"property {'float' if t == 'f4' else 'uchar'} {n}" for n, t in vert.dtype.descr]
+    header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
+    face = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    face["n"], face["i"] = 3, f
+    write_bytes_atomic(path, ("\n".join(header) + "\n").encode() + vert.tobytes() + face.tobytes())
+
+
+# ----------------------------------------------------------------------------------------- reading
+def load_json(path) -> dict:
+    """Read a BOP JSON file; raises FileNotFoundError/ValueError naming the file."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON: {e}") from None
+
+
+@dataclass
+class GtPose:
+    obj_id: int
+    R: np.ndarray     # (3,3)
+    t_mm: np.ndarray  # (3,)
+
+
+def read_scene_gt(scene_dir) -> dict[int, list[GtPose]]:
+    raw = load_json(Path(scene_dir) / "scene_gt.json")
+    return {int(k): [GtPose(int(e["obj_id"]), np.asarray(e["cam_R_m2c"], dtype=np.float64).reshape(3, 3),
+                            np.asarray(e["cam_t_m2c"], dtype=np.float64).reshape(3)) for e in v]
+            for k, v in raw.items()}
+
+
+def read_scene_camera(scene_dir) -> dict[int, dict]:
+    """im_id -> {'K': (3,3), 'depth_scale': float, optional 'R_w2c', 't_w2c_mm'}."""
+    raw = load_json(Path(scene_dir) / "scene_camera.json")
+    out = {}
+    for k, e in raw.items():
+        c = {"K": np.asarray(e["cam_K"], dtype=np.float64).reshape(3, 3), "depth_scale": float(e.get("depth_scale", 1.0))}
+        if "cam_R_w2c" in e:
+            c["R_w2c"] = np.asarray(e["cam_R_w2c"], dtype=np.float64).reshape(3, 3)
+            c["t_w2c_mm"] = np.asarray(e["cam_t_w2c"], dtype=np.float64).reshape(3)
+        out[int(k)] = c
+    return out
+
+
+def read_scene_gt_info(scene_dir) -> dict[int, list[dict]]:
+    return {int(k): v for k, v in load_json(Path(scene_dir) / "scene_gt_info.json").items()}
+
+
+def read_scene_attack(scene_dir) -> dict[int, dict]:
+    """posepoison's scene_attack.json (evaluation only; training code must not read it)."""
+    p = Path(scene_dir) / "scene_attack.json"
+    if not p.exists():
+        raise FileNotFoundError(f"{p} does not exist: this split carries no attack metadata "
+                                f"(render it with render-poison --poison-rate, or evaluate clean metrics only)")
+    return {int(k): v for k, v in load_json(p).items()}
+
+
+def rgb_path(scene_dir, im_id: int) -> Path:
+    for ext in ("png", "jpg", "jpeg", "tif"):
+        p = Path(scene_dir) / rgb_name(im_id, ext)
+        if p.exists():
+            return p
+    raise FileNotFoundError(f"{scene_dir}: no rgb image for frame {im_id}")
+
+
+def read_rgb(scene_dir, im_id: int) -> np.ndarray:
+    """(H,W,3) uint8 RGB."""
+    p = rgb_path(scene_dir, im_id)
+    img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"{p} could not be decoded")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def read_depth_mm(scene_dir, im_id: int, depth_scale: float) -> np.ndarray:
+    """(H,W) float64 depth in mm, 0 where there is no reading."""
+    p = Path(scene_dir) / depth_name(im_id)
+    d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if d is None:
+        raise FileNotFoundError(f"{p} missing or unreadable")
+    return d.astype(np.float64) * depth_scale
+
+
+def read_mask(scene_dir, im_id: int, gt_idx, visib: bool = True) -> np.ndarray:
+    """(H,W) bool mask."""
+    p = Path(scene_dir) / mask_name(im_id, gt_idx, visib)
+    m = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if m is None:
+        raise FileNotFoundError(f"{p} missing or unreadable")
+    return m > 127
+
+
+def read_models_info(models_dir) -> dict[int, dict]:
+    return {int(k): v for k, v in load_json(Path(models_dir) / "models_info.json").items()}
+
+
+def read_model(models_dir, obj_id: int):
+    """(vertices (N,3) mm float64, faces (F,3) int64, colours (N,3) uint8 or None) of models/obj_NNNNNN.ply."""
+    import trimesh
+    p = Path(models_dir) / model_name(obj_id)
+    if not p.exists():
+        raise FileNotFoundError(f"{p} does not exist")
+    m = trimesh.load(str(p), process=False, force="mesh")
+    cols = None
+    vc = getattr(m.visual, "vertex_colors", None)
+    if m.visual.kind == "vertex" and vc is not None and len(vc) == len(m.vertices):
+        cols = np.asarray(vc)[:, :3].astype(np.uint8)
+    return np.asarray(m.vertices, dtype=np.float64), np.asarray(m.faces, dtype=np.int64), cols
+
+
+def find_scene_dirs(root) -> list[Path]:
+    """Scene folders (holding scene_gt.json) at or below `root`, sorted."""
+    root = Path(root)
+    if (root / "scene_gt.json").exists():
+        return [root]
+    return sorted(p.parent for p in root.rglob("scene_gt.json"))
+
+
+def find_models_dir(scene_dir) -> Path:
+    """The dataset's models/ folder: the nearest ancestor of a scene folder that holds models/models_info.json."""
+    for p in [Path(scene_dir).resolve(), *Path(scene_dir).resolve().parents]:
+        if (p / "models" / "models_info.json").exists():
+            return p / "models"
+    raise FileNotFoundError(f"no models/models_info.json found above {scene_dir}")
+
+
+# ----------------------------------------------------------------------------------------- results CSV
+RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
+
+
+@dataclass
+class PoseEstimate:
+    scene_id: int
+    im_id: int
+    obj_id: int
+    score: float
+    R: np.ndarray     # (3,3)
+    t_mm: np.ndarray  # (3,)
+    time_s: float = -1.0
+
+
+def write_results_csv(path, estimates: list[PoseEstimate]) -> None:
+    """BOP results CSV: R as 9 space-separated row-major values, t in mm as 3 values, time in s (-1 = unknown)."""
+    lines = [RESULTS_HEADER]
+    for e in estimates:
+        R = " ".join(repr(float(x)) for x in np.asarray(e.R, dtype=np.float64).reshape(9))
+        t = " ".join(repr(float(x)) for x in np.asarray(e.t_mm, dtype=np.float64).reshape(3))
+        lines.append(f"{int(e.scene_id)},{int(e.im_id)},{int(e.obj_id)},{float(e.score)!r},{R},{t},{float(e.time_s)!r}")
+    write_bytes_atomic(path, ("\n".join(lines) + "\n").encode())
+
+
+def read_results_csv(path) -> list[PoseEstimate]:
+    """Read a BOP results CSV; raises ValueError naming the line that is malformed."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    out = []
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        line = line.strip()
+        if not line or (n == 1 and line.startswith("scene_id")):
+            continue
+        parts = line.split(",")
+        try:
+            if len(parts) != 7:
+                raise ValueError(f"expected 7 fields, got {len(parts)}")
+            R = np.array([float(x) for x in parts[4].split()], dtype=np.float64)
+            t = np.array([float(x) for x in parts[5].split()], dtype=np.float64)
+            if R.size != 9 or t.size != 3:
+                raise ValueError("R needs 9 values and t 3 values")
+            out.append(PoseEstimate(int(parts[0]), int(parts[1]), int(parts[2]), float(parts[3]),
+                                    R.reshape(3, 3), t, float(parts[6])))
+        except ValueError as e:
+            raise ValueError(f"{path}:{n}: malformed BOP results line ({e}): {line[:80]!r}") from None
+    return out
