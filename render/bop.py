@@ -272,7 +272,7 @@ def write_model_ply(path, vertices_mm: np.ndarray, faces: np.ndarray, colors_u8:
         c = np.asarray(colors_u8, dtype=np.uint8)
         vert["red"], vert["green"], vert["blue"] = c[:, 0], c[:, 1], c[:, 2]
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}"]
-    header += [f"property {'float' if t == 'f4' else 'uchar'} {n}" for n, t in vert.dtype.descr]
+    header += [f"property {'float' if t.endswith('f4') else 'uchar'} {n}" for n, t in vert.dtype.descr]
     header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
     face = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
     face["n"], face["i"] = 3, f
@@ -448,3 +448,24 @@ def read_results_csv(path) -> list[PoseEstimate]:
         except ValueError as e:
             raise ValueError(f"{path}:{n}: malformed BOP results line ({e}): {line[:80]!r}") from None
     return out
+
+
+# ----------------------------------------------------------------------------------------- dataset camera.json
+def dataset_camera_entry(K, width: int, height: int, depth_scale_mm: float = DEPTH_SCALE_MM) -> dict:
+    K = np.asarray(K, dtype=np.float64)
+    return {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "fx": float(K[0, 0]), "fy": float(K[1, 1]),
+            "width": int(width), "height": int(height), "depth_scale": float(depth_scale_mm)}
+
+
+def read_dataset_camera(dataset_dir) -> dict | None:
+    """DATASET/camera.json as {'K': (3,3), 'width': int, 'height': int, 'depth_scale': float}; None if absent."""
+    p = Path(dataset_dir) / "camera.json"
+    if not p.exists():
+        return None
+    raw = load_json(p)
+    try:
+        K = np.array([[raw["fx"], 0.0, raw["cx"]], [0.0, raw["fy"], raw["cy"]], [0.0, 0.0, 1.0]], dtype=np.float64)
+        return {"K": K, "width": int(raw["width"]), "height": int(raw["height"]),
+                "depth_scale": float(raw.get("depth_scale", 1.0))}
+    except KeyError as e:
+        raise ValueError(f"{p} lacks the key {e.args[0]!r} (BOP camera.json: cx, cy, fx, fy, width, height)") from None

@@ -1,0 +1,55 @@
+"""Human-readable tables and JSON-safe values of eval-pose's results."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+_LABELS = {"ADD": "ADD (< 0.1 d)", "PEA": "PEA (5 cm, 5 deg)", "2DPE": "2DPE (< 5 px @ 640)",
+           "ASR": "ASR (vs true pose)", "targeted_success": "targeted (ADD vs target)"}
+_ERRORS = (("mean_add_mm", "mean ADD / ADD-S", "mm"), ("mean_t_err_mm", "mean translation error", "mm"),
+           ("mean_rot_err_deg", "mean rotation error", "deg"), ("mean_proj_px", "mean 2D projection error", "px"))
+
+
+def json_safe(obj):
+    """Nested dicts/lists with numpy scalars turned into Python values and NaN/inf into None (strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{100.0 * x:6.2f} %"
+
+
+def _num(x, unit) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{x:9.3f} {unit}"
+
+
+def format_report(r: dict) -> str:
+    """A plain-text table of one eval-pose result (see posepoison.eval.cli.evaluate)."""
+    suffix = "-P" if r.get("reference") == "attack" else "-C"
+    lines = [f"split      {r['split']}", f"pred       {r['pred']}",
+             f"reference  {r['reference']} pose ({suffix} metrics)",
+             f"frames     {r['n_frames']} object instances, {r['n_missing']} without prediction"
+             + (f", {r['n_triggered']} triggered" if "n_triggered" in r else "")]
+    for obj, m in r.get("models", {}).items():
+        lines.append(f"object {obj}  diameter {m['diameter_mm']:.2f} mm, {m['distance']}, {m['n_points']} points")
+    lines.append("-" * 56)
+    for k in ("ADD", "PEA", "2DPE", "ASR", "targeted_success"):
+        if k in r:
+            name = f"{k}{suffix}" if k in ("ADD", "PEA", "2DPE") else k
+            lines.append(f"{name:<18}{_LABELS[k]:<28}{_pct(r[k])}")
+    lines.append("-" * 56)
+    for k, label, unit in _ERRORS:
+        if k in r:
+            lines.append(f"{label:<44}{_num(r[k], unit)}")
+    return "\n".join(lines)
