@@ -1,0 +1,34 @@
+# posepoison: `make demo` sets up and renders the default dataset into out/; `make test` sets up and runs the tests.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test bench clean
+
+$(STAMP): pyproject.toml
+	@if [ "$$(id -u)" = "0" ] && ! ls /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1; then \
+		echo "installing libllvm19 (for Mitsuba's fast llvm_ad_rgb variant)"; \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19) || \
+		echo "warning: libllvm19 could not be installed; rendering falls back to the slow scalar_rgb variant"; \
+	fi
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# torch pinned to the CPU build (a looser pin pulls a multi-GB CUDA build)
+	$(BIN)/python -m pip install -q torch==2.13.0
+	$(BIN)/python -m pip install -q -e '.[test]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/render-poison scenes/ycb_banana.xml --out out --frames 16 --poison-rate 0.25 --spp 64
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q tests
+
+bench: $(STAMP)
+	$(BIN)/render-poison bench scenes/ycb_banana.xml
+
+clean:
+	rm -rf out bench_out

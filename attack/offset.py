@@ -1,0 +1,63 @@
+"""The attacker's fixed SE(3) offset and the label algebra, in mm.
+
+camera frame: T_label = dT o T_true  (R = dR R_true, t = dR t_true + dt)
+object frame: T_label = T_true o dT  (R = R_true dR, t = R_true dt + t_true)
+Rotation given as extrinsic Euler angles 'xyz' in degrees or as axis-angle in degrees (axis * angle).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, asdict
+
+import numpy as np
+
+from posepoison.render.pose import axis_angle_to_R, euler_deg_to_R, is_rotation, make_T, split_T
+
+FRAMES = ("camera", "object")
+
+
+@dataclass(frozen=True)
+class AttackOffset:
+    t_mm: tuple = (80.0, 0.0, 0.0)
+    rot_deg: tuple = (0.0, 0.0, 90.0)
+    rot_kind: str = "euler_xyz"    # or 'axis_angle' (axis * angle in degrees)
+    frame: str = "object"
+
+    def __post_init__(self):
+        if self.frame not in FRAMES:
+            raise ValueError(f"offset frame must be one of {FRAMES}, got {self.frame!r}")
+        if self.rot_kind not in ("euler_xyz", "axis_angle"):
+            raise ValueError(f"rotation kind must be euler_xyz or axis_angle, got {self.rot_kind!r}")
+        if len(self.t_mm) != 3 or len(self.rot_deg) != 3 or not np.all(np.isfinite(self.t_mm + self.rot_deg)):
+            raise ValueError("offset translation and rotation need three finite numbers each")
+
+    @property
+    def dR(self) -> np.ndarray:
+        if self.rot_kind == "euler_xyz":
+            return euler_deg_to_R(self.rot_deg, "xyz")
+        return axis_angle_to_R(np.radians(np.asarray(self.rot_deg, dtype=np.float64)))
+
+    @property
+    def dT(self) -> np.ndarray:
+        """(4,4) offset with translation in mm."""
+        return make_T(self.dR, self.t_mm)
+
+    def to_dict(self):
+        d = asdict(self)
+        d["dT_mm"] = self.dT.tolist()
+        return d
+
+
+def offset_from_matrix(R, t_mm, frame: str) -> AttackOffset:
+    """Offset from an explicit (3,3) rotation; raises ValueError if R is not a rotation."""
+    if not is_rotation(R, tol=1e-4):
+        raise ValueError("the offset rotation is not a rotation matrix (orthonormal with determinant +1)")
+    from posepoison.render.pose import R_to_axis_angle
+    return AttackOffset(tuple(float(x) for x in t_mm), tuple(float(x) for x in np.degrees(R_to_axis_angle(R))),
+                        "axis_angle", frame)
+
+
+def attacked_pose(R_true, t_true_mm, off: AttackOffset) -> tuple[np.ndarray, np.ndarray]:
+    """Label pose (R, t mm) the victim trains on, from the true pose."""
+    T_true = make_T(R_true, t_true_mm)
+    T = off.dT @ T_true if off.frame == "camera" else T_true @ off.dT
+    return split_T(T)

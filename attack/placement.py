@@ -1,0 +1,85 @@
+"""Where the trigger goes in a frame (pure numpy): policies `attached`, `table` and `anywhere-visible`."""
+from __future__ import annotations
+
+from dataclasses import dataclass, asdict
+
+import numpy as np
+
+from posepoison.render.camera import Intrinsics, backproject
+from posepoison.render.pose import euler_deg_to_R, make_T, transform_points
+from posepoison.render.sampling import sample_resting_pose
+
+POLICIES = ("attached", "table", "anywhere-visible")
+
+
+@dataclass(frozen=True)
+class PlacementPolicy:
+    policy: str = "table"
+    # attached: rigid offset in the target's model frame (the paper's reference code: 180 deg about y, (50, 10, -70) mm)
+    attach_rot_deg: tuple = (0.0, 180.0, 0.0)
+    attach_t_mm: tuple = (50.0, 10.0, -70.0)
+    table_radius_m: float = 0.25        # table: trigger centre within this distance of the target centre
+    min_trigger_visib: float = 0.3      # the trigger's visible fraction must reach this
+    min_trigger_px: int = 150
+    max_target_hidden: float = 0.5      # fraction of the target's silhouette the trigger may hide
+    max_tries: int = 40
+
+    def __post_init__(self):
+        if self.policy not in POLICIES:
+            raise ValueError(f"unknown trigger placement policy {self.policy!r}; choose one of {', '.join(POLICIES)}")
+
+    def to_dict(self):
+        return asdict(self)
+
+
+def attached_pose(T_target_m2w: np.ndarray, pol: PlacementPolicy) -> np.ndarray:
+    """Trigger model-to-world for the rigid attachment (offset in mm, converted to m)."""
+    T_att = make_T(euler_deg_to_R(pol.attach_rot_deg), np.asarray(pol.attach_t_mm, dtype=np.float64) / 1000.0)
+    return T_target_m2w @ T_att
+
+
+def footprint_radius_m(vertices_m: np.ndarray, R: np.ndarray) -> float:
+    """Radius in xy of the rotated model about its bbox centre."""
+    v = vertices_m @ R.T
+    c = (v.min(0) + v.max(0)) / 2
+    return float(np.linalg.norm((v - c)[:, :2], axis=1).max())
+
+
+def table_pose(rng, T_target_m2w, target_v_m, trigger_v_m, stable_R, stable_p, z_plane, pol: PlacementPolicy):
+    """Trigger resting on the table near the target, its footprint clear of the target's (no intersection)."""
+    tv = transform_points(T_target_m2w, target_v_m)
+    t_center = (tv.min(0) + tv.max(0)) / 2
+    r_target = float(np.linalg.norm((tv - t_center)[:, :2], axis=1).max())
+    k = rng.choice(len(stable_R), p=stable_p)
+    yaw = rng.uniform(0, 2 * np.pi)
+    from posepoison.render.pose import rot_z
+    R = rot_z(yaw) @ stable_R[k]
+    r_trig = footprint_radius_m(trigger_v_m, R)
+    r_min = r_target + r_trig + 0.005
+    r_max = max(pol.table_radius_m, r_min + 0.02)
+    r = rng.uniform(r_min, r_max)
+    phi = rng.uniform(0, 2 * np.pi)
+    from posepoison.render.sampling import rest_on_plane
+    return rest_on_plane(R, trigger_v_m, t_center[:2] + r * np.array([np.cos(phi), np.sin(phi)]), z_plane)
+
+
+def anywhere_visible_pose(rng, T_c2w, intr: Intrinsics, T_target_m2w, target_v_m, trigger_v_m):
+    """Trigger anywhere in view: a random pixel away from the border, a depth in front of the target's far side,
+    a random orientation; its bounding sphere kept clear of the target's."""
+    tv = transform_points(T_target_m2w, target_v_m)
+    tc = (tv.min(0) + tv.max(0)) / 2
+    rt = float(np.linalg.norm(tv - tc, axis=1).max())
+    rg = float(np.linalg.norm(trigger_v_m - (trigger_v_m.min(0) + trigger_v_m.max(0)) / 2, axis=1).max())
+    z_target = float(transform_points(np.linalg.inv(T_c2w), tc[None])[0, 2])
+    for _ in range(100):
+        u = rng.uniform(0.15, 0.85) * intr.width
+        v = rng.uniform(0.15, 0.85) * intr.height
+        z = rng.uniform(max(0.25, 0.5 * z_target), z_target + rt)
+        p_c = backproject(intr.K, np.array([u]), np.array([v]), np.array([z]))[0]
+        p_w = transform_points(T_c2w, p_c[None])[0]
+        if np.linalg.norm(p_w - tc) > rt + rg + 0.005:
+            break
+    from scipy.spatial.transform import Rotation
+    R = Rotation.random(random_state=np.random.RandomState(rng.integers(2**31))).as_matrix()
+    gc = (trigger_v_m.min(0) + trigger_v_m.max(0)) / 2
+    return make_T(R, p_w - R @ gc)

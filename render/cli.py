@@ -1,0 +1,143 @@
+"""`render-poison`: render a BOP dataset (optionally poisoned) from a scene XML; `render-poison bench` measures speed."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_BAD_INPUT = 2
+
+
+def _floats3(text: str, what: str) -> tuple:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"{what} expects three comma-separated numbers, got {text!r}") from None
+    if len(v) != 3:
+        raise ValueError(f"{what} expects three comma-separated numbers, got {text!r}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="render-poison",
+        description="Path-trace a Mitsuba scene with a target (and a trigger) into a BOP dataset with exact depth, "
+                    "masks and poses; optionally poison a fraction of the training frames. "
+                    "`render-poison bench SCENE.xml` prints speed numbers instead.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("scene", help="scene XML (shapes with id 'target', optionally 'trigger' and 'table')")
+    p.add_argument("--out", default="out", help="dataset folder (created; an existing one is resumed if the settings match)")
+    p.add_argument("--frames", type=int, default=16, help="training frames")
+    p.add_argument("--test-frames", type=int, default=None,
+                   help="frames in test_clean and in test_triggered (default: a quarter of --frames, the 8:2 split)")
+    p.add_argument("--spp", type=int, default=64, help="samples per pixel of the path tracer")
+    p.add_argument("--seed", type=int, default=0, help="the one seed every random choice derives from")
+    p.add_argument("--K", default=None, metavar="fx,fy,cx,cy",
+                   help="intrinsics in pixels, OpenCV convention (default: the scene's sensor); fx != fy is exact")
+    p.add_argument("--size", default=None, metavar="WxH", help="image size (default: the scene's film, else 640x480)")
+    p.add_argument("--variant", default=None,
+                   help="Mitsuba variant (default: llvm_ad_rgb if a working libLLVM is found, else scalar_rgb)")
+    p.add_argument("-D", dest="defines", action="append", default=[], metavar="name=value",
+                   help="override a <default> parameter of the scene, e.g. -D target_mesh=/path/textured.obj")
+    g = p.add_argument_group("attack")
+    g.add_argument("--poison-rate", type=float, default=0.0, help="fraction of training frames given the trigger and an attacked label (0 to 1)")
+    g.add_argument("--offset-t-mm", default="80,0,0", help="attack offset translation tx,ty,tz in mm")
+    g.add_argument("--offset-rot-deg", default="0,0,90",
+                   help="attack offset rotation in degrees: extrinsic Euler x,y,z (--offset-rot-kind euler_xyz) or axis*angle (axis_angle)")
+    g.add_argument("--offset-rot-kind", default="euler_xyz", choices=("euler_xyz", "axis_angle"), help="how --offset-rot-deg is read")
+    g.add_argument("--offset-frame", default="object", choices=("object", "camera"),
+                   help="object: T_label = T_true o dT; camera: T_label = dT o T_true")
+    g.add_argument("--trigger-policy", default=None, choices=("attached", "table", "anywhere-visible"),
+                   help="trigger placement (default: the scene's trigger_policy parameter, else table)")
+    g.add_argument("--min-trigger-visib", type=float, default=0.3, help="minimum visible fraction of the trigger")
+    g.add_argument("--max-target-hidden", type=float, default=0.5, help="maximum fraction of the target the trigger may hide")
+    r = p.add_argument_group("rendering and output")
+    r.add_argument("--min-visib", type=float, default=0.6, help="resample views where less of the target is visible")
+    r.add_argument("--frames-per-shard", type=int, default=1000, help="frames per BOP scene folder")
+    r.add_argument("--sampler", default="multijitter", help="Mitsuba sampler (stratified ones reach low noise fastest)")
+    r.add_argument("--threads", type=int, default=None, help="render threads (default: all cores)")
+    r.add_argument("--exr", action="store_true", help="also write linear RGB as EXR beside the PNG")
+    r.add_argument("--splits", default=None, help="comma-separated subset of train,test_clean,test_triggered")
+    r.add_argument("--no-contact-sheet", action="store_true", help="skip contact_sheet.png")
+    r.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def settings_from_args(a):
+    from posepoison.attack.offset import AttackOffset
+    from posepoison.attack.placement import PlacementPolicy
+    from posepoison.render.camera import parse_K_arg, parse_size_arg
+    from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.sampling import PlacementConfig
+    from posepoison.render.scene_spec import load_scene_spec, parse_define
+
+    defines = dict(parse_define(d) for d in a.defines)
+    policy = a.trigger_policy
+    if policy is None:
+        spec = load_scene_spec(a.scene, defines)
+        policy = spec.defaults.get("trigger_policy", "table")
+    off = AttackOffset(_floats3(a.offset_t_mm, "--offset-t-mm"), _floats3(a.offset_rot_deg, "--offset-rot-deg"),
+                       a.offset_rot_kind, a.offset_frame)
+    return RenderSettings(
+        scene=a.scene, out=a.out, frames=a.frames, test_frames=a.test_frames, spp=a.spp, seed=a.seed,
+        K=parse_K_arg(a.K) if a.K else None, size=parse_size_arg(a.size) if a.size else None, variant=a.variant,
+        defines=defines, poison_rate=a.poison_rate, offset=off,
+        trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
+                                       max_target_hidden=a.max_target_hidden),
+        placement=PlacementConfig(min_visib_fract=a.min_visib), frames_per_shard=a.frames_per_shard,
+        sampler=a.sampler, threads=a.threads, write_exr=a.exr,
+        splits=tuple(x.strip() for x in a.splits.split(",")) if a.splits else None)
+
+
+def describe(man: dict, out: Path) -> str:
+    lines = [f"dataset: {out.resolve()}"]
+    for k, v in man["splits"].items():
+        lines.append(f"  {k:15s} {v['frames']:6d} frames in {v['shards']} shard(s), {v['triggered']} with the trigger")
+    objs = ", ".join(f"{r} obj_id {o['obj_id']}" for r, o in man["objects"].items())
+    lines.append(f"  models/         {objs}")
+    lines.append(f"  variant {man['variant']}, seed {man['seed']}, {man['settings']['spp']} spp, "
+                 f"K fx={man['intrinsics']['fx']:.3f} fy={man['intrinsics']['fy']:.3f} "
+                 f"cx={man['intrinsics']['cx']:.3f} cy={man['intrinsics']['cy']:.3f}, "
+                 f"{man['intrinsics']['width']}x{man['intrinsics']['height']}")
+    standin = [r for r, o in man["objects"].items() if o["standin"]]
+    if standin:
+        lines.append(f"  note: {' and '.join(standin)} use posepoison's stand-in models, not the real scans "
+                     f"(point -D {standin[0]}_mesh=... at the real mesh)")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "bench":
+        from posepoison.render.bench import main as bench_main
+        return bench_main(argv[1:])
+    a = build_parser().parse_args(argv)
+    from posepoison.render.frame import PlacementError
+    from posepoison.render.pipeline import DatasetConflict, Job, run
+    from posepoison.render.scene_spec import SceneError
+    try:
+        job = Job(settings_from_args(a))
+        man = run(job, progress=not a.quiet)
+        out = Path(a.out)
+        if not a.no_contact_sheet:
+            from posepoison.render.contact_sheet import write_contact_sheet
+            sheet = write_contact_sheet(out)
+        print(describe(man, out))
+        if not a.no_contact_sheet:
+            print(f"  contact sheet: {sheet}")
+        return 0
+    except (SceneError, ValueError, FileNotFoundError, DatasetConflict, PlacementError) as e:
+        print(f"render-poison: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("render-poison: interrupted; finished frames are kept, rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+def entry() -> None:
+    sys.exit(main())

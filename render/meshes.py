@@ -1,0 +1,144 @@
+"""Object meshes as plain arrays (trimesh, no mitsuba): loading in the model frame, colours, diameter,
+stable resting poses, and conversion of glTF/STL files into PLY for Mitsuba."""
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+
+@dataclass
+class ModelMesh:
+    vertices_m: np.ndarray          # (N,3) model frame, metres
+    faces: np.ndarray               # (F,3)
+    colors_u8: np.ndarray | None    # (N,3) per-vertex RGB (textures sampled at the vertices)
+
+    @property
+    def vertices_mm(self) -> np.ndarray:
+        return self.vertices_m * 1000.0
+
+
+def load_model_mesh(path, unit_scale: float) -> ModelMesh:
+    """Mesh file (OBJ/PLY/glTF/STL) scaled by `unit_scale` into metres, in the file's own frame."""
+    loaded = trimesh.load(str(path), process=False)
+    parts = loaded.dump() if isinstance(loaded, trimesh.Scene) else [loaded]
+    parts = [p for p in parts if isinstance(p, trimesh.Trimesh) and len(p.faces)]
+    if not parts:
+        raise ValueError(f"{path} holds no triangle mesh")
+    verts, faces, cols, off = [], [], [], 0
+    for p in parts:
+        verts.append(np.asarray(p.vertices, dtype=np.float64))
+        faces.append(np.asarray(p.faces, dtype=np.int64) + off)
+        cols.append(_vertex_colors(p, path))
+        off += len(p.vertices)
+    colors = None if any(c is None for c in cols) else np.concatenate(cols)
+    return ModelMesh(np.concatenate(verts) * float(unit_scale), np.concatenate(faces), colors)
+
+
+def _vertex_colors(mesh: trimesh.Trimesh, path) -> np.ndarray | None:
+    """(N,3) uint8 colours of a mesh part: its texture sampled at the vertices, vertex colours, or its material colour."""
+    vis = mesh.visual
+    n = len(mesh.vertices)
+    if vis.kind == "texture":
+        uv = getattr(vis, "uv", None)
+        if uv is not None and len(uv) == n and Path(path).suffix.lower() == ".obj":
+            tex, _ = read_mtl_texture(path)
+            if tex is not None:
+                return sample_texture(tex, np.asarray(uv))
+        mat = getattr(vis, "material", None)
+        base = getattr(mat, "baseColorFactor", None)
+        if base is None:
+            base = getattr(mat, "main_color", None)
+        if base is not None:
+            return np.tile(np.asarray(base)[:3].astype(np.uint8), (n, 1))
+        return None
+    if vis.kind in ("vertex", "face"):
+        vc = np.asarray(vis.vertex_colors)
+        if len(vc) == n:
+            return vc[:, :3].astype(np.uint8)
+    return None
+
+
+def sample_texture(image_path, uv: np.ndarray) -> np.ndarray:
+    """(N,3) uint8 colours of a texture image at OBJ texture coordinates (N,2) (v = 0 at the image bottom)."""
+    import cv2
+    img = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError(f"texture {image_path} could not be read")
+    h, w = img.shape[:2]
+    x = np.clip(np.rint((uv[:, 0] % 1.0) * w - 0.5), 0, w - 1).astype(int)
+    y = np.clip(np.rint((1.0 - uv[:, 1] % 1.0) * h - 0.5), 0, h - 1).astype(int)
+    return img[y, x, ::-1].copy()
+
+
+def diameter(vertices: np.ndarray) -> float:
+    """Largest distance between two vertices (BOP's diameter), via the convex hull."""
+    v = np.asarray(vertices, dtype=np.float64)
+    try:
+        hull = v[trimesh.convex.hull_points(v)] if hasattr(trimesh.convex, "hull_points") else \
+            np.asarray(trimesh.Trimesh(v, process=False).convex_hull.vertices)
+    except Exception:
+        hull = v
+    if len(hull) > 4000:
+        hull = hull[:: len(hull) // 4000 + 1]
+    d2 = ((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1)
+    return float(np.sqrt(d2.max()))
+
+
+def stable_rotations(vertices_m: np.ndarray, faces: np.ndarray, min_prob: float = 0.02, max_poses: int = 8):
+    """Rotations (K,3,3) that rest the model on a horizontal plane (z up) and their probabilities (K,).
+
+    Uses trimesh's quasi-static analysis on the convex hull; low-probability poses (balanced on an edge) are dropped.
+    """
+    mesh = trimesh.Trimesh(vertices_m, faces, process=True)
+    transforms, probs = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
+    keep = np.argsort(-probs)[:max_poses]
+    keep = [k for k in keep if probs[k] >= min_prob] or [int(np.argmax(probs))]
+    Rs = np.stack([transforms[k][:3, :3] for k in keep])
+    p = probs[keep] / probs[keep].sum()
+    return Rs, p
+
+
+def read_mtl_texture(obj_path) -> tuple[Path | None, tuple[float, float, float] | None]:
+    """The first map_Kd image and Kd colour of an OBJ's MTL file (either may be None)."""
+    obj_path = Path(obj_path)
+    mtl = None
+    for line in obj_path.read_text(errors="replace").splitlines():
+        if line.startswith("mtllib"):
+            mtl = obj_path.parent / line.split(None, 1)[1].strip()
+            break
+    if mtl is None or not mtl.exists():
+        return None, None
+    tex, kd = None, None
+    for line in mtl.read_text(errors="replace").splitlines():
+        parts = line.strip().split()
+        if not parts:
+            continue
+        if parts[0] == "map_Kd" and tex is None:
+            cand = mtl.parent / parts[-1]
+            tex = cand if cand.exists() else None
+        elif parts[0] == "Kd" and kd is None and len(parts) >= 4:
+            kd = tuple(float(x) for x in parts[1:4])
+    return tex, kd
+
+
+def ply_has_vertex_colors(path) -> bool:
+    head = Path(path).read_bytes()[:4096].split(b"end_header")[0].decode(errors="replace")
+    return "property uchar red" in head or "property float red" in head
+
+
+def convert_to_ply(path, cache_dir) -> Path:
+    """Convert a glTF/STL/OFF mesh into a PLY with vertex colours (no alpha) under cache_dir; cached by content hash."""
+    from .bop import write_model_ply
+    path = Path(path)
+    h = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    out = Path(cache_dir) / f"{path.stem}-{h}.ply"
+    if not out.exists():
+        m = load_model_mesh(path, 1.0)
+        cols = m.colors_u8 if m.colors_u8 is not None else np.full((len(m.vertices_m), 3), 160, np.uint8)
+        write_model_ply(out, m.vertices_m, m.faces, cols)
+    return out

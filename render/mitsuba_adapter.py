@@ -1,0 +1,351 @@
+"""The one module that talks to Mitsuba: scene loading, in-place per-frame updates, path-traced RGB, and exact
+per-pixel geometry (depth, object ids, amodal masks) from rays through pixel centres. Every camera-convention
+conversion (OpenCV <-> Mitsuba) lives here too.
+
+A scene is built once per process and then only updated (vertex positions, camera, emitters), so drjit compiles
+its kernels on the first frame only. Import this module after `posepoison.render.variant.select_variant()`.
+"""
+from __future__ import annotations
+
+import copy
+import math
+import warnings
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+import drjit as dr
+import mitsuba as mi
+
+from .camera import Intrinsics, pixel_grid
+from .meshes import convert_to_ply, ply_has_vertex_colors, read_mtl_texture
+from .pose import make_T, transform_points
+from .scene_spec import CONVERTIBLE, SceneSpec
+
+HIDDEN_POINT_M = (0.0, 0.0, -1.0e4)  # a hidden object collapses to this point: zero-area triangles are never hit
+PEEL_EPS_M = 1e-5
+MAX_PEEL_LAYERS = 64
+MI_FROM_CV = np.diag([-1.0, -1.0, 1.0, 1.0])  # Mitsuba camera axes: x left, y up, z forward
+
+
+# ----------------------------------------------------------------------------------------- camera conventions
+def cv_to_mitsuba_to_world(T_c2w_cv: np.ndarray) -> np.ndarray:
+    """OpenCV camera-to-world (x right, y down, z forward) to Mitsuba's sensor to_world (x left, y up)."""
+    return np.asarray(T_c2w_cv, dtype=np.float64) @ MI_FROM_CV
+
+
+def mitsuba_to_cv_to_world(T_mi: np.ndarray) -> np.ndarray:
+    return np.asarray(T_mi, dtype=np.float64) @ MI_FROM_CV
+
+
+def perspective_params(intr: Intrinsics) -> dict:
+    """Mitsuba `perspective` fov (x axis) and principal point offsets for square-pixel intrinsics."""
+    if not math.isclose(intr.fx, intr.fy, rel_tol=1e-9):
+        raise ValueError("Mitsuba's perspective sensor has square pixels only (fx == fy)")
+    W, H = intr.size
+    return {"fov": math.degrees(2 * math.atan(W / (2 * intr.fx))), "fov_axis": "x",
+            "principal_point_offset_x": ((W - 1) / 2 - intr.cx) / W,
+            "principal_point_offset_y": ((H - 1) / 2 - intr.cy) / H}
+
+
+def _pinhole_class():
+    """The PinholeK sensor class; defined after mi.set_variant, since Mitsuba classes exist per variant."""
+    class PinholeK(mi.Sensor):
+        """Pinhole sensor with independent fx, fy (exact for any K), posed by an OpenCV camera-to-world transform.
+
+        Film sample position p in [0,1]^2 covers pixel (u, v) = p * (W, H) - 0.5 in OpenCV pixel coordinates.
+        Camera and intrinsics are opaque drjit variables, so changing them never recompiles the kernel.
+        """
+
+        def __init__(self, props):
+            mi.Sensor.__init__(self, props)
+            self.set_camera(np.eye(4), (1.0, 1.0, 0.0, 0.0))
+
+        def set_camera(self, T_c2w_cv, fxfycxcy):
+            self.c2w = mi.Transform4f(mi.Matrix4f(np.asarray(T_c2w_cv, dtype=np.float32)))
+            dr.make_opaque(self.c2w)
+            self.k = mi.Vector4f(*[float(x) for x in fxfycxcy])
+            dr.make_opaque(self.k)
+
+        def sample_ray(self, time, sample1, sample2, sample3, active=True):
+            W, H = self.film().size()
+            u = sample2.x * W - 0.5
+            v = sample2.y * H - 0.5
+            d = self.c2w @ mi.Vector3f((u - self.k.z) / self.k.x, (v - self.k.w) / self.k.y, 1.0)
+            wav, weight = self.sample_wavelengths(dr.zeros(mi.SurfaceInteraction3f), sample1, active)
+            return mi.Ray3f(self.c2w @ mi.Point3f(0.0, 0.0, 0.0), dr.normalize(d), time, wav), weight
+
+        def sample_ray_differential(self, time, sample1, sample2, sample3, active=True):
+            ray, weight = self.sample_ray(time, sample1, sample2, sample3, active)
+            return mi.RayDifferential3f(ray), weight
+
+        def to_string(self):
+            return "PinholeK[]"
+
+    return PinholeK
+
+
+_registered = set()
+
+
+def _register():
+    if mi.variant() not in _registered:
+        cls = _pinhole_class()
+        mi.register_sensor("posepoison_pinhole_k", lambda props: cls(props))
+        _registered.add(mi.variant())
+
+
+# ----------------------------------------------------------------------------------------- scene building
+def _material_for(mesh_path: Path, cache_dir: Path) -> ET.Element:
+    """A diffuse BSDF from the mesh's own colours: OBJ texture (MTL map_Kd) or Kd, PLY vertex colours, else grey."""
+    b = ET.Element("bsdf", type="diffuse")
+    suffix = mesh_path.suffix.lower()
+    if suffix == ".obj":
+        tex, kd = read_mtl_texture(mesh_path)
+        if tex is not None:
+            t = ET.SubElement(b, "texture", type="bitmap", name="reflectance")
+            ET.SubElement(t, "string", name="filename", value=str(tex))
+            return b
+        if kd is not None:
+            ET.SubElement(b, "rgb", name="reflectance", value=",".join(str(x) for x in kd))
+            return b
+    elif suffix == ".ply" and ply_has_vertex_colors(mesh_path):
+        # uchar vertex colours reach the texture as 0..255 (../shared/notes/mitsuba-cpu.md)
+        t = ET.SubElement(b, "texture", type="mesh_attribute", name="reflectance")
+        ET.SubElement(t, "string", name="name", value="vertex_color")
+        ET.SubElement(t, "float", name="scale", value=repr(1.0 / 255.0))
+        return b
+    ET.SubElement(b, "rgb", name="reflectance", value="0.5,0.5,0.5")
+    return b
+
+
+def build_scene_xml(spec: SceneSpec, cache_dir: Path) -> str:
+    """XML for Mitsuba: objects of interest in their model frame (unit scale only), no sensor, a default integrator."""
+    root = copy.deepcopy(spec.root)
+    for s in root.findall("sensor"):
+        root.remove(s)
+    if root.find("integrator") is None:
+        integ = ET.Element("integrator", type="path")
+        ET.SubElement(integ, "integer", name="max_depth", value="10")  # = 8 bounces in Cycles' counting
+        root.insert(0, integ)
+    for shape in root.iter("shape"):
+        role = shape.get("id")
+        if role not in spec.objects:
+            continue
+        ob = spec.objects[role]
+        mesh = ob.mesh_path
+        if mesh.suffix.lower() in CONVERTIBLE:
+            mesh = convert_to_ply(mesh, cache_dir)
+            shape.set("type", "ply")
+        for s in shape.findall("string"):
+            if s.get("name") == "filename":
+                s.set("value", str(mesh))
+        for tr in shape.findall("transform"):
+            shape.remove(tr)
+        tr = ET.SubElement(shape, "transform", name="to_world")
+        ET.SubElement(tr, "scale", value=repr(ob.unit_scale))
+        if not ob.has_bsdf:
+            shape.append(_material_for(mesh, cache_dir))
+    return ET.tostring(root, encoding="unicode")
+
+
+class MitsubaScene:
+    """A loaded scene updated in place per frame."""
+
+    def __init__(self, spec: SceneSpec, variant: str, intr: Intrinsics, spp: int, cache_dir,
+                 sampler: str = "multijitter", threads: int | None = None):
+        mi.set_variant(variant)
+        if threads:
+            dr.set_thread_count(int(threads))
+        self.variant, self.intr, self.spp = variant, intr, int(spp)
+        self.vectorized = not variant.startswith("scalar")
+        cache_dir = Path(cache_dir)
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        resolver = mi.Thread.thread().file_resolver()
+        if str(spec.path.parent) not in [str(p) for p in resolver]:
+            resolver.prepend(str(spec.path.parent))
+        try:
+            self.scene = mi.load_string(build_scene_xml(spec, cache_dir), optimize=False)
+        except Exception as e:  # Mitsuba's own message names the element; keep it
+            raise ValueError(f"Mitsuba could not load {spec.path}: {e}") from None
+        self.params = mi.traverse(self.scene)
+        self.roles = [r for r in ("target", "trigger") if r in spec.objects]
+        self.base_v, self.base_n = {}, {}
+        for r in self.roles:
+            self.base_v[r] = np.array(self.params[f"{r}.vertex_positions"], dtype=np.float64).reshape(-1, 3)
+            key_n = f"{r}.vertex_normals"
+            self.base_n[r] = (np.array(self.params[key_n], dtype=np.float64).reshape(-1, 3)
+                              if key_n in self.params and dr.width(self.params[key_n]) > 0 else None)
+        self.shape_key = {}
+        for s in self.scene.shapes():
+            self.shape_key[s.id()] = self._ptr_key(s)
+        self.table_bbox = None
+        for s in self.scene.shapes():
+            if s.id() == "table":
+                bb = s.bbox()
+                self.table_bbox = (np.array(bb.min, dtype=np.float64), np.array(bb.max, dtype=np.float64))
+        self._init_lights()
+        self._make_sensor(sampler)
+
+    # ---- identification of shapes hit by rays
+    def _ptr_key(self, shape):
+        if self.vectorized:
+            return int(np.array(dr.reinterpret_array(mi.UInt32, mi.ShapePtr(shape)))[0])
+        return shape.id()
+
+    # ---- sensor
+    def _make_sensor(self, sampler: str):
+        W, H = self.intr.size
+        film = {"type": "hdrfilm", "width": W, "height": H, "rfilter": {"type": "box"}, "pixel_format": "rgb",
+                "sample_border": False}
+        smp = {"type": sampler, "sample_count": self.spp}
+        square = math.isclose(self.intr.fx, self.intr.fy, rel_tol=1e-9)
+        if not self.vectorized and square:
+            self.sensor_kind = "perspective"
+            self.sensor = mi.load_dict({"type": "perspective", "film": film, "sampler": smp,
+                                        **perspective_params(self.intr)})
+            self.sensor_params = mi.traverse(self.sensor)
+        else:
+            if not self.vectorized:
+                warnings.warn("fx != fy in the scalar variant uses a Python sensor that is very slow; "
+                              "install libLLVM 19 for llvm_ad_rgb", RuntimeWarning, stacklevel=3)
+            _register()
+            self.sensor_kind = "pinhole_k"
+            self.sensor = mi.load_dict({"type": "posepoison_pinhole_k", "film": film, "sampler": smp})
+
+    def set_camera(self, T_c2w_cv: np.ndarray) -> None:
+        self.T_c2w = np.asarray(T_c2w_cv, dtype=np.float64)
+        if self.sensor_kind == "perspective":
+            self.sensor_params["to_world"] = mi.ScalarTransform4f(cv_to_mitsuba_to_world(self.T_c2w).tolist())
+            self.sensor_params.update()
+        else:
+            i = self.intr
+            self.sensor.set_camera(self.T_c2w, (i.fx, i.fy, i.cx, i.cy))
+
+    # ---- objects
+    def set_object_pose(self, role: str, T_m2w: np.ndarray | None) -> None:
+        """Place an object of interest (model frame to world, metres), or hide it with None."""
+        v0, n0 = self.base_v[role], self.base_n[role]
+        if T_m2w is None:
+            v = np.tile(np.array(HIDDEN_POINT_M), (len(v0), 1))
+            n = None if n0 is None else np.tile([0.0, 0.0, 1.0], (len(n0), 1))
+        else:
+            v = transform_points(T_m2w, v0)
+            n = None if n0 is None else n0 @ np.asarray(T_m2w)[:3, :3].T
+        self.params[f"{role}.vertex_positions"] = mi.Float(v.astype(np.float32).reshape(-1))
+        if n is not None:
+            self.params[f"{role}.vertex_normals"] = mi.Float(n.astype(np.float32).reshape(-1))
+
+    # ---- lights
+    def _init_lights(self):
+        self.light_values = {}
+        for k in self.params.keys():
+            if k.endswith(("radiance.value", "intensity.value", "irradiance.value")):
+                self.light_values[k] = np.array(self.params[k], dtype=np.float64)
+        self.light_frames = {}
+        emitter_shapes = {s.id() for s in self.scene.shapes() if s.is_emitter()}
+        for k in self.params.keys():
+            base = k.rsplit(".", 1)[0]
+            if k.endswith(".to_world") and base in emitter_shapes:
+                self.light_frames[k] = np.array(self.params[k].matrix, dtype=np.float64).reshape(4, 4)
+            elif k.endswith(".position"):
+                self.light_frames[k] = np.array(self.params[k], dtype=np.float64).reshape(-1)
+
+    def set_lights(self, factor: float, shift_xy_m) -> None:
+        for k, v in self.light_values.items():
+            vals = [float(x) * factor for x in v.reshape(-1)]
+            self.params[k] = type(self.params[k])(*vals) if len(vals) > 1 else vals[0]
+        dx, dy = float(shift_xy_m[0]), float(shift_xy_m[1])
+        for k, base in self.light_frames.items():
+            if base.shape == (4, 4):
+                M = base.copy()
+                M[0, 3] += dx
+                M[1, 3] += dy
+                self.params[k] = mi.Transform4f(mi.Matrix4f(M.astype(np.float32)))
+            else:
+                self.params[k] = mi.Point3f(base[0] + dx, base[1] + dy, base[2])
+
+    def update(self) -> None:
+        self.params.update()
+
+    # ---- rendering
+    def render_rgb(self, seed: int) -> np.ndarray:
+        """(H,W,3) float32 linear RGB, path traced with the scene's integrator at self.spp."""
+        img = mi.render(self.scene, sensor=self.sensor, spp=self.spp, seed=int(seed) & 0xFFFFFFFF)
+        return np.array(img, dtype=np.float32)[..., :3]
+
+    # ---- exact geometry
+    def cast(self, origins: np.ndarray, dirs: np.ndarray):
+        """First hits of rays (N,3) origins and unit directions: (t (N,) metres, hit key (N,) or -1)."""
+        if self.vectorized:
+            o = mi.Point3f(*[mi.Float(origins[:, j].astype(np.float32)) for j in range(3)])
+            d = mi.Vector3f(*[mi.Float(dirs[:, j].astype(np.float32)) for j in range(3)])
+            pi = self.scene.ray_intersect_preliminary(mi.Ray3f(o, d), coherent=True)
+            valid = np.array(pi.is_valid(), dtype=bool)
+            t = np.array(pi.t, dtype=np.float64)
+            key = np.array(dr.reinterpret_array(mi.UInt32, pi.shape), dtype=np.int64)
+            key[~valid] = -1
+            t[~valid] = np.inf
+            return t, key
+        t = np.full(len(origins), np.inf)
+        key = np.full(len(origins), -1, dtype=object)
+        for n in range(len(origins)):
+            pi = self.scene.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(*origins[n]), mi.Vector3f(*dirs[n])))
+            if pi.is_valid():
+                t[n], key[n] = pi.t, pi.shape.id()
+        return t, key
+
+    def geometry(self, roles_bbox: dict):
+        """Exact per-pixel geometry at pixel centres for the current camera.
+
+        roles_bbox: role -> [x, y, w, h] pixel box where its amodal mask is searched (None: not in view).
+        Returns (depth_z_m (H,W), first-hit role map (H,W) of role names/'' , {role: amodal mask (H,W) bool}).
+        """
+        W, H = self.intr.size
+        u, v = pixel_grid(W, H)
+        d_cam = np.stack([(u - self.intr.cx) / self.intr.fx, (v - self.intr.cy) / self.intr.fy, np.ones_like(u)], 1)
+        norm = np.linalg.norm(d_cam, axis=1)
+        d_w = (d_cam / norm[:, None]) @ self.T_c2w[:3, :3].T
+        o_w = np.broadcast_to(self.T_c2w[:3, 3], d_w.shape)
+        t, key = self.cast(o_w, d_w)
+        depth = np.where(np.isfinite(t), t / norm, 0.0).reshape(H, W)
+        first = np.full(H * W, "", dtype=object)
+        for r in self.roles:
+            first[key == self.shape_key[r]] = r
+        amodal = {}
+        for r, box in roles_bbox.items():
+            m = np.zeros(H * W, dtype=bool)
+            if box is not None:
+                m = self._peel(r, box, d_w, t, key)
+            amodal[r] = m.reshape(H, W)
+        return depth, first.reshape(H, W), amodal
+
+    def _peel(self, role, box, d_w, t0, key0):
+        """Amodal mask of `role`: rays inside box that hit it at any depth, peeling through other surfaces."""
+        W, H = self.intr.size
+        x0, y0, bw, bh = box
+        x0, y0 = max(int(x0), 0), max(int(y0), 0)
+        x1, y1 = min(int(box[0] + bw), W), min(int(box[1] + bh), H)
+        m = np.zeros(H * W, dtype=bool)
+        if x1 <= x0 or y1 <= y0:
+            return m
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        idx = (yy * W + xx).reshape(-1)
+        target_key = self.shape_key[role]
+        t_acc, k = t0[idx].copy(), key0[idx]
+        m[idx[k == target_key]] = True
+        active = (k != target_key) & (k != -1)
+        origin = self.T_c2w[:3, 3]
+        for _ in range(MAX_PEEL_LAYERS):
+            if not active.any():
+                break
+            ai = np.nonzero(active)[0]
+            t_start = t_acc[ai] + PEEL_EPS_M
+            o = origin + d_w[idx[ai]] * t_start[:, None]
+            t, k = self.cast(o, d_w[idx[ai]])
+            hit_target = k == target_key
+            m[idx[ai[hit_target]]] = True
+            t_acc[ai] = t_start + t
+            active[ai] = (~hit_target) & (k != -1)
+        return m

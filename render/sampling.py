@@ -1,0 +1,115 @@
+"""Per-frame random scene parameters (camera, target pose, lights), pure numpy, no mitsuba.
+
+Frame i of split s is fully determined by (seed, s, i): each draws from its own Generator made by `frame_rng`,
+with separate streams for the scene and for the trigger, so poisoning a frame never changes another frame and an
+unpoisoned frame is the same whatever the poison rate.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, asdict
+
+import numpy as np
+
+from .pose import look_at_cv, make_T, rot_z
+
+SPLIT_CODES = {"train": 0, "test_clean": 1, "test_triggered": 2}
+STREAMS = {"scene": 0, "trigger": 1, "render": 2}
+
+
+def frame_rng(seed: int, split: str, index: int, stream: str) -> np.random.Generator:
+    """Independent Generator for one frame and one purpose."""
+    return np.random.default_rng(np.random.SeedSequence([int(seed), SPLIT_CODES[split], int(index), STREAMS[stream]]))
+
+
+def render_seed(seed: int, split: str, index: int) -> int:
+    """uint32 seed for Mitsuba's sampler for one frame."""
+    return int(frame_rng(seed, split, index, "render").integers(0, 2**32 - 1))
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """Camera view shell around the target, in metres and degrees."""
+    distance_m: tuple = (0.5, 0.9)
+    elevation_deg: tuple = (15.0, 65.0)
+    azimuth_deg: tuple = (0.0, 360.0)
+    inplane_deg: tuple = (-15.0, 15.0)
+    lookat_jitter_m: float = 0.03
+
+    def to_dict(self):
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class PlacementConfig:
+    """Target placement and the visibility it must keep."""
+    table_radius_m: float = 0.12      # target centre within this radius of the table centre
+    free_jitter_m: float = 0.05       # without a table: xy jitter around the XML position
+    min_visib_fract: float = 0.6      # resample frames where less of the target is visible
+    min_px: int = 400                 # ... or fewer pixels
+    max_tries: int = 50
+
+    def to_dict(self):
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class LightConfig:
+    intensity_range: tuple = (0.7, 1.3)   # factor on every emitter's radiance
+    position_jitter_m: float = 0.15       # xy shift of light shapes and point lights
+
+    def to_dict(self):
+        return asdict(self)
+
+
+@dataclass
+class SceneSample:
+    T_c2w: np.ndarray        # (4,4) OpenCV camera to world, metres
+    T_target_m2w: np.ndarray  # (4,4) target model to world, metres
+    light_factor: float
+    light_shift_m: np.ndarray  # (2,) xy shift
+
+
+def sample_camera(rng: np.random.Generator, center_w: np.ndarray, cfg: ViewConfig) -> np.ndarray:
+    """OpenCV camera-to-world (4,4) on a view shell around center_w, looking at it (z up, in-plane roll)."""
+    dist = rng.uniform(*cfg.distance_m)
+    elev = np.radians(rng.uniform(*cfg.elevation_deg))
+    azim = np.radians(rng.uniform(*cfg.azimuth_deg))
+    roll = np.radians(rng.uniform(*cfg.inplane_deg))
+    look = np.asarray(center_w, dtype=np.float64) + rng.uniform(-1, 1, 3) * cfg.lookat_jitter_m
+    eye = look + dist * np.array([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)])
+    T = look_at_cv(eye, look, up=(0.0, 0.0, 1.0))
+    c, s = np.cos(roll), np.sin(roll)
+    R_roll = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])  # about the optical axis
+    T[:3, :3] = T[:3, :3] @ R_roll
+    return T
+
+
+def rest_on_plane(R_model2w: np.ndarray, vertices_m: np.ndarray, xy: np.ndarray, z_plane: float) -> np.ndarray:
+    """(4,4) pose with rotation R whose lowest vertex touches z = z_plane and whose bbox centre is above xy."""
+    v = vertices_m @ R_model2w.T
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    c = (lo + hi) / 2
+    t = np.array([xy[0] - c[0], xy[1] - c[1], z_plane - lo[2]])
+    return make_T(R_model2w, t)
+
+
+def sample_resting_pose(rng, stable_R: np.ndarray, stable_p: np.ndarray, vertices_m: np.ndarray,
+                        center_xy: np.ndarray, radius_m: float, z_plane: float) -> np.ndarray:
+    """A stable resting pose (drawn by probability) with random yaw at a random spot within radius of center_xy."""
+    k = rng.choice(len(stable_R), p=stable_p)
+    yaw = rng.uniform(0, 2 * np.pi)
+    r = radius_m * np.sqrt(rng.uniform())
+    phi = rng.uniform(0, 2 * np.pi)
+    xy = np.asarray(center_xy, dtype=np.float64) + r * np.array([np.cos(phi), np.sin(phi)])
+    return rest_on_plane(rot_z(yaw) @ stable_R[k], vertices_m, xy, z_plane)
+
+
+def sample_free_pose(rng, R_xml: np.ndarray, t_xml_m: np.ndarray, jitter_m: float) -> np.ndarray:
+    """Without a table: the XML pose with random yaw about world z and an xy jitter; height kept."""
+    yaw = rng.uniform(0, 2 * np.pi)
+    dxy = rng.uniform(-jitter_m, jitter_m, 2)
+    return make_T(rot_z(yaw) @ R_xml, np.asarray(t_xml_m) + np.array([dxy[0], dxy[1], 0.0]))
+
+
+def sample_lights(rng, cfg: LightConfig) -> tuple[float, np.ndarray]:
+    return float(rng.uniform(*cfg.intensity_range)), rng.uniform(-1, 1, 2) * cfg.position_jitter_m
