@@ -252,31 +252,38 @@ def model_name(obj_id: int) -> str:
     return f"obj_{obj_id:06d}.ply"
 
 
+def ply_bytes(vertices, faces, colors=None, normals=None, comments=()) -> bytes:
+    """Binary little-endian PLY: float x,y,z (+ nx,ny,nz), colours as uchar (uint8 input, no alpha: an alpha
+    channel renders black in Mitsuba) or float (float input), faces as `list uchar int vertex_indices`."""
+    v = np.asarray(vertices, dtype=np.float32)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if normals is not None:
+        fields += [("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if colors is not None:
+        colors = np.asarray(colors)
+        ct = "u1" if colors.dtype == np.uint8 else "<f4"
+        fields += [("red", ct), ("green", ct), ("blue", ct)]
+    vert = np.empty(len(v), dtype=fields)
+    for j, k in enumerate("xyz"):
+        vert[k] = v[:, j]
+        if normals is not None:
+            vert["n" + k] = np.asarray(normals, dtype=np.float32)[:, j]
+    if colors is not None:
+        for j, k in enumerate(("red", "green", "blue")):
+            vert[k] = colors[:, j]
+    header = ["ply", "format binary_little_endian 1.0", *[f"comment {c}" for c in comments],
+              f"element vertex {len(v)}"]
+    header += [f"property {'uchar' if t == 'u1' else 'float'} {n}" for n, t in fields]
+    header += [f"element face {len(faces)}", "property list uchar int vertex_indices", "end_header"]
+    face = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    face["n"], face["i"] = 3, np.asarray(faces, dtype=np.int32)
+    return ("\n".join(header) + "\n").encode("ascii") + vert.tobytes() + face.tobytes()
+
+
 def write_model_ply(path, vertices_mm: np.ndarray, faces: np.ndarray, colors_u8: np.ndarray | None = None,
                     normals: np.ndarray | None = None) -> None:
-    """Binary little-endian PLY with optional per-vertex RGB (uint8, no alpha) and normals; written atomically."""
-    v = np.asarray(vertices_mm, dtype=np.float32)
-    f = np.asarray(faces, dtype=np.int32)
-    props = [("x", "f4"), ("y", "f4"), ("z", "f4")]
-    cols = [v]
-    if normals is not None:
-        props += [("nx", "f4"), ("ny", "f4"), ("nz", "f4")]
-        cols.append(np.asarray(normals, dtype=np.float32))
-    vert = np.empty(len(v), dtype=props + ([("red", "u1"), ("green", "u1"), ("blue", "u1")] if colors_u8 is not None else []))
-    off = 0
-    for c in cols:
-        for j in range(c.shape[1]):
-            vert[props[off][0]] = c[:, j]
-            off += 1
-    if colors_u8 is not None:
-        c = np.asarray(colors_u8, dtype=np.uint8)
-        vert["red"], vert["green"], vert["blue"] = c[:, 0], c[:, 1], c[:, 2]
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(v)}"]
-    header += [f"property {'float' if t.endswith('f4') else 'uchar'} {n}" for n, t in vert.dtype.descr]
-    header += [f"element face {len(f)}", "property list uchar int vertex_indices", "end_header"]
-    face = np.empty(len(f), dtype=[("n", "u1"), ("i", "<i4", (3,))])
-    face["n"], face["i"] = 3, f
-    write_bytes_atomic(path, ("\n".join(header) + "\n").encode() + vert.tobytes() + face.tobytes())
+    """models/obj_NNNNNN.ply (mm) with optional per-vertex RGB and normals, written atomically."""
+    write_bytes_atomic(path, ply_bytes(vertices_mm, faces, colors_u8, normals))
 
 
 # ----------------------------------------------------------------------------------------- reading

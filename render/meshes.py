@@ -142,3 +142,25 @@ def convert_to_ply(path, cache_dir) -> Path:
         cols = m.colors_u8 if m.colors_u8 is not None else np.full((len(m.vertices_m), 3), 160, np.uint8)
         write_model_ply(out, m.vertices_m, m.faces, cols)
     return out
+
+
+def srgb_to_linear(c_u8: np.ndarray) -> np.ndarray:
+    """8-bit sRGB colours to linear floats in [0, 1]."""
+    c = np.asarray(c_u8, dtype=np.float64) / 255.0
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def linear_color_ply(path, cache_dir) -> Path:
+    """A copy of a vertex-coloured PLY with colours decoded from sRGB to linear floats, which is what Mitsuba's
+    mesh_attribute texture expects (it neither rescales nor decodes uchar colours); cached by content hash."""
+    from .bop import ply_bytes, write_bytes_atomic
+    path = Path(path)
+    h = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    out = Path(cache_dir) / f"{path.stem}-{h}-linear.ply"
+    if not out.exists():
+        m = trimesh.load(str(path), process=False, force="mesh")
+        head = path.read_bytes()[:4096].split(b"end_header")[0]
+        normals = np.asarray(m.vertex_normals) if b"property float nx" in head else None
+        cols = srgb_to_linear(np.asarray(m.visual.vertex_colors)[:, :3]).astype(np.float32)
+        write_bytes_atomic(out, ply_bytes(np.asarray(m.vertices), np.asarray(m.faces), cols, normals))
+    return out

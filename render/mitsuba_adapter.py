@@ -19,7 +19,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .camera import Intrinsics, pixel_grid
-from .meshes import convert_to_ply, ply_has_vertex_colors, read_mtl_texture
+from .meshes import convert_to_ply, linear_color_ply, ply_has_vertex_colors, read_mtl_texture
 from .pose import make_T, transform_points
 from .scene_spec import CONVERTIBLE, SceneSpec
 
@@ -111,10 +111,9 @@ def _material_for(mesh_path: Path, cache_dir: Path) -> ET.Element:
             ET.SubElement(b, "rgb", name="reflectance", value=",".join(str(x) for x in kd))
             return b
     elif suffix == ".ply" and ply_has_vertex_colors(mesh_path):
-        # uchar vertex colours reach the texture as 0..255 (../shared/notes/mitsuba-cpu.md)
+        # build_scene_xml hands over a copy with linear float colours (see meshes.linear_color_ply)
         t = ET.SubElement(b, "texture", type="mesh_attribute", name="reflectance")
         ET.SubElement(t, "string", name="name", value="vertex_color")
-        ET.SubElement(t, "float", name="scale", value=repr(1.0 / 255.0))
         return b
     ET.SubElement(b, "rgb", name="reflectance", value="0.5,0.5,0.5")
     return b
@@ -138,6 +137,9 @@ def build_scene_xml(spec: SceneSpec, cache_dir: Path) -> str:
         if mesh.suffix.lower() in CONVERTIBLE:
             mesh = convert_to_ply(mesh, cache_dir)
             shape.set("type", "ply")
+        if not ob.has_bsdf and mesh.suffix.lower() == ".ply" and ply_has_vertex_colors(mesh):
+            mesh = linear_color_ply(mesh, cache_dir)
+        shape.set("type", mesh.suffix.lower().lstrip("."))  # the file decides the loader (-D may swap formats)
         for s in shape.findall("string"):
             if s.get("name") == "filename":
                 s.set("value", str(mesh))
@@ -162,7 +164,7 @@ class MitsubaScene:
         self.vectorized = not variant.startswith("scalar")
         cache_dir = Path(cache_dir)
         cache_dir.mkdir(parents=True, exist_ok=True)
-        resolver = mi.Thread.thread().file_resolver()
+        resolver = mi.file_resolver()
         if str(spec.path.parent) not in [str(p) for p in resolver]:
             resolver.prepend(str(spec.path.parent))
         try:

@@ -1,0 +1,117 @@
+"""The procedural stand-in models: the committed files are what the code makes, and they are sound meshes."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import ConvexHull
+
+from posepoison.render.standins import STANDINS, generate_standins
+
+COMMITTED = Path(__file__).resolve().parents[1] / "scenes" / "standins"
+
+
+def _files(st):
+    return (st.file,) + st.extra_files
+
+
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("standins")
+    paths = generate_standins(out)
+    return out, paths
+
+
+def _load_mm(path: Path, unit_to_m: float) -> trimesh.Trimesh:
+    """Geometry only, vertices merged by position (OBJ texture seams split them), in millimetres."""
+    m = trimesh.load(path, force="mesh", process=False)
+    return trimesh.Trimesh(np.asarray(m.vertices) * unit_to_m * 1000.0, np.asarray(m.faces), process=True)
+
+
+def _diameter(v) -> float:
+    h = v[ConvexHull(v).vertices]
+    return float(np.sqrt(((h[:, None] - h[None]) ** 2).sum(-1).max()))
+
+
+def test_generation_is_byte_identical_to_committed_files(generated):
+    out, _ = generated
+    for st in STANDINS.values():
+        for fname in _files(st):
+            assert (COMMITTED / fname).exists(), f"{fname} missing from scenes/standins/"
+            assert (out / fname).read_bytes() == (COMMITTED / fname).read_bytes(), f"{fname} differs from the code's output"
+
+
+def test_generation_is_deterministic(generated, tmp_path):
+    out, _ = generated
+    generate_standins(tmp_path)
+    for st in STANDINS.values():
+        for fname in _files(st):
+            assert (tmp_path / fname).read_bytes() == (out / fname).read_bytes()
+
+
+def test_returns_mesh_paths(generated):
+    out, paths = generated
+    assert set(paths) == {"banana", "pitcher", "cat", "mouse"}
+    for name, p in paths.items():
+        assert p == out / STANDINS[name].file and p.exists()
+
+
+@pytest.mark.parametrize("name", ["banana", "pitcher", "cat", "mouse"])
+def test_meshes_are_closed_outward_and_sized(generated, name):
+    out, _ = generated
+    st = STANDINS[name]
+    m = _load_mm(out / st.file, st.unit_to_m)
+    assert 2000 <= len(m.faces) <= 30000
+    assert m.is_watertight and m.is_winding_consistent
+    assert m.volume > 0
+    assert m.area_faces.min() > 1e-4  # mm^2: no degenerate faces
+    for shell in m.split(only_watertight=False):
+        assert shell.is_watertight and shell.volume > 0
+    # normals stored in the file point outward: they agree with the face winding
+    raw = trimesh.load(out / st.file, force="mesh", process=False)
+    vn = np.asarray(raw.vertex_normals)
+    fn = np.asarray(raw.face_normals)
+    agree = np.einsum("ij,ij->i", vn[np.asarray(raw.faces)].mean(1), fn)
+    assert (agree > 0).mean() > 0.99
+    ext = m.extents
+    if name == "banana":
+        assert _diameter(m.vertices) == pytest.approx(190.0, rel=0.05)
+        assert sorted(ext)[0] == pytest.approx(36.0, rel=0.10)
+    elif name == "pitcher":
+        assert ext[2] == pytest.approx(240.0, rel=0.05)
+        assert ext[1] == pytest.approx(140.0, rel=0.05)
+        assert m.bounds[0, 2] == pytest.approx(0.0, abs=1e-3)
+    elif name == "cat":
+        assert _diameter(m.vertices) == pytest.approx(154.5, rel=0.10)
+        assert np.allclose(m.bounds.mean(0), 0.0, atol=0.01)
+        assert ext[2] == pytest.approx(150.0, rel=0.10)
+    elif name == "mouse":
+        assert ext == pytest.approx([80.0, 83.0, 30.0], rel=0.03)
+        assert m.bounds[0, 2] == pytest.approx(0.0, abs=1e-3)
+        assert np.allclose(m.bounds[:, :2].mean(0), 0.0, atol=0.01)
+
+
+@pytest.mark.parametrize("name", ["cat", "mouse"])
+def test_ply_layout_has_rgb_without_alpha(generated, name):
+    out, _ = generated
+    data = (out / STANDINS[name].file).read_bytes()
+    header = data[:data.index(b"end_header\n")].decode("ascii").splitlines()
+    props = [ln.split()[-1] for ln in header if ln.startswith("property") and "list" not in ln]
+    assert header[1] == "format binary_little_endian 1.0"
+    assert props == ["x", "y", "z", "nx", "ny", "nz", "red", "green", "blue"]
+    assert "property list uchar int vertex_indices" in header
+    assert [ln for ln in header if ln.startswith("property float")] == [f"property float {k}" for k in
+                                                                         ["x", "y", "z", "nx", "ny", "nz"]]
+
+
+@pytest.mark.parametrize("name", ["banana", "pitcher"])
+def test_obj_references_texture(generated, name):
+    out, _ = generated
+    obj = (out / f"{name}.obj").read_text()
+    assert f"mtllib {name}.mtl" in obj and f"usemtl {name}" in obj
+    assert f"map_Kd {name}.png" in (out / f"{name}.mtl").read_text()
+    assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / f"{name}.png").stat().st_size < 300_000
+    assert (out / f"{name}.obj").stat().st_size < 1_500_000
