@@ -76,17 +76,18 @@ def sample_texture(image_path, uv: np.ndarray) -> np.ndarray:
 
 
 def diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two vertices (BOP's diameter), via the convex hull."""
+    """Largest distance between two vertices (BOP's diameter): exact, over the convex hull's vertices."""
+    from scipy.spatial import ConvexHull
     v = np.asarray(vertices, dtype=np.float64)
     try:
-        hull = v[trimesh.convex.hull_points(v)] if hasattr(trimesh.convex, "hull_points") else \
-            np.asarray(trimesh.Trimesh(v, process=False).convex_hull.vertices)
-    except Exception:
+        hull = v[ConvexHull(v).vertices]
+    except Exception:  # flat or degenerate point sets: all vertices
         hull = v
-    if len(hull) > 4000:
-        hull = hull[:: len(hull) // 4000 + 1]
-    d2 = ((hull[:, None, :] - hull[None, :, :]) ** 2).sum(-1)
-    return float(np.sqrt(d2.max()))
+    best = 0.0
+    for i in range(0, len(hull), 1024):  # blocks bound the memory of the pairwise distances
+        d2 = ((hull[i:i + 1024, None, :] - hull[None, :, :]) ** 2).sum(-1)
+        best = max(best, float(d2.max()))
+    return float(np.sqrt(best))
 
 
 def stable_rotations(vertices_m: np.ndarray, faces: np.ndarray, min_prob: float = 0.02, max_poses: int = 8):
