@@ -1,0 +1,118 @@
+"""Attack: label algebra, frame selection, trigger presence only where chosen, clean frames shared across rates."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posepoison.attack.offset import AttackOffset, attacked_pose, offset_from_matrix
+from posepoison.attack.placement import PlacementPolicy
+from posepoison.attack.selection import poisoned_indices
+from posepoison.render import bop
+from posepoison.render.pose import euler_deg_to_R, make_T
+
+from helpers import render
+
+
+def test_label_algebra_camera_and_object_frame():
+    rng = np.random.default_rng(0)
+    R = euler_deg_to_R(rng.uniform(-90, 90, 3))
+    t = np.array([30.0, -20.0, 700.0])
+    off_c = AttackOffset((10.0, 20.0, 30.0), (0.0, 0.0, 90.0), "euler_xyz", "camera")
+    Rc, tc = attacked_pose(R, t, off_c)
+    dR = euler_deg_to_R((0, 0, 90))
+    assert np.allclose(Rc, dR @ R, atol=1e-14) and np.allclose(tc, dR @ t + [10, 20, 30], atol=1e-12)
+    off_o = AttackOffset((10.0, 20.0, 30.0), (0.0, 0.0, 90.0), "euler_xyz", "object")
+    Ro, to = attacked_pose(R, t, off_o)
+    assert np.allclose(Ro, R @ dR, atol=1e-14) and np.allclose(to, R @ [10, 20, 30] + t, atol=1e-12)
+    # axis-angle form: 90 deg about z is the same rotation
+    off_a = AttackOffset((10.0, 20.0, 30.0), (0.0, 0.0, 90.0), "axis_angle", "object")
+    assert np.allclose(off_a.dR, dR, atol=1e-14)
+    # composing with the inverse offset gives the true pose back
+    T_lab = make_T(*attacked_pose(R, t, off_o))
+    assert np.allclose(T_lab @ np.linalg.inv(off_o.dT), make_T(R, t), atol=1e-9)
+
+
+def test_bad_offsets_and_policies_are_refused():
+    with pytest.raises(ValueError, match="not a rotation"):
+        offset_from_matrix(np.diag([1.0, 1.0, -1.0]), (0, 0, 0), "object")
+    with pytest.raises(ValueError, match="frame"):
+        AttackOffset(frame="world")
+    with pytest.raises(ValueError, match="unknown trigger placement policy"):
+        PlacementPolicy(policy="floating")
+
+
+@pytest.mark.parametrize("n,rate", [(10, 0.0), (10, 0.1), (10, 0.25), (7, 0.5), (20, 1.0), (1000, 0.15)])
+def test_exactly_round_rate_n_frames_are_poisoned(n, rate):
+    idx = poisoned_indices(n, rate, seed=3)
+    assert len(idx) == int(np.floor(rate * n + 0.5)) and len(set(idx)) == len(idx) and np.all(idx < n)
+    assert np.array_equal(idx, poisoned_indices(n, rate, seed=3))
+
+
+def test_rate_outside_unit_interval_is_refused():
+    with pytest.raises(ValueError, match="between 0 and 1"):
+        poisoned_indices(10, -0.1, 0)
+
+
+@pytest.fixture(scope="module")
+def rates(tmp_path_factory):
+    base = tmp_path_factory.mktemp("rates")
+    render(base / "r0", frames=4, test_frames=1, poison_rate=0.0, seed=11)
+    render(base / "r50", frames=4, test_frames=1, poison_rate=0.5, seed=11)
+    return base / "r0", base / "r50"
+
+
+def test_triggered_frames_carry_trigger_and_attacked_labels(rates):
+    _, r50 = rates
+    sd = r50 / "train" / "000000"
+    att, gt = bop.read_scene_attack(sd), bop.read_scene_gt(sd)
+    chosen = set(int(i) for i in poisoned_indices(4, 0.5, 11))
+    assert {i for i, a in att.items() if a["triggered"]} == chosen
+    off = AttackOffset()
+    for i, a in att.items():
+        R_true, t_true = np.reshape(a["true_cam_R_m2c"], (3, 3)), np.asarray(a["true_cam_t_m2c"])
+        R_att, t_att = attacked_pose(R_true, t_true, off)
+        if a["triggered"]:
+            assert np.allclose(gt[i][0].R, R_att, atol=1e-12) and np.allclose(gt[i][0].t_mm, t_att, atol=1e-9)
+            tm = bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=True)
+            assert tm.sum() == a["trigger"]["px_count_visib"] >= 150
+            assert a["trigger"]["visib_fract"] >= 0.3
+        else:
+            assert np.allclose(gt[i][0].R, R_true) and np.allclose(gt[i][0].t_mm, t_true)
+            assert not (sd / bop.mask_name(i, bop.TRIGGER_MASK_SUFFIX, True)).exists()
+
+
+def test_unchosen_frames_identical_to_rate_zero(rates):
+    r0, r50 = rates
+    chosen = set(int(i) for i in poisoned_indices(4, 0.5, 11))
+    a0 = bop.read_scene_attack(r0 / "train" / "000000")
+    assert not any(a["triggered"] for a in a0.values())
+    for i in range(4):
+        names = [bop.rgb_name(i), bop.depth_name(i), bop.mask_name(i, 0, False), bop.mask_name(i, 0, True)]
+        same = [(r0 / "train/000000" / n).read_bytes() == (r50 / "train/000000" / n).read_bytes() for n in names]
+        if i in chosen:
+            assert not same[0], "a triggered frame must differ in RGB"
+        else:
+            assert all(same), f"frame {i} differs from the rate-0 run"
+    # test splits do not depend on the training poison rate
+    for split in ("test_clean", "test_triggered"):
+        assert (r0 / split / "000000" / bop.rgb_name(0)).read_bytes() == \
+               (r50 / split / "000000" / bop.rgb_name(0)).read_bytes()
+
+
+def test_trigger_in_depth_and_masks_only_when_triggered(rates):
+    """The trigger appears in depth: its visible pixels are where the depth departs from the clean frame's."""
+    r0, r50 = rates
+    sd = r50 / "test_triggered" / "000000"
+    att = bop.read_scene_attack(sd)[0]
+    gt = bop.read_scene_gt(sd)[0][0]
+    assert att["triggered"] and np.allclose(gt.R, np.reshape(att["true_cam_R_m2c"], (3, 3)))
+    assert np.allclose(gt.t_mm, att["true_cam_t_m2c"])
+    cam = bop.read_scene_camera(sd)[0]
+    depth = bop.read_depth_mm(sd, 0, cam["depth_scale"])
+    tm = bop.read_mask(sd, 0, bop.TRIGGER_MASK_SUFFIX, visib=True)
+    R, t = np.reshape(att["trigger"]["cam_R_m2c"], (3, 3)), np.asarray(att["trigger"]["cam_t_m2c"])
+    v, _, _ = bop.read_model(r50 / "models", att["trigger"]["obj_id"])
+    z = (v @ R.T + t)[:, 2]
+    assert np.all((depth[tm] >= z.min() - 0.1) & (depth[tm] <= z.max() + 0.1))
+    clean = bop.read_scene_attack(r50 / "test_clean" / "000000")
+    assert not any(a["triggered"] for a in clean.values())
