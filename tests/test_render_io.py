@@ -216,3 +216,13 @@ def test_help_lists_the_contract_options():
     r = subprocess.run([sys.executable, "-m", "posepoison.render.cli", "--help"], capture_output=True, text=True)
     for opt in ("--out", "--frames", "--spp", "--seed", "--K", "--size", "--variant", "-D", "--poison-rate"):
         assert opt in r.stdout
+
+
+def test_optional_linear_exr_matches_the_png(tmp_path):
+    import OpenEXR
+    from posepoison.render.frame import srgb_u8
+    render(tmp_path, frames=1, test_frames=0, write_exr=True)
+    sd = tmp_path / "train" / "000000"
+    lin = OpenEXR.File(str(sd / "rgb" / "000000.exr")).channels()["RGB"].pixels
+    assert lin.dtype == np.float32 and lin.shape == (480, 640, 3)
+    assert np.array_equal(srgb_u8(lin), bop.read_rgb(sd, 0))
