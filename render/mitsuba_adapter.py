@@ -156,8 +156,9 @@ class MitsubaScene:
     """A loaded scene updated in place per frame."""
 
     def __init__(self, spec: SceneSpec, variant: str, intr: Intrinsics, spp: int, cache_dir,
-                 sampler: str = "multijitter", threads: int | None = None):
+                 sampler: str = "multijitter", threads: int | None = None, alpha: bool = False):
         mi.set_variant(variant)
+        self.alpha = alpha
         if threads:
             dr.set_thread_count(int(threads))
         self.variant, self.intr, self.spp = variant, intr, int(spp)
@@ -199,7 +200,8 @@ class MitsubaScene:
     # ---- sensor
     def _make_sensor(self, sampler: str):
         W, H = self.intr.size
-        film = {"type": "hdrfilm", "width": W, "height": H, "rfilter": {"type": "box"}, "pixel_format": "rgb",
+        film = {"type": "hdrfilm", "width": W, "height": H, "rfilter": {"type": "box"},
+                "pixel_format": "rgba" if self.alpha else "rgb",
                 "sample_border": False}
         smp = {"type": sampler, "sample_count": self.spp}
         square = math.isclose(self.intr.fx, self.intr.fy, rel_tol=1e-9)
@@ -276,6 +278,13 @@ class MitsubaScene:
         """(H,W,3) float32 linear RGB, path traced with the scene's integrator at self.spp."""
         img = mi.render(self.scene, sensor=self.sensor, spp=self.spp, seed=int(seed) & 0xFFFFFFFF)
         return np.array(img, dtype=np.float32)[..., :3]
+
+    def render_rgba(self, seed: int) -> np.ndarray:
+        """(H,W,4) float32: linear RGB and the anti-aliased coverage of scene geometry (needs alpha=True)."""
+        if not self.alpha:
+            raise ValueError("render_rgba needs a MitsubaScene built with alpha=True")
+        img = mi.render(self.scene, sensor=self.sensor, spp=self.spp, seed=int(seed) & 0xFFFFFFFF)
+        return np.array(img, dtype=np.float32)[..., :4]
 
     # ---- exact geometry
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
