@@ -1,0 +1,103 @@
+"""Console entry points: train-pose and predict-pose (exit code 2 with a message on bad input)."""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from posepoison.render import bop
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse already exits 2; keep its message format
+        self.print_usage(sys.stderr)
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _fail(prog: str, msg: str):
+    print(f"{prog}: error: {msg}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def train_main(argv=None):
+    from .train import MODELS, TrainSettings, train
+    p = _Parser(prog="train-pose", description="Train a PVNet- or DenseFusion-style pose network on BOP scene folders.")
+    p.add_argument("--model", required=True, choices=MODELS)
+    p.add_argument("--data", required=True, nargs="+", help="dataset split folders or scene folders (scene_gt.json)")
+    p.add_argument("--epochs", type=int, required=True)
+    p.add_argument("--out", required=True, help="run folder: settings.json, last.pt, best.pt, log.jsonl")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--val-fraction", type=float, default=0.1)
+    p.add_argument("--crop-size", type=int, default=128)
+    p.add_argument("--width", type=int, default=32, help="network width multiplier")
+    p.add_argument("--n-points", type=int, default=500)
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--resume", action="store_true", help="continue RUN/last.pt (settings come from the checkpoint)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    a = p.parse_args(argv)
+    for d in a.data:
+        if not Path(d).exists():
+            _fail(p.prog, f"--data {d} does not exist")
+    if a.resume and not (Path(a.out) / "last.pt").exists():
+        _fail(p.prog, f"--resume: {a.out}/last.pt does not exist")
+    if a.threads > 0:
+        torch.set_num_threads(a.threads)
+    s = TrainSettings(model=a.model, data=[str(d) for d in a.data], out=a.out, epochs=a.epochs, batch_size=a.batch_size,
+                      lr=a.lr, seed=a.seed, workers=a.workers, val_fraction=a.val_fraction, crop_size=a.crop_size,
+                      width=a.width, n_points=a.n_points, augment=not a.no_augment)
+    try:
+        s.validate()
+        train(s, resume=a.resume)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        _fail(p.prog, str(e))
+    return 0
+
+
+def predict_main(argv=None):
+    from . import data
+    from .infer import predict_frame
+    from .train import load_checkpoint, model_from_checkpoint
+    p = _Parser(prog="predict-pose", description="Predict target poses for every frame and write a BOP results CSV.")
+    p.add_argument("--ckpt", required=True, help="run folder (uses last.pt) or checkpoint file")
+    p.add_argument("--data", required=True, nargs="+", help="split or scene folders (frames from scene_camera.json)")
+    p.add_argument("--out", required=True, help="results CSV path")
+    p.add_argument("--best", action="store_true", help="use RUN/best.pt instead of RUN/last.pt")
+    p.add_argument("--threads", type=int, default=0)
+    a = p.parse_args(argv)
+    ck_path = Path(a.ckpt)
+    if ck_path.is_dir():
+        ck_path = ck_path / ("best.pt" if a.best else "last.pt")
+    if a.threads > 0:
+        torch.set_num_threads(a.threads)
+    try:
+        kind, model, s, geom = model_from_checkpoint(load_checkpoint(ck_path))
+        refs = data.index_frames(a.data, labelled=False)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(p.prog, str(e))
+    if kind == "densefusion":
+        print("predict-pose: densefusion uses the frames' mask_visib of gt index 0 as its segmentation (oracle)",
+              file=sys.stderr)
+    est, n_fail = [], 0
+    for ref in refs:
+        t0 = time.perf_counter()
+        try:
+            frame = data.load_frame(ref, need_mask=kind == "densefusion")
+        except FileNotFoundError as e:
+            _fail(p.prog, f"{e} (densefusion needs masks)")
+        res = predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed)
+        dt = time.perf_counter() - t0
+        if res is None:
+            n_fail += 1
+            continue
+        R, t, score = res
+        est.append(bop.PoseEstimate(ref.scene_id, ref.im_id, geom.obj_id, score, R, t, dt))
+    bop.write_results_csv(a.out, est)
+    print(f"predict-pose: {len(est)} poses written to {a.out} ({n_fail} frames without a detection)", file=sys.stderr)
+    return 0

@@ -1,0 +1,105 @@
+"""DenseFusion-style RGB-D pose network (Wang et al., CVPR 2019), small enough for a CPU.
+
+A CNN embeds every pixel of the object crop; a PointNet embeds the depth points back-projected inside the mask; the
+colour feature of each point's pixel is fused with its geometric feature and a global (average-pooled) feature, and
+every point predicts a unit quaternion (w, x, y, z), a translation as an offset from the point, and a confidence.
+Units inside the network are metres (DenseFusion's); the sample dicts carry mm and are converted here.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from .layers import BasicBlock, conv_bn_relu, normalize_rgb
+from .quaternion import quat_normalize, quat_to_R
+
+W_CONF = 0.015     # DenseFusion's weight of the -log(confidence) regulariser
+N_SYM_POINTS = 64  # model points used by the (quadratic) ADD-S term for symmetric objects
+N_LOSS_POINTS = 200  # model points in the training loss (DenseFusion uses 500; the cost is B*P*M on a CPU)
+
+
+class ColourEmbedding(nn.Module):
+    """(B,3,S,S) crop -> (B,emb,S,S) per-pixel features (encoder at stride 4, upsampled with a stride-1 skip)."""
+
+    def __init__(self, emb: int = 32, width: int = 32):
+        super().__init__()
+        self.stem = conv_bn_relu(3, width)
+        self.enc = nn.Sequential(BasicBlock(width, 2 * width, stride=2), BasicBlock(2 * width, 2 * width, stride=2),
+                                 BasicBlock(2 * width, 2 * width, dilation=2))
+        self.out = nn.Conv2d(2 * width + width, emb, 1)
+
+    def forward(self, rgb):
+        x1 = self.stem(normalize_rgb(rgb))
+        x = F.interpolate(self.enc(x1), size=x1.shape[-2:], mode="bilinear", align_corners=False)
+        return torch.relu(self.out(torch.cat([x, x1], dim=1)))
+
+
+class DenseFusion(nn.Module):
+    """Per-point pose hypotheses from an RGB crop and depth points; see `forward`."""
+
+    def __init__(self, emb: int = 32, width: int = 64):
+        super().__init__()
+        self.cnn = ColourEmbedding(emb, max(width // 2, 8))
+        self.g1, self.c1 = nn.Conv1d(3, width, 1), nn.Conv1d(emb, width, 1)
+        self.g2, self.c2 = nn.Conv1d(width, 2 * width, 1), nn.Conv1d(width, 2 * width, 1)
+        self.f1 = nn.Conv1d(6 * width, 4 * width, 1)
+        self.f2 = nn.Conv1d(4 * width, 8 * width, 1)
+        fused = 6 * width + 8 * width
+        self.head = nn.Sequential(nn.Conv1d(fused, 4 * width, 1), nn.ReLU(), nn.Conv1d(4 * width, 2 * width, 1), nn.ReLU())
+        self.out_q, self.out_t, self.out_c = nn.Conv1d(2 * width, 4, 1), nn.Conv1d(2 * width, 3, 1), nn.Conv1d(2 * width, 1, 1)
+        with torch.no_grad():  # start near the identity rotation and zero offset
+            self.out_q.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+
+    def forward(self, rgb, points_mm, choose):
+        """rgb (B,3,S,S); points_mm (B,P,3) camera-frame depth points; choose (B,P) flat crop-pixel index of each.
+
+        Returns q (B,P,4) unit (w,x,y,z), t_m (B,P,3) translation in metres (point + offset), conf (B,P) in (0,1)."""
+        B, P, _ = points_mm.shape
+        pts = points_mm.to(torch.float32) * 1e-3
+        emb = self.cnn(rgb).flatten(2)                                          # (B,E,S*S)
+        ce = torch.gather(emb, 2, choose[:, None, :].expand(-1, emb.shape[1], -1))  # (B,E,P)
+        centre = pts.mean(1, keepdim=True)
+        g = torch.relu(self.g1((pts - centre).transpose(1, 2)))  # centred geometry; the centre returns via the offset
+        c = torch.relu(self.c1(ce))
+        g2, c2 = torch.relu(self.g2(g)), torch.relu(self.c2(c))
+        local = torch.cat([g, c, g2, c2], dim=1)                                # (B,6w,P)
+        glob = torch.relu(self.f2(torch.relu(self.f1(local)))).mean(2, keepdim=True).expand(-1, -1, P)
+        h = self.head(torch.cat([local, glob], dim=1))
+        q = quat_normalize(self.out_q(h).transpose(1, 2))
+        t = pts + self.out_t(h).transpose(1, 2)
+        conf = torch.sigmoid(self.out_c(h))[:, 0]
+        return q, t, conf
+
+
+def per_point_add_m(q, t_m, model_points_mm, R_gt, t_gt_mm, symmetric):
+    """(B,P) ADD (ADD-S where `symmetric` (B,) is True) in metres of each point's pose hypothesis."""
+    mp = model_points_mm.to(torch.float32) * 1e-3                                 # (B,M,3)
+    R = quat_to_R(q)                                                              # (B,P,3,3)
+    pred = torch.matmul(mp[:, None], R.transpose(-1, -2)) + t_m[:, :, None, :]    # (B,P,M,3)
+    target = mp @ R_gt.to(torch.float32).transpose(1, 2) + t_gt_mm.to(torch.float32)[:, None] * 1e-3  # (B,M,3)
+    dis = (pred - target[:, None]).norm(dim=-1).mean(-1)
+    if bool(symmetric.any()):
+        n = min(N_SYM_POINTS, mp.shape[1])
+        B, P = q.shape[:2]
+        d = torch.cdist(pred[:, :, :n].reshape(B, P * n, 3), target[:, :n])      # (B,P*n,n)
+        dis_s = d.min(-1).values.reshape(B, P, n).mean(-1)
+        dis = torch.where(symmetric[:, None], dis_s, dis)
+    return dis
+
+
+def densefusion_loss(q, t_m, conf, batch, n_model_points: int = N_LOSS_POINTS):
+    """DenseFusion's loss: mean over points of ADD * confidence - W_CONF * log(confidence), and the mean ADD (m).
+
+    Uses the first `n_model_points` of the (randomly ordered) model points."""
+    mp = batch["model_points_mm"][:, :n_model_points]
+    dis = per_point_add_m(q, t_m, mp, batch["R"], batch["t_mm"], batch["symmetric"])
+    loss = (dis * conf - W_CONF * torch.log(conf.clamp_min(1e-8))).mean()
+    return loss, dis.detach().mean()
+
+
+def best_pose(q, t_m, conf):
+    """The most confident hypothesis per sample: (R (B,3,3), t_mm (B,3), score (B,))."""
+    b = torch.arange(q.shape[0])
+    i = conf.argmax(1)
+    return quat_to_R(q[b, i]), t_m[b, i] * 1e3, conf[b, i]

@@ -1,0 +1,67 @@
+"""Pose inference of a trained network on one decoded frame (used by validation and predict-pose).
+
+PVNet: detection-free, two passes of the same network. Pass 1 segments the whole letterboxed image downscaled to the
+crop size; the largest predicted component gives a square box; pass 2 runs on that crop, keypoints are voted with
+RANSAC and the pose solved with PnP using the crop's intrinsics. No ground truth is used.
+DenseFusion: like the original LINEMOD evaluation it needs an object segmentation; it takes the frame's visible mask of
+gt index 0 (mask_visib/IIIIII_000000.png), i.e. oracle segmentation. Its results are therefore upper bounds for the
+segmentation stage.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from . import data
+from .densefusion import best_pose
+from .keypoints import ObjectGeometry
+from .pvnet import largest_component, pose_from_keypoints, vote_keypoints
+
+
+def _to_batch(sample: dict) -> dict:
+    return {k: torch.as_tensor(np.asarray(v))[None] for k, v in sample.items()}
+
+
+@torch.no_grad()
+def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, generator: torch.Generator):
+    """(R (3,3), t (3,) mm, score) from the image alone, or None when nothing is segmented."""
+    h, w = frame.rgb.shape[:2]
+    box1 = data.full_box(w, h)
+    crop1 = data.crop_image(frame.rgb, box1, size)
+    seg1, _ = model(torch.from_numpy(np.ascontiguousarray(crop1.transpose(2, 0, 1)))[None])
+    m1 = largest_component(seg1[0].argmax(0).numpy() == 1)
+    if m1.sum() < 3:
+        return None
+    box2 = data.box_from_crop_mask(m1, box1)
+    crop2 = data.crop_image(frame.rgb, box2, size)
+    seg2, vec2 = model(torch.from_numpy(np.ascontiguousarray(crop2.transpose(2, 0, 1)))[None])
+    res = vote_keypoints(seg2[0], vec2[0], generator=generator)
+    if res is None:
+        return None
+    kp2d, inl = res
+    R, t = pose_from_keypoints(kp2d.numpy(), geom.keypoints_mm, data.crop_K(K, box2, size))
+    return R, t, float(inl.mean())
+
+
+@torch.no_grad()
+def predict_densefusion(model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int, n_points: int,
+                        rng: np.random.Generator):
+    """(R, t mm, confidence) with oracle segmentation (the frame's mask), or None without mask or depth inside it."""
+    if frame.mask is None or not frame.mask.any():
+        return None
+    s = data.make_sample(ref, frame, data.box_from_mask(frame.mask), geom, size, n_points, rng, with_vectors=False)
+    if s["n_valid_points"] == 0:
+        return None
+    b = _to_batch(s)
+    R, t, c = best_pose(*model(b["rgb"], b["points_mm"], b["choose"]))
+    return R[0].double().numpy(), t[0].double().numpy(), float(c[0])
+
+
+def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
+                  n_points: int, seed: int):
+    """Dispatch on the model kind; randomness (RANSAC, point sampling) is seeded by (seed, scene_id, im_id)."""
+    if kind == "pvnet":
+        g = torch.Generator().manual_seed(int(np.random.default_rng([seed, ref.scene_id, ref.im_id]).integers(1 << 62)))
+        return predict_pvnet(model, frame, ref.K, geom, size, g)
+    return predict_densefusion(model, ref, frame, geom, size, n_points,
+                               np.random.default_rng([seed, ref.scene_id, ref.im_id]))

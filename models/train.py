@@ -1,0 +1,266 @@
+"""Training of the pose networks: settings, model construction, epochs, validation, checkpoints, resume.
+
+Checkpoints (RUN/last.pt, RUN/best.pt) are `torch.save`d dicts of tensors and plain JSON-able values only and are
+read with `torch.load(weights_only=True)`, which refuses pickled objects. Everything random is derived from the seed:
+the data order and augmentation from (seed, epoch, index), the initial weights from the seed, so resuming from
+last.pt continues exactly as an uninterrupted run would (same number of epochs; the cosine schedule spans them).
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from posepoison.render import bop
+
+from . import data, infer
+from .densefusion import DenseFusion, densefusion_loss
+from .keypoints import ObjectGeometry, object_geometry
+from .metrics import pose_error_mm
+from .pvnet import PVNet, pvnet_loss
+
+CKPT_FORMAT = "posepoison.models.checkpoint/1"
+MODELS = ("pvnet", "densefusion")
+
+
+@dataclass
+class TrainSettings:
+    model: str
+    data: list
+    out: str
+    epochs: int = 10
+    batch_size: int = 8
+    lr: float = 1e-3
+    lr_final_fraction: float = 0.05  # cosine decay per step from lr to lr * this
+    weight_decay: float = 0.0
+    seed: int = 0
+    workers: int = 2
+    val_fraction: float = 0.1
+    crop_size: int = 128       # px; divisible by 8 (PVNet)
+    n_points: int = 500        # depth points per sample (DenseFusion)
+    n_model_points: int = 500  # model points per object (loss uses the first N_LOSS_POINTS, ADD all)
+    width: int = 32            # network width multiplier
+    full_frame_prob: float = 0.25  # PVNet: share of whole-image crops (for its detection pass)
+    augment: bool = True
+    cache_mb: float = 2048.0
+
+    def validate(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.workers < 0:
+            raise ValueError("--epochs and --batch-size must be >= 1, --lr > 0, --workers >= 0")
+        if not 0 <= self.val_fraction < 1:
+            raise ValueError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
+        if self.crop_size % 8 or self.crop_size < 32:
+            raise ValueError(f"crop size must be a multiple of 8 and >= 32, got {self.crop_size}")
+
+    @staticmethod
+    def from_dict(d: dict) -> "TrainSettings":
+        names = {f.name for f in fields(TrainSettings)}
+        return TrainSettings(**{k: v for k, v in d.items() if k in names})
+
+
+def build_model(s: TrainSettings) -> torch.nn.Module:
+    """The network of `s.model`, initialised from `s.seed`."""
+    torch.manual_seed(s.seed)
+    if s.model == "pvnet":
+        return PVNet(width=s.width)
+    return DenseFusion(emb=max(s.width // 2, 8), width=2 * s.width)
+
+
+def make_dataset(s: TrainSettings, refs, geom: ObjectGeometry, train: bool) -> data.PoseDataset:
+    return data.PoseDataset(refs, geom, size=s.crop_size, n_points=s.n_points, with_vectors=s.model == "pvnet",
+                            augment=data.Augment() if (train and s.augment) else None,
+                            full_frame_prob=s.full_frame_prob if (train and s.model == "pvnet") else 0.0,
+                            seed=s.seed, cache_mb=s.cache_mb)
+
+
+def batch_loss(kind: str, model, batch: dict):
+    """(scalar loss, {name: float}) of one batch."""
+    if kind == "pvnet":
+        seg, vec = model(batch["rgb"])
+        return pvnet_loss(seg, vec, batch)
+    q, t, c = model(batch["rgb"], batch["points_mm"], batch["choose"])
+    loss, add_m = densefusion_loss(q, t, c, batch)
+    return loss, {"add_mm": float(add_m) * 1e3}
+
+
+def lr_at(s: TrainSettings, step: int, total: int) -> float:
+    """Cosine schedule from lr to lr * lr_final_fraction over `total` steps."""
+    f = s.lr_final_fraction + (1 - s.lr_final_fraction) * 0.5 * (1 + math.cos(math.pi * min(step / max(total, 1), 1.0)))
+    return s.lr * f
+
+
+def evaluate(kind: str, model, s: TrainSettings, refs, geom: ObjectGeometry) -> dict:
+    """Fraction of frames with ADD(-S) < 0.1 diameter (failed predictions count as wrong) and mean error in mm."""
+    model.eval()
+    errs = []
+    for ref in refs:
+        frame = data.load_frame(ref, need_mask=kind == "densefusion")
+        res = infer.predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed)
+        errs.append(np.inf if res is None else
+                    pose_error_mm(res[0], res[1], ref.R, ref.t_mm, geom.model_points_mm, geom.symmetric))
+    errs = np.asarray(errs)
+    fin = errs[np.isfinite(errs)]
+    return {"add01": float(np.mean(errs < 0.1 * geom.diameter_mm)) if len(errs) else float("nan"),
+            "add_mean_mm": float(fin.mean()) if len(fin) else float("nan"), "n": int(len(errs)),
+            "failed": int(np.sum(~np.isfinite(errs)))}
+
+
+# ----------------------------------------------------------------------------------------- checkpoints
+def geometry_to_dict(g: ObjectGeometry) -> dict:
+    return {"obj_id": g.obj_id, "keypoints_mm": torch.from_numpy(g.keypoints_mm),
+            "model_points_mm": torch.from_numpy(g.model_points_mm), "diameter_mm": g.diameter_mm, "symmetric": g.symmetric}
+
+
+def geometry_from_dict(d: dict) -> ObjectGeometry:
+    return ObjectGeometry(int(d["obj_id"]), d["keypoints_mm"].numpy(), d["model_points_mm"].numpy(),
+                          float(d["diameter_mm"]), bool(d["symmetric"]))
+
+
+def save_checkpoint(path, s: TrainSettings, model, opt, epoch: int, step: int, geom: ObjectGeometry, history: list) -> None:
+    """Tensors and plain values only (see module docstring); written atomically."""
+    import io
+    ck = {"format": CKPT_FORMAT, "settings": asdict(s), "epoch": int(epoch), "step": int(step),
+          "model": model.state_dict(), "optimizer": opt.state_dict(), "geometry": geometry_to_dict(geom),
+          "history": history}
+    buf = io.BytesIO()
+    torch.save(ck, buf)
+    bop.write_bytes_atomic(path, buf.getvalue())
+
+
+def load_checkpoint(path) -> dict:
+    """Read a checkpoint without executing code; raises ValueError for anything but a posepoison checkpoint."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "last.pt"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # UnpicklingError for pickled objects, RuntimeError for non-zip files
+        raise ValueError(f"{path}: refused to load (only tensors and plain values are allowed): "
+                         f"{str(e).splitlines()[0][:200]}") from None
+    if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
+        raise ValueError(f"{path} is not a {CKPT_FORMAT} checkpoint")
+    return ck
+
+
+def model_from_checkpoint(ck: dict):
+    """(kind, model in eval mode, settings, geometry) of a loaded checkpoint."""
+    s = TrainSettings.from_dict(ck["settings"])
+    model = build_model(s)
+    model.load_state_dict(ck["model"])
+    model.eval()
+    return s.model, model, s, geometry_from_dict(ck["geometry"])
+
+
+# ----------------------------------------------------------------------------------------- training
+def prepare(s: TrainSettings):
+    """(train refs, val refs, geometry): frames indexed from scene_gt.json, one target object required."""
+    refs = data.index_frames(s.data, labelled=True)
+    obj_ids = sorted({r.obj_id for r in refs})
+    if len(obj_ids) != 1:
+        raise ValueError(f"one target object per run: the data's gt index 0 holds obj_ids {obj_ids}")
+    models_dir = bop.find_models_dir(refs[0].scene_dir)
+    geom = object_geometry(models_dir, obj_ids[0], s.n_model_points, cache_dir=Path(s.out) / "cache")
+    tr, va = data.split_frames(refs, s.val_fraction, s.seed)
+    return tr, va, geom
+
+
+class _Progress:
+    """tqdm bar on a TTY, plain lines otherwise."""
+
+    def __init__(self, total: int, desc: str, enabled: bool):
+        self.enabled, self.tty, self.desc, self.total, self.n = enabled, sys.stderr.isatty(), desc, total, 0
+        self.bar = None
+        if enabled and self.tty:
+            from tqdm import tqdm
+            self.bar = tqdm(total=total, desc=desc, leave=False)
+
+    def update(self, logs: dict) -> None:
+        self.n += 1
+        if self.bar is not None:
+            self.bar.set_postfix({k: f"{v:.4g}" for k, v in logs.items()})
+            self.bar.update(1)
+        elif self.enabled and (self.n == self.total or self.n % max(self.total // 4, 1) == 0):
+            print(f"{self.desc} {self.n}/{self.total} " + " ".join(f"{k}={v:.4g}" for k, v in logs.items()),
+                  file=sys.stderr, flush=True)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=print) -> list:
+    """Train (or resume) a run in s.out; returns the per-epoch history."""
+    s.validate()
+    out = Path(s.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = build_model(s)
+    opt = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
+    start_epoch, step, history = 0, 0, []
+    if resume and (out / "last.pt").exists():
+        ck = load_checkpoint(out / "last.pt")
+        old = TrainSettings.from_dict(ck["settings"])
+        if old.model != s.model:
+            raise ValueError(f"{out}/last.pt is a {old.model} run, not {s.model}")
+        s = TrainSettings.from_dict({**ck["settings"], "epochs": s.epochs, "workers": s.workers, "out": s.out})
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        start_epoch, step, history = int(ck["epoch"]), int(ck["step"]), list(ck["history"])
+        log(f"resumed {out}/last.pt after epoch {start_epoch}")
+    tr, va, geom = prepare(s)
+    bop.write_json_atomic(out / "settings.json", {**asdict(s), "n_train": len(tr), "n_val": len(va),
+                                                   "obj_id": geom.obj_id})
+    ds = make_dataset(s, tr, geom, train=True)
+    sampler = data.EpochSampler(len(ds), s.seed)
+    loader = DataLoader(ds, batch_size=s.batch_size, sampler=sampler, num_workers=s.workers, drop_last=len(ds) > s.batch_size,
+                        persistent_workers=s.workers > 0, prefetch_factor=4 if s.workers > 0 else None)
+    steps_per_epoch = len(loader)
+    total = steps_per_epoch * s.epochs
+    best = max([h.get("val", {}).get("add01", -1) for h in history] + [-1])
+    for epoch in range(start_epoch, s.epochs):
+        sampler.set_epoch(epoch)
+        model.train()
+        bar = _Progress(steps_per_epoch, f"epoch {epoch + 1}/{s.epochs}", progress)
+        sums, t0, t_data = {}, time.perf_counter(), 0.0
+        t_last = time.perf_counter()
+        for batch in loader:
+            t_data += time.perf_counter() - t_last
+            for g in opt.param_groups:
+                g["lr"] = lr_at(s, step, total)
+            loss, logs = batch_loss(s.model, model, batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            logs = {"loss": float(loss.detach()), **logs}
+            for k, v in logs.items():
+                sums[k] = sums.get(k, 0.0) + v
+            bar.update(logs)
+            t_last = time.perf_counter()
+        bar.close()
+        rec = {"epoch": epoch + 1, "step": step, "lr": lr_at(s, step, total),
+               **{k: v / max(steps_per_epoch, 1) for k, v in sums.items()},
+               "time_s": time.perf_counter() - t0, "data_wait_s": t_data}
+        if va:
+            rec["val"] = evaluate(s.model, model, s, va, geom)
+        history.append(rec)
+        save_checkpoint(out / "last.pt", s, model, opt, epoch + 1, step, geom, history)
+        if va and rec["val"]["add01"] > best:
+            best = rec["val"]["add01"]
+            save_checkpoint(out / "best.pt", s, model, opt, epoch + 1, step, geom, history)
+        with open(out / "log.jsonl", "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        v = rec.get("val")
+        log(f"epoch {epoch + 1}/{s.epochs} loss {rec['loss']:.4f} lr {rec['lr']:.2e} {rec['time_s']:.1f}s"
+            + (f" | val ADD<0.1d {v['add01']:.3f} mean {v['add_mean_mm']:.1f} mm ({v['failed']}/{v['n']} failed)" if v else ""))
+    return history

@@ -1,0 +1,104 @@
+"""Geometry of the pose models: quaternion conversions, RANSAC voting, PnP, crop intrinsics, keypoints."""
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from posepoison.models import data, keypoints, quaternion, ransac
+from posepoison.render.camera import project
+from posepoison.render.pose import rotation_angle_deg
+
+torch.set_num_threads(1)
+K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+
+
+def test_quaternion_roundtrip_both_signs():
+    R = torch.from_numpy(Rotation.random(500, random_state=1).as_matrix())
+    q = quaternion.R_to_quat(R)
+    assert torch.all(q[:, 0] >= 0)
+    assert torch.allclose(q.norm(dim=1), torch.ones(500, dtype=q.dtype), atol=1e-12)
+    assert torch.allclose(quaternion.quat_to_R(q), R, atol=1e-12)
+    assert torch.allclose(quaternion.quat_to_R(-q), R, atol=1e-12)
+    # a random quaternion of either sign comes back as the w >= 0 representative
+    qr = quaternion.quat_normalize(torch.randn(500, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(0)))
+    back = quaternion.R_to_quat(quaternion.quat_to_R(qr))
+    assert torch.allclose(back, torch.where(qr[:, :1] < 0, -qr, qr), atol=1e-10)
+
+
+def test_quaternion_order_is_wxyz():
+    # 90 degrees about z: q = (cos 45, 0, 0, sin 45); scipy's as_quat is (x, y, z, w)
+    q = torch.tensor([np.cos(np.pi / 4), 0.0, 0.0, np.sin(np.pi / 4)], dtype=torch.float64)
+    R = quaternion.quat_to_R(q).numpy()
+    assert np.allclose(R, Rotation.from_euler("z", 90, degrees=True).as_matrix(), atol=1e-12)
+    Rs = Rotation.random(20, random_state=3)
+    ours = quaternion.R_to_quat(torch.from_numpy(Rs.as_matrix())).numpy()
+    xyzw = Rs.as_quat()
+    ref = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
+    ref *= np.sign(ref[:, :1])
+    assert np.allclose(ours, ref, atol=1e-10)
+
+
+def test_quaternion_near_180_degrees():
+    R = torch.from_numpy(Rotation.from_rotvec(np.array([[np.pi - 1e-7, 0, 0], [0, np.pi, 0], [1, 1, 1]]) *
+                                               np.array([[1], [1], [np.pi / np.sqrt(3)]])).as_matrix())
+    assert torch.allclose(quaternion.quat_to_R(quaternion.R_to_quat(R)), R, atol=1e-10)
+
+
+def _noisy_directions(kp, coords, outlier_frac, sigma_deg, rng):
+    """(N,2) unit directions from coords to kp with Gaussian angular noise and a fraction of uniform outliers."""
+    d = kp[None] - coords
+    ang = np.arctan2(d[:, 1], d[:, 0]) + np.radians(sigma_deg) * rng.normal(size=len(coords))
+    out = rng.random(len(coords)) < outlier_frac
+    ang[out] = rng.uniform(-np.pi, np.pi, size=out.sum())
+    return np.stack([np.cos(ang), np.sin(ang)], axis=1)
+
+
+def test_ransac_recovers_keypoint_with_noise_and_outliers():
+    rng = np.random.default_rng(0)
+    kps = np.array([[64.3, 50.7], [10.2, 100.9], [140.0, -20.5]])  # the last one lies outside the image
+    coords = rng.uniform(0, 128, size=(3000, 2))
+    dirs = np.stack([_noisy_directions(kp, coords, 0.3, 1.0, rng) for kp in kps])
+    est, inl = ransac.ransac_vote(torch.from_numpy(coords), torch.from_numpy(dirs), n_hyp=128,
+                                  generator=torch.Generator().manual_seed(0))
+    err = np.linalg.norm(est.numpy() - kps, axis=1)
+    assert np.all(err < 1.0), err
+    assert np.all(inl.numpy() > 0.5)
+
+
+def test_pnp_recovers_pose():
+    rng = np.random.default_rng(2)
+    kp3d = rng.uniform(-50, 50, size=(9, 3))
+    for _ in range(5):
+        R = Rotation.random(random_state=rng.integers(1 << 30)).as_matrix()
+        t = np.array([rng.uniform(-60, 60), rng.uniform(-40, 40), rng.uniform(400, 900)])
+        uv = project(K_LM, kp3d @ R.T + t)
+        R_est, t_est = ransac.solve_pnp(kp3d, uv, K_LM)
+        assert rotation_angle_deg(R_est, R) < 0.1
+        assert np.linalg.norm(t_est - t) < 1.0
+
+
+def test_crop_K_matches_warp():
+    # a point projected with the crop K lands where the warped image puts the original pixel
+    box = np.array([201.3, 150.7, 173.0])
+    size = 128
+    Kc = data.crop_K(K_LM, box, size)
+    P = np.array([[10.0, -20.0, 500.0], [-40.0, 30.0, 700.0]])
+    uv = project(K_LM, P)
+    A = data.crop_affine(box, size)
+    assert np.allclose(project(Kc, P), uv @ A[:, :2].T + A[:, 2], atol=1e-9)
+    img = np.zeros((480, 640), np.uint8)
+    img[300, 260] = 255
+    c = data.crop_image(img, box, size, nearest=True)
+    v, u = np.argwhere(c == 255)[0]
+    assert np.allclose(np.array([260, 300]) @ A[:, :2].T + A[:, 2], [u, v], atol=0.5)
+
+
+def test_fps_keypoints_spread():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-1, 1, size=(2000, 3))
+    kp = keypoints.farthest_point_sampling(pts, 8, np.zeros(3))
+    d = np.linalg.norm(kp[:, None] - kp[None], axis=-1) + np.eye(8) * 10
+    assert d.min() > 0.8  # well spread, no duplicates
+    field = keypoints.vector_field(np.array([[3.0, 4.0]]), 8, 8)
+    assert field.shape == (2, 8, 8)
+    assert np.allclose(field[:, 0, 0], [0.6, 0.8])

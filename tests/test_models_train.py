@@ -1,0 +1,228 @@
+"""Pose networks on a tiny synthetic BOP dataset: shapes, overfitting, checkpoints, resume, CLI, no attack metadata."""
+import json
+import pickle
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+sys.path.insert(0, str(Path(__file__).parent))
+import synthetic_bop  # noqa: E402
+
+from posepoison.models import cli, data, densefusion, infer, keypoints, pvnet, train as T  # noqa: E402
+from posepoison.render import bop  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return synthetic_bop.build_dataset(tmp_path_factory.mktemp("syn") / "ds", n_frames=16, seed=0)
+
+
+def _settings(dataset, tmp_path, model, **kw):
+    base = dict(model=model, data=[str(dataset / "train")], out=str(tmp_path / "run"), epochs=2, batch_size=8,
+                workers=0, crop_size=64, width=8, n_points=100, val_fraction=0.25, augment=True)
+    return T.TrainSettings(**{**base, **kw})
+
+
+def _batch(s, dataset, n=16):
+    refs = data.index_frames(s.data)
+    geom = keypoints.object_geometry(dataset / "models", refs[0].obj_id, s.n_model_points)
+    return next(iter(DataLoader(T.make_dataset(s, refs[:n], geom, train=False), batch_size=n))), refs[:n], geom
+
+
+def test_dataset_sample_is_consistent(dataset, tmp_path):
+    s = _settings(dataset, tmp_path, "pvnet")
+    b, refs, geom = _batch(s, dataset, 4)
+    assert b["rgb"].shape == (4, 3, 64, 64) and b["rgb"].dtype == torch.uint8
+    assert b["vectors"].shape == (4, 18, 64, 64) and b["points_mm"].shape == (4, 100, 3)
+    for i in range(4):
+        # depth points lie on the posed model surface (within a few mm of splatting error)
+        pts = b["points_mm"][i].numpy().astype(np.float64)
+        dense = keypoints.sample_surface_points(*bop.read_model(dataset / "models", 1)[:2], 20000, np.random.default_rng(0))
+        posed = dense @ refs[i].R.T + refs[i].t_mm
+        from scipy.spatial import cKDTree
+        assert np.median(cKDTree(posed).query(pts)[0]) < 2.0
+        # the centre keypoint projects inside the crop mask region and `choose` points land on mask pixels
+        m = b["mask"][i].numpy().reshape(-1)
+        assert m[b["choose"][i].numpy()].mean() > 0.95
+        c = np.rint(b["kp2d"][i, 8].numpy()).astype(int)
+        assert 0 <= c[0] < 64 and 0 <= c[1] < 64
+
+
+def test_keypoints_cached_on_disk(dataset, tmp_path):
+    keypoints._MEMO.clear()
+    g1 = keypoints.object_geometry(dataset / "models", 1, 500, cache_dir=tmp_path)
+    assert (tmp_path / "keypoints_obj_000001.npy").exists()
+    keypoints._MEMO.clear()
+    g2 = keypoints.object_geometry(dataset / "models", 1, 500, cache_dir=tmp_path)
+    assert np.array_equal(g1.keypoints_mm, g2.keypoints_mm) and g1.keypoints_mm.shape == (9, 3)
+
+
+def test_forward_shapes_and_dtypes():
+    net = pvnet.PVNet(width=8)
+    seg, vec = net(torch.zeros(2, 3, 64, 64, dtype=torch.uint8))
+    assert seg.shape == (2, 2, 64, 64) and vec.shape == (2, 18, 64, 64) and seg.dtype == torch.float32
+    df = densefusion.DenseFusion(emb=8, width=16)
+    q, t, c = df(torch.zeros(3, 3, 64, 64, dtype=torch.uint8), torch.rand(3, 50, 3) * 100 + 400,
+                 torch.randint(0, 64 * 64, (3, 50)))
+    assert q.shape == (3, 50, 4) and t.shape == (3, 50, 3) and c.shape == (3, 50)
+    assert torch.allclose(q.norm(dim=-1), torch.ones(3, 50), atol=1e-5) and bool(((c > 0) & (c < 1)).all())
+
+
+def test_dataset_never_reads_scene_attack(dataset, tmp_path, monkeypatch):
+    # the fixture's scene_attack.json is garbage; also fail loudly if anything opens it
+    real_open, real_read = open, Path.read_text
+
+    def guard(p):
+        if "scene_attack" in str(p):
+            raise AssertionError(f"training code opened {p}")
+
+    monkeypatch.setattr("builtins.open", lambda f, *a, **k: (guard(f), real_open(f, *a, **k))[1])
+    monkeypatch.setattr(Path, "read_text", lambda self, *a, **k: (guard(self), real_read(self, *a, **k))[1])
+    s = _settings(dataset, tmp_path, "densefusion", epochs=1)
+    b, refs, _ = _batch(s, dataset, 4)
+    assert len(refs) == 4 and b["R"].shape == (4, 3, 3)
+    T.train(s, progress=False, log=lambda *_: None)
+
+
+def _add_over_diameter(R, t, b):
+    mp = b["model_points_mm"].double()
+    pred = mp @ R.double().transpose(1, 2) + t.double()[:, None]
+    gt = mp @ b["R"].double().transpose(1, 2) + b["t_mm"].double()[:, None]
+    return ((pred - gt).norm(dim=-1).mean(-1) / b["diameter_mm"].double()).numpy()
+
+
+@pytest.mark.slow
+def test_densefusion_overfits_16_samples(dataset, tmp_path):
+    s = _settings(dataset, tmp_path, "densefusion", augment=False)
+    b, _, _ = _batch(s, dataset)
+    torch.manual_seed(0)
+    net = densefusion.DenseFusion(emb=16, width=32)
+    opt = torch.optim.Adam(net.parameters(), 2e-3)
+    steps = 400
+    for i in range(steps):
+        for g in opt.param_groups:
+            g["lr"] = 2e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * i / steps)))
+        q, t, c = net(b["rgb"], b["points_mm"], b["choose"])
+        loss, _ = densefusion.densefusion_loss(q, t, c, b, n_model_points=100)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    with torch.no_grad():
+        R, t_mm, _ = densefusion.best_pose(*net(b["rgb"], b["points_mm"], b["choose"]))
+    err = _add_over_diameter(R, t_mm, b)
+    assert err.mean() < 0.1, err  # the ADD-0.1d criterion, on average over the 16 training frames
+
+
+@pytest.mark.slow
+def test_pvnet_overfits_16_samples(dataset, tmp_path):
+    s = _settings(dataset, tmp_path, "pvnet", augment=False, full_frame_prob=0.0, width=16)
+    b, _, geom = _batch(s, dataset)
+    net = T.build_model(s)
+    opt = torch.optim.Adam(net.parameters(), 3e-3)
+    steps = 450
+    for i in range(steps):
+        for g in opt.param_groups:
+            g["lr"] = 3e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * i / steps)))
+        loss, _ = T.batch_loss("pvnet", net, b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    with torch.no_grad():
+        seg, vec = net(b["rgb"])
+    errs = []
+    for i in range(16):
+        kp, _ = pvnet.vote_keypoints(seg[i], vec[i], generator=torch.Generator().manual_seed(i))
+        errs.append(np.linalg.norm(kp.numpy() - b["kp2d"][i].numpy(), axis=1).mean())
+    # px in the 64 x 64 test crop (a 128 px crop and more steps do better; the test must stay short)
+    assert np.mean(errs) < 5.0, errs
+    assert np.max(errs) < 10.0, errs
+
+
+def _state_equal(a, b):
+    return all(torch.equal(a[k], b[k]) for k in a) and a.keys() == b.keys()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model", ["densefusion", "pvnet"])
+def test_resume_is_bit_identical(dataset, tmp_path, model):
+    quiet = dict(progress=False, log=lambda *_: None)
+    s_full = _settings(dataset, tmp_path / "a", model, epochs=2)
+    h_full = T.train(s_full, **quiet)
+    s_half = _settings(dataset, tmp_path / "b", model, epochs=1)
+    T.train(s_half, **quiet)
+    s_rest = _settings(dataset, tmp_path / "b", model, epochs=2)
+    h_rest = T.train(s_rest, resume=True, **quiet)
+    a, b = T.load_checkpoint(tmp_path / "a" / "run"), T.load_checkpoint(tmp_path / "b" / "run" / "last.pt")
+    assert _state_equal(a["model"], b["model"])
+    assert json.dumps(h_full[-1]["val"]) == json.dumps(h_rest[-1]["val"]) and h_full[-1]["loss"] == h_rest[-1]["loss"]
+    # a loaded checkpoint predicts exactly what the trained model predicts
+    kind, net, s, geom = T.model_from_checkpoint(a)
+    _, net2, _, _ = T.model_from_checkpoint(b)
+    batch, _, _ = _batch(s, dataset, 4)
+    with torch.no_grad():
+        o1 = net(batch["rgb"]) if kind == "pvnet" else net(batch["rgb"], batch["points_mm"], batch["choose"])
+        o2 = net2(batch["rgb"]) if kind == "pvnet" else net2(batch["rgb"], batch["points_mm"], batch["choose"])
+    assert all(torch.equal(x, y) for x, y in zip(o1, o2))
+    ref = data.index_frames(s.data)[0]
+    fr = data.load_frame(ref)
+    p1 = infer.predict_frame(kind, net, ref, fr, geom, s.crop_size, s.n_points, s.seed)
+    p2 = infer.predict_frame(kind, net2, ref, fr, geom, s.crop_size, s.n_points, s.seed)
+    if p1 is not None:
+        assert np.array_equal(p1[0], p2[0]) and np.array_equal(p1[1], p2[1])
+    settings = json.loads((tmp_path / "a" / "run" / "settings.json").read_text())
+    assert settings["seed"] == 0 and settings["model"] == model
+
+
+class _Evil:
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+def test_checkpoint_with_pickled_object_is_refused(tmp_path):
+    p = tmp_path / "evil.pt"
+    torch.save({"format": T.CKPT_FORMAT, "model": {}, "payload": _Evil()}, p)
+    with pytest.raises(ValueError, match="refused"):
+        T.load_checkpoint(p)
+    q = tmp_path / "plain.pkl"
+    q.write_bytes(pickle.dumps({"a": 1}))
+    with pytest.raises(ValueError):
+        T.load_checkpoint(q)
+
+
+@pytest.mark.slow
+def test_cli_train_and_predict_write_bop_csv(dataset, tmp_path):
+    run = tmp_path / "run"
+    assert cli.train_main(["--model", "densefusion", "--data", str(dataset / "train"), "--epochs", "1", "--out", str(run),
+                           "--workers", "0", "--crop-size", "64", "--width", "8", "--n-points", "100"]) == 0
+    assert (run / "last.pt").exists() and (run / "settings.json").exists()
+    csv = tmp_path / "pred.csv"
+    assert cli.predict_main(["--ckpt", str(run), "--data", str(dataset / "train"), "--out", str(csv)]) == 0
+    est = bop.read_results_csv(csv)
+    assert len(est) == 16 and {e.scene_id for e in est} == {0} and {e.obj_id for e in est} == {1}
+    assert all(np.isclose(np.linalg.det(e.R), 1.0, atol=1e-4) and e.time_s > 0 for e in est)
+
+
+@pytest.mark.parametrize("argv", [
+    ["--model", "posenet", "--data", ".", "--epochs", "1", "--out", "x"],
+    ["--model", "pvnet", "--data", "/does/not/exist", "--epochs", "1", "--out", "x"],
+    ["--model", "pvnet", "--data", ".", "--epochs", "0", "--out", "x"],
+])
+def test_train_cli_bad_input_exits_2(argv, capsys):
+    with pytest.raises(SystemExit) as e:
+        cli.train_main(argv)
+    assert e.value.code == 2 and "error" in capsys.readouterr().err
+
+
+def test_predict_cli_bad_checkpoint_exits_2(tmp_path, capsys):
+    (tmp_path / "last.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit) as e:
+        cli.predict_main(["--ckpt", str(tmp_path), "--data", str(tmp_path), "--out", str(tmp_path / "p.csv")])
+    assert e.value.code == 2 and "refused" in capsys.readouterr().err
