@@ -1,0 +1,170 @@
+"""audit-labels: the score on hand-made arrays, AUC against a pair count, detection on a small rendered poisoned set,
+real LINEMOD frames (when ../shared is present) and its input errors."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from helpers import render
+from posepoison.eval.audit import THRESHOLD, audit, detection_counts, inconsistency, main, roc_auc
+from posepoison.render import bop
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+LM_REAL = SHARED / "datasets" / "lm_cat_real"
+RZ180 = np.diag([-1.0, -1.0, 1.0])   # 180 degrees about the model's z axis
+
+
+# ----------------------------------------------------------------------------------------- the score on arrays
+def _square(h=60, w=80, box=(10, 50, 20, 70), z=500.0):
+    m = np.zeros((h, w), dtype=bool)
+    m[box[0]:box[1], box[2]:box[3]] = True
+    return np.where(m, z, 0.0), m
+
+
+def test_true_label_scores_zero_and_see_through_scores_its_fraction():
+    d_ren, m = _square()
+    c = inconsistency(d_ren.copy() + np.where(m, 3.0, 900.0), d_ren, m, m, tolerance_mm=15, edge_px=0)
+    assert c["score"] == 0.0 and c["iou"] == 1.0 and c["n_agree"] == m.sum()
+    obs = np.where(m, 500.0, 900.0)
+    obs[10:30, 20:70] = 800.0        # upper half of the silhouette sees the wall behind: the label is wrong there
+    c = inconsistency(obs, d_ren, m, tolerance_mm=15, edge_px=0)
+    assert c["depth_term"] == pytest.approx(0.5) and c["score"] == pytest.approx(0.5) and np.isnan(c["mask_term"])
+
+
+def test_occluders_in_front_do_not_count_and_are_not_expected_visible():
+    d_ren, m = _square()
+    obs = np.where(m, 500.0, 900.0)
+    obs[10:30, 20:70] = 300.0        # an occluder in front of the upper half
+    visib = m.copy()
+    visib[10:30, 20:70] = False      # ... so the visible mask lacks it
+    c = inconsistency(obs, d_ren, m, visib, tolerance_mm=15, edge_px=0)
+    assert c["score"] == 0.0 and c["n_front"] == 1000 and c["iou"] == 1.0
+    # a visible mask that says the object is where the label is not: 1 - IoU
+    shifted = np.roll(m, 20, axis=1)
+    c = inconsistency(np.where(m, 500.0, 900.0), d_ren, m, shifted, tolerance_mm=15, edge_px=0)
+    assert c["mask_term"] == pytest.approx(1.0 - 1200 / 2800) and c["score"] == pytest.approx(c["mask_term"])
+
+
+def test_too_little_evidence_is_unscoreable():
+    d_ren, m = _square(box=(10, 15, 20, 25))          # 25 pixels, below min_support_px
+    c = inconsistency(np.where(m, 500.0, 0.0), d_ren, m)
+    assert np.isnan(c["score"]) and np.isnan(c["depth_term"])
+
+
+def test_roc_auc_equals_the_pairwise_count():
+    rng = np.random.default_rng(3)
+    s = rng.integers(0, 6, size=200).astype(float)    # many ties
+    y = rng.random(200) < 0.4
+    pos, neg = s[y], s[~y]
+    pairs = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    assert roc_auc(s, y) == pytest.approx(pairs / (len(pos) * len(neg)), abs=1e-12)
+    assert roc_auc([0.1, 0.2, 0.9, 0.8], [False, False, True, True]) == 1.0
+    assert np.isnan(roc_auc([0.1, 0.2], [True, True]))
+    c = detection_counts([0.1, 0.3, 0.9, 0.05], [False, False, True, True], 0.2)
+    assert (c["tp"], c["fp"], c["fn"], c["tn"]) == (1, 1, 1, 1) and c["precision"] == 0.5 and c["recall"] == 0.5
+
+
+# ----------------------------------------------------------------------------------------- a rendered poisoned set
+@pytest.fixture(scope="module")
+def poisoned(tmp_path_factory):
+    out = tmp_path_factory.mktemp("poisoned")
+    render(out, frames=8, test_frames=0, poison_rate=0.5, spp=2, seed=1, threads=1)
+    return out
+
+
+def test_cli_separates_attacked_from_clean_labels(poisoned, tmp_path, capsys):
+    js = tmp_path / "audit.json"
+    assert main(["--data", str(poisoned / "train"), "--json", str(js), "--threads", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "ROC AUC 1.000" in text
+    r = json.loads(js.read_text())
+    t = r["truth"]
+    assert t["n_attacked"] == 4 and t["n_clean"] == 4 and t["auc"] >= 0.95
+    rows = r["frames"]
+    clean = [f["score"] for f in rows if not f["label_is_attacked"]]
+    attacked = [f["score"] for f in rows if f["label_is_attacked"]]
+    assert max(clean) < min(attacked)
+    assert max(clean) < 0.05 and min(attacked) > THRESHOLD      # measured: clean 0.000, attacked > 0.8
+    assert t["precision"] == 1.0 and t["recall"] == 1.0
+    assert {(f["im_id"]) for f in r["flagged"]} == {f["im_id"] for f in rows if f["label_is_attacked"]}
+
+
+def test_attacked_frame_relabelled_with_the_truth_scores_zero(poisoned, tmp_path):
+    data = tmp_path / "d"
+    shutil.copytree(poisoned, data)
+    scene = data / "train" / "000000"
+    attack = bop.read_scene_attack(scene)
+    im = min(k for k, a in attack.items() if a["label_is_attacked"])
+    raw = bop.load_json(scene / "scene_gt.json")
+    raw[str(im)][0]["cam_R_m2c"] = attack[im]["true_cam_R_m2c"]
+    raw[str(im)][0]["cam_t_m2c"] = attack[im]["true_cam_t_m2c"]
+    bop.write_json_atomic(scene / "scene_gt.json", raw)
+    row = next(f for f in audit(scene, threads=1)["frames"] if f["im_id"] == im)
+    assert row["score"] < 0.05, row
+
+
+# ----------------------------------------------------------------------------------------- real LINEMOD frames
+@pytest.mark.shared
+def test_real_frames_true_pose_scores_low_and_a_180_degree_error_high(tmp_path):
+    """Real Kinect depth, no masks. Measured (tolerance 15 mm): the labels as shipped in lm_cat_real score 0.49 to
+    0.63 (all flagged: they are 180 degrees about the model's z axis off the cat in the images, a conversion error
+    of that data set); rotated by that 180 degrees they score 0.000 to 0.035 (median 0.003, none flagged). Checked
+    here without assuming which of the two is shipped: per frame the better of the pair stays below the threshold,
+    the other is flagged."""
+    if not LM_REAL.is_dir():
+        pytest.skip(f"{LM_REAL} absent")
+    data = tmp_path / "lm"
+    shutil.copytree(LM_REAL, data, copy_function=shutil.copyfile)
+    for p in [data, *data.rglob("*")]:
+        p.chmod(0o755 if p.is_dir() else 0o644)     # ../shared is read-only, and so is a plain copy
+    scene = data / "test" / "000006"
+    raw = bop.load_json(scene / "scene_gt.json")
+    twin = {k: [dict(e, cam_R_m2c=(np.asarray(e["cam_R_m2c"]).reshape(3, 3) @ RZ180).reshape(9).tolist()) for e in v]
+            for k, v in raw.items()}
+    # both labels in one scene folder: the shipped ones as gt 0, the rotated twins as gt 1
+    bop.write_json_atomic(scene / "scene_gt.json", {k: raw[k] + twin[k] for k in raw})
+    r = audit(scene, threads=1)
+    assert r["n_instances"] == 22 and r["truth"] is None
+    by = {(f["im_id"], f["gt_idx"]): f["score"] for f in r["frames"]}
+    lows = [min(by[(int(k), 0)], by[(int(k), 1)]) for k in raw]
+    highs = [max(by[(int(k), 0)], by[(int(k), 1)]) for k in raw]
+    assert sum(s < THRESHOLD for s in lows) >= 10 and max(lows) < 0.1, lows
+    assert min(highs) > THRESHOLD, highs
+
+
+# ----------------------------------------------------------------------------------------- bad input
+def _fails(argv, capsys, js, *words):
+    with pytest.raises(SystemExit) as e:
+        main(argv + ["--json", str(js)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "audit-labels: error:" in err, err
+    for w in words:
+        assert w in err, err
+    assert not js.exists()
+
+
+def test_bad_input_exits_2_without_json(poisoned, tmp_path, capsys):
+    js = tmp_path / "out.json"
+    _fails(["--data", str(tmp_path / "nope")], capsys, js, "does not exist")
+    _fails(["--data", str(poisoned / "train"), "--threshold", "1.5"], capsys, js, "--threshold")
+    _fails(["--data", str(poisoned / "train"), "--tolerance-mm", "0"], capsys, js, "--tolerance-mm")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _fails(["--data", str(empty)], capsys, js, "no BOP scene folder")
+
+    data = tmp_path / "d"
+    shutil.copytree(poisoned, data, ignore=shutil.ignore_patterns("rgb", "mask", "mask_visib"))
+    (data / "train" / "000000" / "depth" / "000003.png").unlink()
+    _fails(["--data", str(data / "train")], capsys, js, "1 labelled frame(s) lack a depth image", "000003.png",
+           "RGB-only")
+    shutil.rmtree(data / "train" / "000000" / "depth")
+    _fails(["--data", str(data / "train")], capsys, js, "8 labelled frame(s) lack a depth image")
+
+    data2 = tmp_path / "d2"
+    shutil.copytree(poisoned, data2, ignore=shutil.ignore_patterns("rgb", "mask"))
+    (data2 / "models" / "obj_000001.ply").unlink()
+    _fails(["--data", str(data2 / "train")], capsys, js, "object 1", "obj_000001.ply")
+    shutil.rmtree(data2 / "models")
+    _fails(["--data", str(data2 / "train")], capsys, js, "models_info.json")
