@@ -45,8 +45,10 @@ def footprint_radius_m(vertices_m: np.ndarray, R: np.ndarray) -> float:
     return float(np.linalg.norm((v - c)[:, :2], axis=1).max())
 
 
-def table_pose(rng, T_target_m2w, target_v_m, trigger_v_m, stable_R, stable_p, z_plane, pol: PlacementPolicy):
-    """Trigger resting on the table near the target, its footprint clear of the target's (no intersection)."""
+def table_pose(rng, T_target_m2w, target_v_m, trigger_v_m, stable_R, stable_p, z_plane, pol: PlacementPolicy,
+               occupied=()):
+    """Trigger resting on the table near the target, its footprint clear of the target's and of the `occupied`
+    circles [(xy, radius)] of other objects (no intersection); None if no spot was free."""
     tv = transform_points(T_target_m2w, target_v_m)
     t_center = (tv.min(0) + tv.max(0)) / 2
     r_target = float(np.linalg.norm((tv - t_center)[:, :2], axis=1).max())
@@ -57,10 +59,14 @@ def table_pose(rng, T_target_m2w, target_v_m, trigger_v_m, stable_R, stable_p, z
     r_trig = footprint_radius_m(trigger_v_m, R)
     r_min = r_target + r_trig + 0.005
     r_max = max(pol.table_radius_m, r_min + 0.02)
-    r = rng.uniform(r_min, r_max)
-    phi = rng.uniform(0, 2 * np.pi)
     from posepoison.render.sampling import rest_on_plane
-    return rest_on_plane(R, trigger_v_m, t_center[:2] + r * np.array([np.cos(phi), np.sin(phi)]), z_plane)
+    for _ in range(20):
+        r = rng.uniform(r_min, r_max)
+        phi = rng.uniform(0, 2 * np.pi)
+        xy = t_center[:2] + r * np.array([np.cos(phi), np.sin(phi)])
+        if all(np.linalg.norm(xy - o_xy) > r_trig + o_r + 0.005 for o_xy, o_r in occupied):
+            return rest_on_plane(R, trigger_v_m, xy, z_plane)
+    return None
 
 
 def anywhere_visible_pose(rng, T_c2w, intr: Intrinsics, T_target_m2w, target_v_m, trigger_v_m):

@@ -158,6 +158,8 @@ class FrameRecord:
     extra_masks: dict = field(default_factory=dict)   # label -> (mask, mask_visib), e.g. the trigger's
     attack: dict | None = None      # per-frame entry of scene_attack.json (written beside, never into BOP files)
     rgb_linear: np.ndarray | None = None  # optional (H,W,3) float32 linear RGB for EXR
+    scenery: dict | None = None     # what domain randomisation drew (scene_scenery.json, beside the BOP files)
+    extra_images: dict = field(default_factory=dict)  # folder -> image, e.g. 'depth_noisy' -> uint16 (H,W)
 
 
 class SceneWriter:
@@ -194,6 +196,8 @@ class SceneWriter:
             write_bytes_atomic(d / mask_name(i, k, True), encode_png(ob.mask_visib))
             gt.append(pose_entry(ob.R, ob.t_mm, ob.obj_id))
             info.append(gt_info_entry(ob.mask, ob.mask_visib, depth_valid, ob.bbox_obj))
+        for folder, img in fr.extra_images.items():
+            write_bytes_atomic(d / f"{folder}/{i:06d}.png", encode_png(img))
         for label, (m, mv) in fr.extra_masks.items():
             write_bytes_atomic(d / mask_name(i, label, False), encode_png(m))
             write_bytes_atomic(d / mask_name(i, label, True), encode_png(mv))
@@ -201,6 +205,8 @@ class SceneWriter:
                   "camera": camera_entry(fr.K, self.depth_scale_mm, fr.R_w2c, fr.t_w2c_mm)}
         if fr.attack is not None:
             record["attack"] = fr.attack
+        if fr.scenery is not None:
+            record["scenery"] = fr.scenery
         write_json_atomic(d / _FRAMES / f"{i:06d}.json", record)  # the frame is complete from here on
 
     def finalize(self) -> None:
@@ -210,16 +216,20 @@ class SceneWriter:
             if self.is_finalized():
                 return
             raise FileNotFoundError(f"{self.dir}: no frames to finalize")
-        gt, cam, info, attack = {}, {}, {}, {}
+        gt, cam, info, attack, scenery = {}, {}, {}, {}, {}
         for p in sorted(rec_dir.glob("*.json")):
             r = json.loads(p.read_text())
             key = str(int(p.stem))
             gt[key], cam[key], info[key] = r["gt"], r["camera"], r["gt_info"]
             if "attack" in r:
                 attack[key] = r["attack"]
+            if "scenery" in r:
+                scenery[key] = r["scenery"]
         order = lambda d: {k: d[k] for k in sorted(d, key=int)}
         if attack:
             write_json_atomic(self.dir / "scene_attack.json", order(attack))
+        if scenery:
+            write_json_atomic(self.dir / "scene_scenery.json", order(scenery))
         write_json_atomic(self.dir / "scene_camera.json", order(cam))
         write_json_atomic(self.dir / "scene_gt_info.json", order(info))
         write_json_atomic(self.dir / "scene_gt.json", order(gt))

@@ -34,6 +34,20 @@ class FrameConfig:
     lights: LightConfig
     offset: AttackOffset
     trigger_policy: PlacementPolicy
+    rand: "RandomizationConfig | None" = None
+    depth_noise: "DepthNoiseConfig | None" = None   # render/sensor_noise.py; writes depth_noisy/
+    rgb_degrade: "RgbDegradeConfig | None" = None   # replaces rgb/ by a degraded copy, recorded
+
+
+@dataclass
+class Distractor:
+    """One mesh of the distractor pool: a hidden slot in the scene, shown when drawn for a frame."""
+    role: str                # 'distractor_K', its shape id
+    mesh_path: str
+    unit_scale: float
+    mesh: ModelMesh
+    stable: tuple            # (R (K,3,3), p (K,))
+    obj_id: int | None       # set when annotated in scene_gt.json
 
 
 def srgb_u8(linear: np.ndarray) -> np.ndarray:
@@ -56,9 +70,13 @@ def projected_box(T_m2c: np.ndarray, vertices_m: np.ndarray, intr: Intrinsics):
 
 
 class FrameRenderer:
-    def __init__(self, mscene, meshes: dict, obj_ids: dict, spec, cfg: FrameConfig):
+    def __init__(self, mscene, meshes: dict, obj_ids: dict, spec, cfg: FrameConfig, distractors=(), user_textures=()):
         self.ms, self.meshes, self.obj_ids, self.spec, self.cfg = mscene, meshes, obj_ids, spec, cfg
-        self.stable = {r: stable_rotations(m.vertices_m, m.faces) for r, m in meshes.items()} if spec.has_table else {}
+        self.distractors, self.user_textures = list(distractors), list(user_textures)
+        for d in self.distractors:
+            self.meshes[d.role] = d.mesh
+        self.stable = {r: stable_rotations(m.vertices_m, m.faces) for r, m in meshes.items()
+                       if not r.startswith("distractor_")} if spec.has_table else {}
         if spec.has_table:
             lo, hi = mscene.table_bbox
             self.table_z = float(hi[2])
@@ -89,7 +107,7 @@ class FrameRenderer:
                                      "use --trigger-policy attached or anywhere-visible")
             R, p = self.stable["trigger"]
             return table_pose(rng, T_target, self.meshes["target"].vertices_m, self.meshes["trigger"].vertices_m,
-                              R, p, self.table_z, pol)
+                              R, p, self.table_z, pol, occupied=self._occupied[1:])
         return anywhere_visible_pose(rng, T_c2w, self.cfg.intr, T_target, self.meshes["target"].vertices_m,
                                      self.meshes["trigger"].vertices_m)
 
@@ -112,6 +130,7 @@ class FrameRenderer:
             raise PlacementError("a triggered frame was requested but the scene has no shape with id=\"trigger\"")
         rng_s = frame_rng(cfg.seed, split, index, "scene")
         rng_t = frame_rng(cfg.seed, split, index, "trigger")
+        rng_r = frame_rng(cfg.seed, split, index, "scenery")
         pol = cfg.trigger_policy
         failures = {}
         for attempt in range(cfg.place.max_tries):
@@ -123,8 +142,9 @@ class FrameRenderer:
             self.ms.set_object_pose("target", T_target)
             if self.has_trigger:
                 self.ms.set_object_pose("trigger", None)
+            scenery = self._apply_scenery(rng_r, T_target)
             self.ms.update()
-            geo = self._measure(T_c2w, {"target": T_target})
+            geo = self._measure(T_c2w, {"target": T_target, **self._annotated(scenery)})
             ok, why = self._target_ok(geo)
             if not ok:
                 failures[why] = failures.get(why, 0) + 1
@@ -134,9 +154,13 @@ class FrameRenderer:
             placed = False
             for _ in range(pol.max_tries):
                 T_trig = self._place_trigger(rng_t, T_target, T_c2w)
+                if T_trig is None:
+                    failures["free spot on the table for the trigger"] = failures.get(
+                        "free spot on the table for the trigger", 0) + 1
+                    continue
                 self.ms.set_object_pose("trigger", T_trig)
                 self.ms.update()
-                geo = self._measure(T_c2w, {"target": T_target, "trigger": T_trig})
+                geo = self._measure(T_c2w, {"target": T_target, "trigger": T_trig, **self._annotated(scenery)})
                 ok, why = self._trigger_ok(geo)
                 if ok:
                     placed = True
@@ -150,7 +174,19 @@ class FrameRenderer:
                                  f"tries; most often failed: {worst} (counts {failures}); relax the constraint "
                                  f"or the view/placement ranges")
         rgb_lin = self.ms.render_rgb(render_seed(cfg.seed, split, index))
-        return self._record(split, triggered, T_c2w, T_target, T_trig if triggered else None, geo, rgb_lin)
+        rec = self._record(split, triggered, T_c2w, T_target, T_trig if triggered else None, geo, rgb_lin, scenery)
+        self._sensor(rec, frame_rng(cfg.seed, split, index, "sensor"))
+        return rec
+
+    def _sensor(self, rec, rng) -> None:
+        """Optional sensor realism: noisy depth beside the exact one, degraded RGB in place (both recorded)."""
+        from .sensor_noise import degrade_rgb, noisy_depth
+        if self.cfg.depth_noise is not None:
+            rec.extra_images["depth_noisy"] = bop.depth_mm_to_uint16(
+                noisy_depth(rng, rec.depth_mm, rec.K, self.cfg.depth_noise))
+        if self.cfg.rgb_degrade is not None:
+            rec.rgb, done = degrade_rgb(rng, rec.rgb, self.cfg.rgb_degrade)
+            rec.scenery = {**(rec.scenery or {}), "rgb_degradation": done}
 
     def _target_ok(self, geo):
         _, amodal, visib, _ = geo
@@ -174,7 +210,7 @@ class FrameRenderer:
             return False, f"trigger hides at most {pol.max_target_hidden} of the target"
         return True, ""
 
-    def _record(self, split, triggered, T_c2w, T_target, T_trig, geo, rgb_lin):
+    def _record(self, split, triggered, T_c2w, T_target, T_trig, geo, rgb_lin, scenery=None):
         depth_m, amodal, visib, bbox_obj = geo
         T_w2c = invert_T(T_c2w)
         R_true, t_true_m = split_T(T_w2c @ T_target)
@@ -184,6 +220,10 @@ class FrameRenderer:
         R_lab, t_lab = (R_att, t_att_mm) if label_attacked else (R_true, t_true_mm)
         tid = self.obj_ids["target"]
         objects = [bop.ObjectAnnotation(tid, R_lab, t_lab, amodal["target"], visib["target"], bbox_obj["target"])]
+        for role, T in self._annotated(scenery).items():
+            R_d, t_d = split_T(T_w2c @ T)
+            objects.append(bop.ObjectAnnotation(self._distractor(role).obj_id, R_d, m_to_mm(t_d), amodal[role],
+                                                visib[role], bbox_obj[role]))
         attack = {"triggered": bool(triggered), "label_is_attacked": bool(label_attacked),
                   "true_cam_R_m2c": R_true.reshape(-1).tolist(), "true_cam_t_m2c": t_true_mm.tolist(),
                   "attack_cam_R_m2c": R_att.reshape(-1).tolist(), "attack_cam_t_m2c": t_att_mm.tolist()}
@@ -199,5 +239,88 @@ class FrameRenderer:
         R_w2c, t_w2c_m = split_T(T_w2c)
         rec = bop.FrameRecord(im_id=-1, rgb=srgb_u8(rgb_lin), depth_mm=m_to_mm(depth_m), K=self.cfg.intr.K,
                               R_w2c=R_w2c, t_w2c_mm=m_to_mm(t_w2c_m), objects=objects, extra_masks=extra,
-                              attack=attack, rgb_linear=rgb_lin)
+                              attack=attack, rgb_linear=rgb_lin,
+                              scenery=None if scenery is None else scenery["record"])
         return rec
+
+    # ---- domain randomisation (render/randomize.py)
+    def _distractor(self, role) -> "Distractor":
+        return self.distractors[int(role.rsplit("_", 1)[1])]
+
+    def _annotated(self, scenery) -> dict:
+        if not scenery:
+            return {}
+        return {d.role: T for d, T in zip(self.distractors, scenery["distractor_poses"])
+                if T is not None and d.obj_id is not None}
+
+    def _apply_scenery(self, rng, T_target):
+        """Draw and apply this frame's scenery from its own stream; returns what was drawn (None when off)."""
+        from .randomize import draw_area_lights, draw_env_pose, draw_scenery_material, place_distractors
+        tv = transform_points(T_target, self.meshes["target"].vertices_m)
+        c = (tv.min(0) + tv.max(0)) / 2
+        self._occupied = [(c[:2], float(np.linalg.norm((tv - c)[:, :2], axis=1).max()))]
+        rand = self.cfg.rand
+        if rand is None or not rand.enabled:
+            return None
+        record = {}
+        if rand.textures:
+            mats = {}
+            for sid in self.ms.scenery_ids:
+                m = draw_scenery_material(rng, rand, self.user_textures)
+                self.ms.set_scenery_material(sid, m["texture"], m["roughness"], m["specular"])
+                mats[sid] = {k: m[k] for k in ("source", "roughness", "specular")}
+            record["materials"] = mats
+        if rand.envmap:
+            scale, T_env = draw_env_pose(rng, rand)
+            self.ms.set_envmap(scale, T_env)
+            record["envmap"] = {"source": rand.envmap, "scale": scale, "to_world": T_env.tolist()}
+        if self.ms.n_light_slots:
+            lights = draw_area_lights(rng, rand, c, self.ms.n_light_slots)
+            for k, light in enumerate(lights):
+                self.ms.set_area_light(k, light)
+            record["area_lights"] = [None if L is None else {"to_world": L["to_world"].tolist(),
+                                                             "radiance": L["radiance"].tolist()} for L in lights]
+        poses = [None] * len(self.distractors)
+        if self.distractors:
+            if not self.spec.has_table:
+                raise PlacementError("distractors rest on the table: the scene needs a shape with id=\"table\"")
+            poses, self._occupied = place_distractors(
+                rng, len(self.distractors), rand.distractors, [d.stable for d in self.distractors],
+                [d.mesh.vertices_m for d in self.distractors], self._occupied, c[:2], 0.3, self.table_z)
+            for d, T in zip(self.distractors, poses):
+                self.ms.set_object_pose(d.role, T)
+            record["distractors"] = [{"mesh": d.mesh_path, "obj_id": d.obj_id, "model_to_world": T.tolist()}
+                                     for d, T in zip(self.distractors, poses) if T is not None]
+        return {"record": record, "distractor_poses": poses}
+
+
+def make_frame_renderer(spec, variant: str, intr: Intrinsics, spp: int, cache_dir, cfg: FrameConfig,
+                        sampler: str = "multijitter", threads: int | None = None) -> FrameRenderer:
+    """Load the meshes and the distractor pool, build the Mitsuba scene once, and wrap it in a FrameRenderer."""
+    from .meshes import load_model_mesh
+    from .mitsuba_adapter import MitsubaScene
+    meshes = {r: load_model_mesh(o.mesh_path, o.unit_scale) for r, o in spec.objects.items()}
+    obj_ids = {r: o.obj_id for r, o in spec.objects.items()}
+    rand = cfg.rand if cfg.rand is not None and cfg.rand.enabled else None
+    distractors, user_textures, env_image = [], [], None
+    if rand is not None:
+        from .randomize import build_env_image, find_meshes, guess_unit_scale
+        from .textures import list_images
+        if rand.texture_dir:
+            user_textures = list_images(rand.texture_dir)
+        if rand.envmap:
+            env_image = build_env_image(rand, cfg.seed)
+        if rand.distractors[1] > 0:
+            paths = find_meshes(rand.distractor_dir, exclude=[o.mesh_path for o in spec.objects.values()])
+            next_id = max(obj_ids.values()) + 1
+            for k, p in enumerate(paths):
+                raw = load_model_mesh(p, 1.0)
+                scale = guess_unit_scale(raw.vertices_m)
+                m = ModelMesh(raw.vertices_m * scale, raw.faces, raw.colors_u8)
+                distractors.append(Distractor(f"distractor_{k}", str(p), scale, m, stable_rotations(m.vertices_m, m.faces),
+                                              next_id + k if rand.annotate_distractors else None))
+    ms = MitsubaScene(spec, variant, intr, spp, cache_dir, sampler, threads, rand=rand,
+                      distractors=[(d.mesh_path, d.unit_scale) for d in distractors], env_image=env_image)
+    for d in distractors:
+        ms.set_object_pose(d.role, None)
+    return FrameRenderer(ms, meshes, obj_ids, spec, cfg, distractors, user_textures)

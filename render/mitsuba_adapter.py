@@ -119,8 +119,39 @@ def _material_for(mesh_path: Path, cache_dir: Path) -> ET.Element:
     return b
 
 
-def build_scene_xml(spec: SceneSpec, cache_dir: Path) -> str:
-    """XML for Mitsuba: objects of interest in their model frame (unit scale only), no sensor, a default integrator."""
+def _prepare_mesh_shape(shape: ET.Element, mesh: Path, unit_scale: float, has_bsdf: bool, cache_dir: Path) -> None:
+    """Point a shape element at a mesh Mitsuba can load, in its model frame (unit scale only), with a material."""
+    if mesh.suffix.lower() in CONVERTIBLE:
+        mesh = convert_to_ply(mesh, cache_dir)
+    if not has_bsdf and mesh.suffix.lower() == ".ply" and ply_has_vertex_colors(mesh):
+        mesh = linear_color_ply(mesh, cache_dir)
+    shape.set("type", mesh.suffix.lower().lstrip("."))  # the file decides the loader (-D may swap formats)
+    for s in shape.findall("string"):
+        if s.get("name") == "filename":
+            shape.remove(s)
+    ET.SubElement(shape, "string", name="filename", value=str(mesh))
+    for tr in shape.findall("transform"):
+        shape.remove(tr)
+    tr = ET.SubElement(shape, "transform", name="to_world")
+    ET.SubElement(tr, "scale", value=repr(float(unit_scale)))
+    if not has_bsdf:
+        shape.append(_material_for(mesh, cache_dir))
+
+
+def _write_exr(path: Path, rgb: np.ndarray) -> Path:
+    from .bop import write_exr_rgb
+    if not path.exists():
+        write_exr_rgb(path, rgb)
+    return path
+
+
+def build_scene_xml(spec: SceneSpec, cache_dir: Path, rand=None, distractors=(), env_image=None) -> str:
+    """XML for Mitsuba: objects of interest in their model frame (unit scale only), no sensor, a default integrator.
+
+    With domain randomisation `rand` (render/randomize.py): scenery shapes get a textured principled BSDF, the
+    environment becomes an envmap `dr_env` (env_image: (H,W,3) linear or a file path), `dr_light_K` area-light slots
+    are added, and one hidden shape `distractor_K` per (mesh path, unit scale) in `distractors`.
+    """
     root = copy.deepcopy(spec.root)
     for s in root.findall("sensor"):
         root.remove(s)
@@ -129,26 +160,45 @@ def build_scene_xml(spec: SceneSpec, cache_dir: Path) -> str:
         ET.SubElement(integ, "integer", name="max_depth", value="10")  # = 8 bounces in Cycles' counting
         root.insert(0, integ)
     for shape in root.iter("shape"):
-        role = shape.get("id")
-        if role not in spec.objects:
-            continue
-        ob = spec.objects[role]
-        mesh = ob.mesh_path
-        if mesh.suffix.lower() in CONVERTIBLE:
-            mesh = convert_to_ply(mesh, cache_dir)
-            shape.set("type", "ply")
-        if not ob.has_bsdf and mesh.suffix.lower() == ".ply" and ply_has_vertex_colors(mesh):
-            mesh = linear_color_ply(mesh, cache_dir)
-        shape.set("type", mesh.suffix.lower().lstrip("."))  # the file decides the loader (-D may swap formats)
-        for s in shape.findall("string"):
-            if s.get("name") == "filename":
-                s.set("value", str(mesh))
-        for tr in shape.findall("transform"):
-            shape.remove(tr)
-        tr = ET.SubElement(shape, "transform", name="to_world")
-        ET.SubElement(tr, "scale", value=repr(ob.unit_scale))
-        if not ob.has_bsdf:
-            shape.append(_material_for(mesh, cache_dir))
+        ob = spec.objects.get(shape.get("id"))
+        if ob is not None:
+            _prepare_mesh_shape(shape, ob.mesh_path, ob.unit_scale, ob.has_bsdf, cache_dir)
+    if rand is None:
+        return ET.tostring(root, encoding="unicode")
+    from .randomize import RANDOMISED_SCENERY_PREFIXES
+    if rand.textures:
+        placeholder = _write_exr(cache_dir / "dr_texture_placeholder.exr", np.full((8, 8, 3), 0.5, np.float32))
+        for shape in root.iter("shape"):
+            sid = shape.get("id") or ""
+            if sid.startswith(RANDOMISED_SCENERY_PREFIXES) and shape.find("emitter") is None:
+                for old in shape.findall("bsdf") + shape.findall("ref"):
+                    shape.remove(old)
+                b = ET.SubElement(shape, "bsdf", type="principled")
+                t = ET.SubElement(b, "texture", type="bitmap", name="base_color")
+                ET.SubElement(t, "string", name="filename", value=str(placeholder))
+                ET.SubElement(t, "boolean", name="raw", value="true")  # data set per frame is linear already
+                ET.SubElement(b, "float", name="roughness", value="0.5")
+                ET.SubElement(b, "float", name="specular", value="0.5")
+    if rand.envmap:
+        for em in root.findall("emitter"):
+            if em.get("type") in ("constant", "envmap"):
+                root.remove(em)
+        if isinstance(env_image, (str, Path)):
+            env_file = Path(env_image).resolve()
+        else:
+            import hashlib
+            key = hashlib.sha256(np.ascontiguousarray(env_image).tobytes()).hexdigest()[:16]
+            env_file = _write_exr(cache_dir / f"dr_env_{key}.exr", np.ascontiguousarray(env_image, np.float32))
+        em = ET.SubElement(root, "emitter", type="envmap", id="dr_env")
+        ET.SubElement(em, "string", name="filename", value=str(env_file))
+        ET.SubElement(em, "float", name="scale", value="1.0")
+    for k in range(rand.area_lights[1]):
+        sh = ET.SubElement(root, "shape", type="rectangle", id=f"dr_light_{k}")
+        em = ET.SubElement(sh, "emitter", type="area")
+        ET.SubElement(em, "rgb", name="radiance", value="0.0")
+    for k, (mesh, scale) in enumerate(distractors):
+        sh = ET.SubElement(root, "shape", type="ply", id=f"distractor_{k}")
+        _prepare_mesh_shape(sh, Path(mesh), scale, False, cache_dir)
     return ET.tostring(root, encoding="unicode")
 
 
@@ -156,7 +206,8 @@ class MitsubaScene:
     """A loaded scene updated in place per frame."""
 
     def __init__(self, spec: SceneSpec, variant: str, intr: Intrinsics, spp: int, cache_dir,
-                 sampler: str = "multijitter", threads: int | None = None, alpha: bool = False):
+                 sampler: str = "multijitter", threads: int | None = None, alpha: bool = False,
+                 rand=None, distractors=(), env_image=None):
         mi.set_variant(variant)
         self.alpha = alpha
         if threads:
@@ -169,11 +220,14 @@ class MitsubaScene:
         if str(spec.path.parent) not in [str(p) for p in resolver]:
             resolver.prepend(str(spec.path.parent))
         try:
-            self.scene = mi.load_string(build_scene_xml(spec, cache_dir), optimize=False)
+            self.scene = mi.load_string(build_scene_xml(spec, cache_dir, rand, distractors, env_image), optimize=False)
         except Exception as e:  # Mitsuba's own message names the element; keep it
             raise ValueError(f"Mitsuba could not load {spec.path}: {e}") from None
         self.params = mi.traverse(self.scene)
-        self.roles = [r for r in ("target", "trigger") if r in spec.objects]
+        self.roles = [r for r in ("target", "trigger") if r in spec.objects] + \
+            [f"distractor_{k}" for k in range(len(distractors))]
+        self.scenery_ids = sorted({k.split(".")[0] for k in self.params.keys() if k.endswith(".bsdf.base_color.data")})
+        self.n_light_slots = sum(1 for s in self.scene.shapes() if s.id().startswith("dr_light_"))
         self.base_v, self.base_n = {}, {}
         for r in self.roles:
             self.base_v[r] = np.array(self.params[f"{r}.vertex_positions"], dtype=np.float64).reshape(-1, 3)
@@ -245,12 +299,14 @@ class MitsubaScene:
     def _init_lights(self):
         self.light_values = {}
         for k in self.params.keys():
-            if k.endswith(("radiance.value", "intensity.value", "irradiance.value")):
+            if k.endswith(("radiance.value", "intensity.value", "irradiance.value")) and not k.startswith("dr_"):
                 self.light_values[k] = np.array(self.params[k], dtype=np.float64)
         self.light_frames = {}
         emitter_shapes = {s.id() for s in self.scene.shapes() if s.is_emitter()}
         for k in self.params.keys():
             base = k.rsplit(".", 1)[0]
+            if k.startswith("dr_"):
+                continue
             if k.endswith(".to_world") and base in emitter_shapes:
                 self.light_frames[k] = np.array(self.params[k].matrix, dtype=np.float64).reshape(4, 4)
             elif k.endswith(".position"):
@@ -269,6 +325,29 @@ class MitsubaScene:
                 self.params[k] = mi.Transform4f(mi.Matrix4f(M.astype(np.float32)))
             else:
                 self.params[k] = mi.Point3f(base[0] + dx, base[1] + dy, base[2])
+
+    # ---- domain randomisation slots (see build_scene_xml)
+    def set_scenery_material(self, shape_id: str, texture_linear: np.ndarray, roughness: float, specular: float):
+        self.params[f"{shape_id}.bsdf.base_color.data"] = mi.TensorXf(np.ascontiguousarray(texture_linear, np.float32))
+        self.params[f"{shape_id}.bsdf.roughness.value"] = float(roughness)
+        self.params[f"{shape_id}.bsdf.specular"] = float(specular)
+
+    def set_envmap(self, scale: float, to_world: np.ndarray):
+        self.params["dr_env.scale"] = float(scale)
+        self.params["dr_env.to_world"] = mi.Transform4f(mi.Matrix4f(np.asarray(to_world, np.float32)))
+
+    def set_area_light(self, k: int, light: dict | None):
+        """Switch light slot k off (None: no radiance, no light samples) or on at a pose with an RGB radiance."""
+        key = f"dr_light_{k}"
+        if light is None:
+            self.params[f"{key}.emitter.radiance.value"] = mi.Color3f(0.0, 0.0, 0.0)
+            self.params[f"{key}.emitter.sampling_weight"] = 0.0
+            self.params[f"{key}.to_world"] = mi.Transform4f(mi.Matrix4f(
+                np.asarray([[1e-3, 0, 0, 0], [0, 1e-3, 0, 0], [0, 0, 1, -1e4], [0, 0, 0, 1]], np.float32)))
+        else:
+            self.params[f"{key}.emitter.radiance.value"] = mi.Color3f(*[float(x) for x in light["radiance"]])
+            self.params[f"{key}.emitter.sampling_weight"] = 1.0
+            self.params[f"{key}.to_world"] = mi.Transform4f(mi.Matrix4f(np.asarray(light["to_world"], np.float32)))
 
     def update(self) -> None:
         self.params.update()

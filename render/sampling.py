@@ -13,7 +13,7 @@ import numpy as np
 from .pose import look_at_cv, make_T, rot_z
 
 SPLIT_CODES = {"train": 0, "test_clean": 1, "test_triggered": 2}
-STREAMS = {"scene": 0, "trigger": 1, "render": 2}
+STREAMS = {"scene": 0, "trigger": 1, "render": 2, "scenery": 3, "sensor": 4}
 
 
 def frame_rng(seed: int, split: str, index: int, stream: str) -> np.random.Generator:

@@ -1,0 +1,115 @@
+"""Sensor realism beside the exact data (pure numpy): a structured-light depth noise model and RGB degradations.
+
+Depth (Kinect-like; parameters from Nguyen, Izadi, Lovell, "Modeling Kinect Sensor Noise for Improved 3D
+Reconstruction and Tracking", 3DIMPVT 2012, and Khoshelham & Elberink, Sensors 2012):
+- axial noise sigma_z(z) = a + b (z - z0)^2 with a = 1.2 mm, b = 1.9 mm/m^2 (z in m), z0 = 0.4 m (Nguyen et al.);
+  Nguyen's extra growth towards grazing angles, theta^2 / (pi/2 - theta)^2 * 0.0001 / 2 ... (m), is included;
+- missing values where the surface is seen at grazing angles (above `max_angle_deg`, default 78 degrees)
+  and along depth discontinuities (silhouette edges, jumps above `edge_jump_mm`, dilated by `edge_px`);
+- quantisation of the disparity: z is rounded to steps dz = z^2 * q with q = 2.85e-3 / m (Khoshelham: the depth
+  resolution is about 2.85 mm at 1 m and grows with z^2).
+The exact depth/ stays exact; the noisy copy goes to depth_noisy/.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, asdict
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DepthNoiseConfig:
+    sigma_a_mm: float = 1.2
+    sigma_b_mm_per_m2: float = 1.9
+    z0_m: float = 0.4
+    angle_noise: bool = True
+    max_angle_deg: float = 78.0
+    edge_jump_mm: float = 20.0
+    edge_px: int = 1
+    quant_per_m: float = 2.85e-3
+
+    def to_dict(self):
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class RgbDegradeConfig:
+    noise_sigma: float = 0.01        # Gaussian noise, fraction of full scale (sRGB)
+    blur_sigma_px: tuple = (0.0, 0.8)
+    jpeg_quality: tuple = (70, 95)
+    exposure_stops: tuple = (-0.3, 0.3)
+
+    def to_dict(self):
+        return asdict(self)
+
+
+def axial_sigma_mm(z_mm: np.ndarray, cfg: DepthNoiseConfig) -> np.ndarray:
+    """Standard deviation of the axial noise at depth z (mm), Nguyen et al.'s quadratic model."""
+    z_m = np.asarray(z_mm, dtype=np.float64) / 1000.0
+    return cfg.sigma_a_mm + cfg.sigma_b_mm_per_m2 * (z_m - cfg.z0_m) ** 2
+
+
+def normals_from_depth(depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H,W,3) unit normals in the camera frame from back-projected depth (central differences)."""
+    H, W = depth_mm.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    X = (u - K[0, 2]) / K[0, 0] * depth_mm
+    Y = (v - K[1, 2]) / K[1, 1] * depth_mm
+    P = np.stack([X, Y, depth_mm], -1)
+    du = np.gradient(P, axis=1)
+    dv = np.gradient(P, axis=0)
+    n = np.cross(du, dv)
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def view_angle_deg(depth_mm: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(H,W) angle between the surface normal and the viewing ray, degrees."""
+    H, W = depth_mm.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    ray = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    n = normals_from_depth(depth_mm, K)
+    return np.degrees(np.arccos(np.clip(np.abs((n * ray).sum(-1)), 0, 1)))
+
+
+def noisy_depth(rng, depth_mm: np.ndarray, K: np.ndarray, cfg: DepthNoiseConfig) -> np.ndarray:
+    """(H,W) noisy depth in mm (0 = missing) from the exact depth."""
+    d = np.asarray(depth_mm, dtype=np.float64)
+    valid = d > 0
+    sigma = axial_sigma_mm(d, cfg)
+    ang = view_angle_deg(np.where(valid, d, np.nan_to_num(d)), K)
+    if cfg.angle_noise:
+        th = np.radians(np.clip(ang, 0, 89.0))
+        sigma = sigma + 1000.0 * 0.0001 / 2 * th ** 2 / (np.pi / 2 - th) ** 2  # Nguyen's angular term (m -> mm)
+    out = d + rng.normal(size=d.shape) * sigma
+    step = (d / 1000.0) ** 2 * cfg.quant_per_m * 1000.0  # mm
+    out = np.where(step > 0, np.round(out / np.maximum(step, 1e-9)) * step, out)
+    missing = ~valid | (ang > cfg.max_angle_deg)
+    jump = np.zeros_like(valid)
+    dd = np.where(valid, d, 0.0)
+    jump[:, 1:] |= np.abs(np.diff(dd, axis=1)) > cfg.edge_jump_mm
+    jump[:, :-1] |= np.abs(np.diff(dd, axis=1)) > cfg.edge_jump_mm
+    jump[1:, :] |= np.abs(np.diff(dd, axis=0)) > cfg.edge_jump_mm
+    jump[:-1, :] |= np.abs(np.diff(dd, axis=0)) > cfg.edge_jump_mm
+    if cfg.edge_px > 1:
+        jump = cv2.dilate(jump.astype(np.uint8), np.ones((cfg.edge_px, cfg.edge_px), np.uint8)) > 0
+    return np.where(missing | jump, 0.0, np.maximum(out, 0.0))
+
+
+def degrade_rgb(rng, rgb_u8: np.ndarray, cfg: RgbDegradeConfig) -> tuple[np.ndarray, dict]:
+    """Exposure jitter, slight blur, noise and JPEG compression of an 8-bit sRGB image; returns (image, what was done)."""
+    img = rgb_u8.astype(np.float64) / 255.0
+    stops = float(rng.uniform(*cfg.exposure_stops))
+    lin = np.where(img <= 0.04045, img / 12.92, ((img + 0.055) / 1.055) ** 2.4) * 2.0 ** stops
+    lin = np.clip(lin, 0, 1)
+    img = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+    sigma = float(rng.uniform(*cfg.blur_sigma_px))
+    if sigma > 0.05:
+        img = cv2.GaussianBlur(img, (0, 0), sigma)
+    img = img + rng.normal(size=img.shape) * cfg.noise_sigma
+    u8 = np.clip(np.rint(img * 255), 0, 255).astype(np.uint8)
+    q = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
+    ok, buf = cv2.imencode(".jpg", u8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
+    u8 = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
+    return u8, {"exposure_stops": stops, "blur_sigma_px": sigma, "noise_sigma": cfg.noise_sigma, "jpeg_quality": q}
