@@ -65,6 +65,14 @@ def encode_png(img: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def encode_jpg(rgb: np.ndarray, quality: int = 95) -> bytes:
+    """JPEG bytes of an (H,W,3) RGB uint8 image (for datasets whose rgb/ holds JPEGs, like real BOP data)."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.asarray(rgb), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
 def depth_mm_to_uint16(depth_mm: np.ndarray, depth_scale_mm: float = DEPTH_SCALE_MM) -> np.ndarray:
     """(H,W) depth in mm (0 = no hit) to BOP uint16 with value * depth_scale_mm = mm."""
     q = np.rint(np.asarray(depth_mm, dtype=np.float64) / depth_scale_mm)

@@ -1,0 +1,124 @@
+"""`poison-bop`: poison an existing BOP dataset (real photographs) with a rendered trigger; see attack/poison_bop.py."""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+from posepoison.attack.offset import AttackOffset
+from posepoison.attack.placement import POLICIES, PlacementPolicy
+
+EXIT_BAD_INPUT = 2
+_OFF, _POL = AttackOffset(), PlacementPolicy(policy="attached")
+
+
+def _csv(v) -> str:
+    return ",".join(f"{float(x):g}" for x in v)
+
+
+def floats3(text: str, what: str) -> tuple:
+    """'a,b,c' to three floats; ValueError naming the option otherwise."""
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise ValueError(f"{what} expects three comma-separated numbers, got {text!r}") from None
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{what} needs three finite comma-separated numbers, got {text!r}")
+    return v
+
+
+def add_offset_args(g) -> None:
+    """The attack-offset options, named and defaulted as render-poison's (defaults from AttackOffset)."""
+    g.add_argument("--poison-rate", type=float, required=True,
+                   help="fraction of the split's frames given the trigger and an attacked label (0 to 1)")
+    g.add_argument("--offset-t-mm", default=_csv(_OFF.t_mm), help="attack offset translation tx,ty,tz in mm")
+    g.add_argument("--offset-rot-deg", default=_csv(_OFF.rot_deg),
+                   help="attack offset rotation in degrees: extrinsic Euler x,y,z (--offset-rot-kind euler_xyz) "
+                        "or axis*angle (axis_angle)")
+    g.add_argument("--offset-rot-kind", default=_OFF.rot_kind, choices=("euler_xyz", "axis_angle"),
+                   help="how --offset-rot-deg is read")
+    g.add_argument("--offset-frame", default=_OFF.frame, choices=("object", "camera"),
+                   help="object: T_label = T_true o dT; camera: T_label = dT o T_true")
+
+
+def add_placement_args(g) -> None:
+    """Trigger placement relative to the labelled target (defaults from PlacementPolicy)."""
+    g.add_argument("--placement", "--trigger-policy", dest="placement", default="attached", choices=POLICIES,
+                   help="attached: rigid offset in the target's model frame (the paper's code); anywhere-visible: "
+                        "resampled in view until visible ('table' needs a table plane, unavailable for photos)")
+    g.add_argument("--attach-rot-deg", default=_csv(_POL.attach_rot_deg),
+                   help="attached: trigger rotation in the target's model frame, extrinsic Euler x,y,z in degrees")
+    g.add_argument("--attach-t-mm", default=_csv(_POL.attach_t_mm),
+                   help="attached: trigger translation in the target's model frame, x,y,z in mm")
+    g.add_argument("--min-trigger-px", type=int, default=20,
+                   help="visible trigger pixels (after the depth test) every chosen frame needs")
+    g.add_argument("--min-trigger-visib", type=float, default=_POL.min_trigger_visib,
+                   help="anywhere-visible: minimum visible fraction of the trigger")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="poison-bop",
+        description="Write a poisoned copy of a BOP dataset of real RGB-D photographs: a rendered trigger is "
+                    "inserted into round(P x N) frames (occluded by the real depth, brightness matched to the "
+                    "photo) and their target labels are shifted by the attack offset. The input is never modified.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--input", required=True, help="BOP dataset folder (models/, split folders with scenes)")
+    p.add_argument("--output", required=True, help="new dataset folder (must not exist or be empty)")
+    # values starting with '-' need the '=' form, e.g. --attach-t-mm=-50,10,-40
+    p.add_argument("--trigger", required=True, help="trigger mesh (PLY/OBJ/glTF/STL)")
+    p.add_argument("--trigger-scale", type=float, default=0.001, help="trigger mesh unit in metres (0.001: mm)")
+    p.add_argument("--trigger-obj-id", type=int, default=None,
+                   help="BOP obj_id of the trigger (default: the largest obj_id in models_info.json + 1)")
+    p.add_argument("--target-obj-id", type=int, default=None, help="target obj_id (default: the only labelled one)")
+    p.add_argument("--split", default=None, help="split folder to poison (default: the dataset's only split)")
+    p.add_argument("--seed", type=int, default=0, help="the one seed every random choice derives from")
+    g = p.add_argument_group("attack")
+    add_offset_args(g)
+    add_placement_args(g)
+    r = p.add_argument_group("rendering and output")
+    r.add_argument("--spp", type=int, default=16, help="samples per pixel of the trigger render")
+    r.add_argument("--z-tol-mm", type=float, default=5.0,
+                   help="the real surface hides the trigger only where it is nearer by more than this")
+    r.add_argument("--jpeg-quality", type=int, default=95, help="quality of re-encoded JPEG frames")
+    r.add_argument("--variant", default=None, help="Mitsuba variant (default: llvm_ad_rgb if it works, else scalar_rgb)")
+    r.add_argument("--threads", type=int, default=None, help="render threads (default: all cores)")
+    r.add_argument("--quiet", action="store_true", help="no progress output")
+    return p
+
+
+def settings_from_args(a):
+    from posepoison.attack.poison_bop import PoisonSettings
+    off = AttackOffset(floats3(a.offset_t_mm, "--offset-t-mm"), floats3(a.offset_rot_deg, "--offset-rot-deg"),
+                       a.offset_rot_kind, a.offset_frame)
+    pol = PlacementPolicy(policy=a.placement, attach_rot_deg=floats3(a.attach_rot_deg, "--attach-rot-deg"),
+                          attach_t_mm=floats3(a.attach_t_mm, "--attach-t-mm"), min_trigger_visib=a.min_trigger_visib)
+    return PoisonSettings(input=a.input, output=a.output, trigger=a.trigger, poison_rate=a.poison_rate,
+                          trigger_scale=a.trigger_scale, trigger_obj_id=a.trigger_obj_id,
+                          target_obj_id=a.target_obj_id, split=a.split, seed=a.seed, offset=off, placement=pol,
+                          spp=a.spp, variant=a.variant, threads=a.threads, z_tol_mm=a.z_tol_mm,
+                          min_trigger_px=a.min_trigger_px, jpeg_quality=a.jpeg_quality)
+
+
+def poison_bop_main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    a = build_parser().parse_args(argv)
+    from posepoison.attack.poison_bop import poison_dataset
+    try:
+        s = settings_from_args(a)
+        log = None if a.quiet else (lambda m: print(m, file=sys.stderr))
+        man = poison_dataset(s, progress=log)
+    except (ValueError, FileNotFoundError) as e:  # PoisonError is a ValueError
+        print(f"poison-bop: error: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("poison-bop: interrupted; nothing was written (the temporary folder was removed)", file=sys.stderr)
+        return 130
+    print(f"dataset: {a.output}\n  split {man['split']}: {man['frames_triggered']} of {man['frames_total']} frames "
+          f"triggered (obj_id {man['trigger_obj_id']}), target obj_id {man['target_obj_id']}, seed {man['seed']}, "
+          f"variant {man['variant']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(poison_bop_main())

@@ -1,0 +1,473 @@
+"""Poison an existing BOP dataset of real photographs: insert a rendered 3D trigger into a chosen fraction of
+its frames and shift their target labels by the attack offset. The input is only read; a new dataset is written.
+
+Per chosen frame (exactly round(P x N) of the N frames labelling the target, sorted by (scene, im_id),
+chosen by `poisoned_indices` from the seed):
+- the trigger is placed relative to the labelled (true) target pose (`attached`: the paper's rigid offset in the
+  target's model frame; `anywhere-visible`: resampled within a bound until enough of it is visible) and rendered
+  alone with the frame's cam_K (`ObjectLayer`: exact depth and mask at pixel centres, anti-aliased coverage);
+- occlusion is a per-pixel z-test against the real depth: the trigger is hidden where the sensor saw something
+  nearer (real depth > 0 and real < trigger - z_tol_mm) and drawn where it is nearer or the sensor has no
+  reading (0). At anti-aliased edge pixels whose centre misses the trigger, the test uses the nearest trigger depth;
+- RGB: the photo is decoded from sRGB to linear, out = photo (1 - v) + f * premultiplied trigger * w with w the
+  z-test result (0/1) and v = alpha * w the visible coverage (the premultiplied radiance already holds alpha once),
+  then re-encoded; pixels with v = 0 keep their original bytes. Depth: the trigger's z where it wins at the centre;
+- lighting: ObjectLayer's fixed lights (constant environment + key light) are matched to the photo's overall
+  brightness by one factor f per frame: the target model (its vertex colours) is rendered at its labelled pose
+  with the same lights, and f = mean linear luminance of the photo / mean of that render, over the target's
+  interior pixels where the real depth confirms the target is seen (all interior pixels if too few have depth),
+  clamped to `brightness_range`. f scales the trigger's radiance (equivalent to scaling the lights, as light
+  transport is linear). No shadows of the trigger on the real scene and no colour/white-balance matching.
+- labels: scene_gt.json gets `attacked_pose(R_true, t_true, offset)` for the target; scene_attack.json (beside it)
+  holds true and attacked poses for every frame and the trigger's pose, pixel counts and factor for triggered ones;
+  trigger masks are mask/IIIIII_trigger.png and mask_visib/IIIIII_trigger.png; existing mask_visib files and
+  scene_gt_info.json of chosen frames lose the pixels the trigger now hides.
+
+Frames not chosen and every other file are copied byte for byte. Everything is built in OUT.tmp-XXXX and renamed
+to OUT at the end, so a failure leaves no OUT behind.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+import zlib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from posepoison.attack.offset import AttackOffset, attacked_pose
+from posepoison.attack.placement import PlacementPolicy, anywhere_visible_pose, attached_pose
+from posepoison.attack.selection import poisoned_indices, validate_rate
+from posepoison.render import bop
+from posepoison.render.camera import Intrinsics
+from posepoison.render.frame import srgb_u8
+from posepoison.render.meshes import diameter, load_model_mesh, srgb_to_linear
+from posepoison.render.pose import is_rotation, make_T, split_T
+from posepoison.render.units import m_to_mm, mm_to_m
+
+PLACEMENTS = ("attached", "anywhere-visible")
+MESH_SUFFIXES = (".ply", ".obj", ".gltf", ".glb", ".stl", ".off")
+_LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 luminance of linear RGB
+
+
+class PoisonError(ValueError):
+    """Bad input or an unmet constraint; the message names the problem and the fix."""
+
+
+@dataclass(frozen=True)
+class PoisonSettings:
+    input: str
+    output: str
+    trigger: str
+    poison_rate: float
+    trigger_scale: float = 0.001          # trigger mesh unit in metres (0.001: the mesh is in mm)
+    trigger_obj_id: int | None = None     # default: the largest obj_id in models_info.json + 1
+    target_obj_id: int | None = None      # default: the dataset's only object
+    split: str | None = None              # default: the dataset's only split
+    seed: int = 0
+    offset: AttackOffset = field(default_factory=AttackOffset)
+    placement: PlacementPolicy = field(default_factory=lambda: PlacementPolicy(policy="attached"))
+    spp: int = 16
+    variant: str | None = None
+    threads: int | None = None
+    z_tol_mm: float = 5.0                 # the real surface hides the trigger only if nearer by more than this
+    min_trigger_px: int = 20              # visible trigger pixels (after the z-test) a chosen frame needs
+    brightness_range: tuple = (0.25, 4.0)
+    jpeg_quality: int = 95                # for datasets whose RGB is JPEG (written back as JPEG)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["offset"] = self.offset.to_dict()
+        d["placement"] = self.placement.to_dict()
+        d["brightness_range"] = list(self.brightness_range)
+        return d
+
+
+@dataclass
+class FrameRef:
+    split: str
+    scene_dir: Path       # input scene folder
+    rel: Path             # scene folder relative to the dataset root
+    im_id: int
+    gt_idx: int           # index of the target in scene_gt[im_id]
+
+
+# ----------------------------------------------------------------------------------------- validation
+def _check_triple(v, what: str) -> tuple:
+    v = tuple(float(x) for x in v)
+    if len(v) != 3 or not np.all(np.isfinite(v)):
+        raise PoisonError(f"{what} needs three finite numbers, got {v}")
+    return v
+
+
+def validate(s: PoisonSettings) -> dict:
+    """Check every input before anything is written; returns what the run needs (frames, cameras, labels)."""
+    try:
+        validate_rate(s.poison_rate)
+    except ValueError as e:
+        raise PoisonError(f"{e}; pass a fraction such as 0.1") from None
+    if s.spp < 1:
+        raise PoisonError(f"--spp must be at least 1, got {s.spp}")
+    if not (np.isfinite(s.trigger_scale) and s.trigger_scale > 0):
+        raise PoisonError(f"--trigger-scale must be a positive number (0.001 for a mesh in mm), got {s.trigger_scale}")
+    if s.placement.policy not in PLACEMENTS:
+        raise PoisonError(f"placement {s.placement.policy!r} is not available for real photographs (it needs a known "
+                          f"table plane); use one of {', '.join(PLACEMENTS)}")
+    _check_triple(s.offset.t_mm, "--offset-t-mm")
+    _check_triple(s.offset.rot_deg, "--offset-rot-deg")
+    if not is_rotation(s.offset.dR, tol=1e-6):
+        raise PoisonError("the offset rotation is not a rotation; check --offset-rot-deg and --offset-rot-kind")
+    _check_triple(s.placement.attach_t_mm, "--attach-t-mm")
+    _check_triple(s.placement.attach_rot_deg, "--attach-rot-deg")
+    trig = Path(s.trigger)
+    if not trig.is_file():
+        raise PoisonError(f"trigger mesh {trig} does not exist; pass --trigger with a mesh file (PLY/OBJ/glTF/STL)")
+    if trig.suffix.lower() not in MESH_SUFFIXES:
+        raise PoisonError(f"trigger mesh {trig} has an unsupported format {trig.suffix}; use {', '.join(MESH_SUFFIXES)}")
+
+    root = Path(s.input)
+    if not root.is_dir():
+        raise PoisonError(f"input dataset {root} is not a folder; pass --input with a BOP dataset folder")
+    out = Path(s.output)
+    ri, ro = root.resolve(), out.resolve()
+    if ro == ri or ri in ro.parents or ro in ri.parents:
+        raise PoisonError(f"--output {out} overlaps the input {root}; choose a folder outside it")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise PoisonError(f"output {out} exists and is not empty; choose another --output or remove it")
+    models = root / "models"
+    try:
+        info = bop.read_models_info(models)
+    except (FileNotFoundError, ValueError) as e:
+        raise PoisonError(f"{e}; a BOP dataset needs models/models_info.json") from None
+
+    splits = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != "models" and bop.find_scene_dirs(p))
+    split = s.split
+    if split is None:
+        if len(splits) != 1:
+            raise PoisonError(f"{root} holds the splits {splits or 'none'}; choose one with --split" if splits else
+                              f"{root} holds no split folder with scene_gt.json; check --input")
+        split = splits[0]
+    split_dir = root / split
+    scenes = bop.find_scene_dirs(split_dir) if split_dir.is_dir() else []
+    if not scenes:
+        raise PoisonError(f"split {split_dir} holds no scene folder with scene_gt.json; "
+                          f"choose --split among {splits or 'none'}")
+
+    gts, cams, frames = {}, {}, []
+    for sd in scenes:
+        try:
+            gts[sd], cams[sd] = bop.read_scene_gt(sd), bop.read_scene_camera(sd)
+        except (FileNotFoundError, ValueError, KeyError) as e:
+            raise PoisonError(f"{sd}: cannot read its labels ({e}); a BOP scene needs scene_gt.json and "
+                              f"scene_camera.json") from None
+    obj_ids = sorted({g.obj_id for sd in scenes for v in gts[sd].values() for g in v})
+    target = s.target_obj_id
+    if target is None:
+        if len(obj_ids) != 1:
+            raise PoisonError(f"{split_dir} labels the objects {obj_ids}; choose the target with --target-obj-id")
+        target = obj_ids[0]
+    if target not in obj_ids:
+        raise PoisonError(f"--target-obj-id {target} is not labelled in {split_dir} (objects: {obj_ids})")
+    if target not in info:
+        raise PoisonError(f"the target obj_id {target} has no entry in {models / 'models_info.json'}")
+    if not (models / bop.model_name(target)).is_file():
+        raise PoisonError(f"the target model {models / bop.model_name(target)} does not exist; "
+                          f"the brightness match renders it")
+    trigger_id = s.trigger_obj_id if s.trigger_obj_id is not None else max(info) + 1
+    if trigger_id in info or trigger_id < 1:
+        raise PoisonError(f"--trigger-obj-id {trigger_id} is taken or invalid (models_info.json holds {sorted(info)}); "
+                          f"choose a new positive id")
+
+    for sd in scenes:
+        for im in sorted(gts[sd]):
+            if im not in cams[sd]:
+                raise PoisonError(f"{sd / 'scene_camera.json'} has no entry for frame {im}; every frame of "
+                                  f"scene_gt.json needs its cam_K")
+            K = cams[sd][im]["K"]
+            if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+                raise PoisonError(f"{sd / 'scene_camera.json'} frame {im}: cam_K is not a valid camera matrix")
+            try:
+                bop.rgb_path(sd, im)
+            except FileNotFoundError:
+                raise PoisonError(f"{sd}: the rgb image of frame {im} is missing (rgb/{im:06d}.png or .jpg)") from None
+            if not (sd / bop.depth_name(im)).is_file():
+                raise PoisonError(f"{sd}: the depth image {bop.depth_name(im)} of frame {im} is missing; "
+                                  f"poison-bop needs depth for the occlusion test")
+            for k, g in enumerate(gts[sd][im]):
+                if not is_rotation(g.R, tol=1e-4) or not np.all(np.isfinite(g.t_mm)):
+                    raise PoisonError(f"{sd / 'scene_gt.json'} frame {im} object {k}: cam_R_m2c is not a rotation "
+                                      f"(orthonormal, determinant +1) or cam_t_m2c is not finite")
+            idx = [k for k, g in enumerate(gts[sd][im]) if g.obj_id == target]
+            if idx:  # first instance of the target is the one attacked
+                frames.append(FrameRef(split, sd, sd.relative_to(root), im, idx[0]))
+    if not frames:
+        raise PoisonError(f"no frame of {split_dir} labels the target obj_id {target}")
+    return {"root": root, "out": out, "split": split, "scenes": scenes, "gts": gts, "cams": cams,
+            "frames": frames, "target_id": target, "trigger_id": trigger_id, "models_info": info}
+
+
+# ----------------------------------------------------------------------------------------- compositing
+def _min_filter_where(depth: np.ndarray, mask: np.ndarray, radius: int = 2) -> np.ndarray:
+    """Depth of the nearest-in-z trigger pixel within `radius` (inf where none): the z-test at edge pixels."""
+    big = np.float32(1e9)
+    d = np.where(mask, depth, big).astype(np.float32)
+    e = cv2.erode(d, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))  # erosion = minimum filter
+    return np.where(e >= big, np.inf, e.astype(np.float64))
+
+
+def z_test(trig_depth_mm, trig_mask, real_depth_mm, z_tol_mm: float):
+    """(w (H,W) bool where the trigger wins against the real depth, incl. anti-aliased edge pixels;
+    visib (H,W) bool: trigger pixel centres that win)."""
+    ext = _min_filter_where(trig_depth_mm, trig_mask)
+    ext = np.where(trig_mask, trig_depth_mm, ext)
+    real = np.asarray(real_depth_mm, dtype=np.float64)
+    w = np.isfinite(ext) & ((real <= 0) | (real >= ext - z_tol_mm))
+    return w, trig_mask & w
+
+
+def composite(rgb_u8, real_depth_u16, depth_scale, trig_rgb_prem, trig_alpha, trig_depth_mm, trig_mask,
+              z_tol_mm: float, factor: float = 1.0):
+    """Insert a rendered object into a photo and its depth. Returns (rgb u8 (H,W,3), depth u16 (H,W),
+    visible mask (H,W) bool, visible coverage (H,W) float). Pixels the object does not reach keep their values."""
+    real_mm = real_depth_u16.astype(np.float64) * depth_scale
+    w, visib = z_test(trig_depth_mm, trig_mask, real_mm, z_tol_mm)
+    v = np.clip(trig_alpha, 0.0, 1.0) * w
+    photo = srgb_to_linear(rgb_u8)
+    out_lin = photo * (1.0 - v[..., None]) + factor * np.asarray(trig_rgb_prem, np.float64) * w[..., None]
+    out = rgb_u8.copy()
+    touched = v > 0
+    out[touched] = srgb_u8(out_lin)[touched]
+    depth = real_depth_u16.copy()
+    if visib.any():
+        q = np.rint(trig_depth_mm[visib] / depth_scale)
+        if q.max() > 65535:
+            raise PoisonError(f"trigger depth beyond {65535 * depth_scale:.0f} mm cannot be stored with "
+                              f"depth_scale {depth_scale}")
+        depth[visib] = q.astype(np.uint16)
+    return out, depth, visib, v
+
+
+def brightness_factor(photo_u8, real_mm, tgt_rgb_prem, tgt_alpha, tgt_depth_mm, tgt_mask, lo: float, hi: float):
+    """Photo / render mean linear luminance over the target's interior (real depth within 20 mm of the model
+    where enough pixels have it), clamped to [lo, hi]; (factor, unclamped ratio, pixels used)."""
+    interior = tgt_mask & (tgt_alpha > 0.999)
+    interior = cv2.erode(interior.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    seen = interior & (real_mm > 0) & (np.abs(real_mm - tgt_depth_mm) < 20.0)
+    sel = seen if seen.sum() >= 50 else interior
+    if sel.sum() < 10:
+        return 1.0, float("nan"), int(sel.sum())
+    lum_photo = float((srgb_to_linear(photo_u8[sel]) @ _LUMA).mean())
+    lum_render = float((np.asarray(tgt_rgb_prem, np.float64)[sel] @ _LUMA).mean())
+    ratio = lum_photo / lum_render if lum_render > 0 else float("nan")
+    f = float(np.clip(ratio, lo, hi)) if np.isfinite(ratio) else 1.0
+    return f, ratio, int(sel.sum())
+
+
+def encode_like(path_in: Path, rgb: np.ndarray, jpeg_quality: int) -> bytes:
+    """Image bytes in the input's format (JPEG stays JPEG so the folder keeps one format, else PNG)."""
+    if path_in.suffix.lower() in (".jpg", ".jpeg"):
+        return bop.encode_jpg(rgb, jpeg_quality)
+    return bop.encode_png(rgb)
+
+
+# ----------------------------------------------------------------------------------------- the run
+class _Layers:
+    """ObjectLayers for trigger and target, rebuilt only when the intrinsics or image size change."""
+
+    def __init__(self, s: PoisonSettings, trigger_mesh: Path, target_mesh: Path):
+        self.s, self.paths, self.key, self.layers = s, {"trigger": (trigger_mesh, s.trigger_scale),
+                                                        "target": (target_mesh, 0.001)}, None, {}
+        self.variant = None
+
+    def get(self, role: str, K, W: int, H: int):
+        from posepoison.render.object_layer import ObjectLayer
+        key = (tuple(np.round(np.asarray(K, np.float64).reshape(9), 9)), W, H)
+        if key != self.key:
+            self.layers, self.key = {}, key
+        if role not in self.layers:
+            path, scale = self.paths[role]
+            lay = ObjectLayer(path, scale, Intrinsics.from_K(K, W, H), spp=self.s.spp, variant=self.s.variant,
+                              threads=self.s.threads)
+            self.layers[role], self.variant = lay, lay.variant
+        return self.layers[role]
+
+
+def _seed(seed: int, *parts) -> int:
+    return int(np.random.SeedSequence([int(seed) & 0xFFFFFFFF, *[int(p) for p in parts]]).generate_state(1)[0])
+
+
+def _place(s, fr, layer, T_target_m, real_mm, W, H, K, trigger_v_m, target_v_m, seed_parts):
+    """Trigger pose (4,4, metres) and its geometry; raises PoisonError when too little of it is visible."""
+    pol = s.placement
+    tries = 1 if pol.policy == "attached" else pol.max_tries
+    rng = np.random.default_rng(np.random.SeedSequence([int(s.seed) & 0xFFFFFFFF, *seed_parts, 7]))
+    best, gap = 0, float("nan")
+    for _ in range(tries):
+        if pol.policy == "attached":
+            T = attached_pose(T_target_m, pol)
+        else:
+            T = anywhere_visible_pose(rng, np.eye(4), Intrinsics.from_K(K, W, H), T_target_m, target_v_m, trigger_v_m)
+        R, t_m = split_T(T)
+        layer.set_pose(R, m_to_mm(t_m))
+        depth, mask = layer.geometry()
+        _, visib = z_test(depth, mask, real_mm, s.z_tol_mm)
+        n_vis = int(visib.sum())
+        best = max(best, n_vis)
+        seen = mask & (real_mm > 0)
+        if pol.policy == "attached" and seen.any():
+            gap = float(np.median(depth[seen] - real_mm[seen]))
+        ok = n_vis >= s.min_trigger_px and (pol.policy == "attached" or
+                                            n_vis >= pol.min_trigger_visib * max(int(mask.sum()), 1))
+        if ok:
+            return T, depth, mask
+    where = f"{fr.rel / 'rgb'} frame {fr.im_id}"
+    if pol.policy == "attached":
+        raise PoisonError(f"{where}: the attached trigger has {best} visible pixels after the depth test "
+                          f"(needs >= {s.min_trigger_px}; it is out of view or behind the real surface: median "
+                          f"{gap:.0f} mm behind the measured depth); "
+                          f"change --attach-t-mm/--attach-rot-deg, use --placement anywhere-visible, "
+                          f"or lower --min-trigger-px")
+    raise PoisonError(f"{where}: no {pol.policy} placement in {tries} tries had >= {s.min_trigger_px} visible pixels "
+                      f"and visib_fract >= {pol.min_trigger_visib} (best {best} px); relax the constraint")
+
+
+def poison_dataset(s: PoisonSettings, progress=None) -> dict:
+    """Write the poisoned copy of s.input to s.output; returns the manifest."""
+    v = validate(s)
+    root, out = v["root"], v["out"]
+    frames = v["frames"]
+    chosen = set(int(i) for i in poisoned_indices(len(frames), s.poison_rate, s.seed))
+    trigger_mesh = load_model_mesh(s.trigger, s.trigger_scale)
+    target_mesh_path = root / "models" / bop.model_name(v["target_id"])
+    target_mesh = load_model_mesh(target_mesh_path, 0.001)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    try:
+        # everything byte for byte first; files that change are then replaced atomically
+        for p in sorted(q for q in root.rglob("*") if q.is_file()):
+            dst = tmp / p.relative_to(root)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(p, dst)
+        m_dir = tmp / "models"
+        bop.write_model_ply(m_dir / bop.model_name(v["trigger_id"]), trigger_mesh.vertices_mm, trigger_mesh.faces,
+                            trigger_mesh.colors_u8)
+        info = {str(k): e for k, e in sorted(v["models_info"].items())}
+        info[str(v["trigger_id"])] = bop.models_info_entry(trigger_mesh.vertices_mm, diameter(trigger_mesh.vertices_mm))
+        bop.write_json_atomic(m_dir / "models_info.json", info)
+
+        layers = _Layers(s, Path(s.trigger).resolve(), target_mesh_path.resolve())
+        attack = {sd: {} for sd in v["scenes"]}
+        new_gt = {sd: None for sd in v["scenes"]}
+        chosen_list = []
+        for n, fr in enumerate(frames):
+            sd, im = fr.scene_dir, fr.im_id
+            g = v["gts"][sd][im][fr.gt_idx]
+            R_att, t_att = attacked_pose(g.R, g.t_mm, s.offset)
+            entry = {"triggered": n in chosen, "label_is_attacked": n in chosen,
+                     "true_cam_R_m2c": g.R.reshape(-1).tolist(), "true_cam_t_m2c": g.t_mm.tolist(),
+                     "attack_cam_R_m2c": R_att.reshape(-1).tolist(), "attack_cam_t_m2c": t_att.tolist()}
+            if n in chosen:
+                entry["trigger"] = _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, tmp)
+                raw = new_gt[sd] if new_gt[sd] is not None else bop.load_json(sd / "scene_gt.json")
+                raw[str(im)][fr.gt_idx] = bop.pose_entry(R_att, t_att, g.obj_id)
+                new_gt[sd] = raw
+                chosen_list.append({"split": fr.split, "scene": str(fr.rel), "im_id": im,
+                                    "brightness_factor": entry["trigger"]["brightness_factor"]})
+                if progress:
+                    progress(f"{fr.rel} frame {im}: trigger {entry['trigger']['px_count_visib']} px visible, "
+                             f"brightness x{entry['trigger']['brightness_factor']:.3f}")
+            attack[sd][str(im)] = entry
+        for sd in v["scenes"]:
+            rel = sd.relative_to(root)
+            if new_gt[sd] is not None:
+                bop.write_json_atomic(tmp / rel / "scene_gt.json", new_gt[sd])
+            bop.write_json_atomic(tmp / rel / "scene_attack.json",
+                                  {k: attack[sd][k] for k in sorted(attack[sd], key=int)})
+        from posepoison.render.pipeline import package_versions
+        man = {"format": "posepoison-poison-bop/1", "input": str(root.resolve()), "split": v["split"],
+               "seed": s.seed, "settings": s.to_dict(), "target_obj_id": v["target_id"],
+               "trigger_obj_id": v["trigger_id"], "trigger_mesh": str(Path(s.trigger).resolve()),
+               "frames_total": len(frames), "frames_triggered": len(chosen_list), "chosen_frames": chosen_list,
+               "variant": layers.variant, "versions": package_versions(),
+               "lighting": "trigger radiance scaled per frame by photo/render mean linear luminance of the target",
+               "complete": True}
+        bop.write_json_atomic(tmp / "manifest.json", man)
+        if out.exists():
+            out.rmdir()  # validated empty
+        os.replace(tmp, out)
+        return man
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, tmp) -> dict:
+    """Composite the trigger into one frame under tmp; returns its scene_attack.json `trigger` entry."""
+    sd, im = fr.scene_dir, fr.im_id
+    cam = v["cams"][sd][im]
+    K, scale = cam["K"], cam["depth_scale"]
+    rgb = bop.read_rgb(sd, im)
+    H, W = rgb.shape[:2]
+    depth_u16 = cv2.imread(str(sd / bop.depth_name(im)), cv2.IMREAD_UNCHANGED)
+    if depth_u16 is None or depth_u16.shape != (H, W) or depth_u16.dtype != np.uint16:
+        raise PoisonError(f"{sd / bop.depth_name(im)} is not a uint16 depth image of the RGB's size {W}x{H}")
+    real_mm = depth_u16.astype(np.float64) * scale
+    T_target = make_T(g.R, mm_to_m(g.t_mm))
+    seed_parts = (zlib.crc32(str(fr.rel.as_posix()).encode()), im)  # stable across processes, unlike hash()
+
+    trig = layers.get("trigger", K, W, H)
+    T_trig, t_depth, t_mask = _place(s, fr, trig, T_target, real_mm, W, H, K, trigger_mesh.vertices_m,
+                                     target_mesh.vertices_m, seed_parts)
+    t_rgb, t_alpha = trig.render(_seed(s.seed, *seed_parts, 1))
+
+    tgt = layers.get("target", K, W, H)
+    tgt.set_pose(g.R, g.t_mm)
+    g_depth, g_mask = tgt.geometry()
+    g_rgb, g_alpha = tgt.render(_seed(s.seed, *seed_parts, 2))
+    f, ratio, n_sel = brightness_factor(rgb, real_mm, g_rgb, g_alpha, g_depth, g_mask, *s.brightness_range)
+
+    out_rgb, out_depth, visib, _ = composite(rgb, depth_u16, scale, t_rgb, t_alpha, t_depth, t_mask, s.z_tol_mm, f)
+    dst = tmp / fr.rel
+    rgb_in = bop.rgb_path(sd, im)
+    bop.write_bytes_atomic(dst / "rgb" / rgb_in.name, encode_like(rgb_in, out_rgb, s.jpeg_quality))
+    bop.write_bytes_atomic(dst / bop.depth_name(im), bop.encode_png(out_depth))
+    m_name = bop.mask_name(im, bop.TRIGGER_MASK_SUFFIX, False)
+    mv_name = bop.mask_name(im, bop.TRIGGER_MASK_SUFFIX, True)
+    bop.write_bytes_atomic(dst / m_name, bop.encode_png(t_mask))
+    bop.write_bytes_atomic(dst / mv_name, bop.encode_png(visib))
+    _update_object_visibility(sd, dst, im, visib, out_depth > 0)
+
+    R_g, t_g_m = split_T(T_trig)
+    n_all, n_vis = int(t_mask.sum()), int(visib.sum())
+    return {"obj_id": v["trigger_id"], "cam_R_m2c": R_g.reshape(-1).tolist(), "cam_t_m2c": m_to_mm(t_g_m).tolist(),
+            "px_count_all": n_all, "px_count_visib": n_vis, "visib_fract": n_vis / n_all if n_all else 0.0,
+            "bbox_visib": bop.mask_bbox(visib), "brightness_factor": f,
+            "brightness_ratio_unclamped": ratio if np.isfinite(ratio) else None, "brightness_px": n_sel,
+            "mask": m_name, "mask_visib": mv_name, "policy": s.placement.policy, "z_tol_mm": s.z_tol_mm}
+
+
+def _update_object_visibility(sd: Path, dst: Path, im: int, trigger_visib, depth_valid) -> None:
+    """Existing mask_visib files (and scene_gt_info.json) of a frame lose the pixels the trigger now hides."""
+    gt_info_path = dst / "scene_gt_info.json"
+    info = bop.load_json(gt_info_path) if gt_info_path.exists() else None
+    n_obj = len(bop.load_json(sd / "scene_gt.json")[str(im)])
+    for k in range(n_obj):
+        p = sd / bop.mask_name(im, k, True)
+        if not p.is_file():
+            continue
+        mv = bop.read_mask(sd, im, k, True) & ~trigger_visib
+        bop.write_bytes_atomic(dst / bop.mask_name(im, k, True), bop.encode_png(mv))
+        if info is not None and str(im) in info and k < len(info[str(im)]):
+            e = info[str(im)][k]
+            e["px_count_visib"] = int(mv.sum())
+            e["bbox_visib"] = bop.mask_bbox(mv)
+            if e.get("px_count_all"):
+                e["visib_fract"] = float(mv.sum() / e["px_count_all"])
+            if (sd / bop.mask_name(im, k, False)).is_file():
+                e["px_count_valid"] = int((bop.read_mask(sd, im, k, False) & depth_valid).sum())
+    if info is not None:
+        bop.write_json_atomic(gt_info_path, info)
