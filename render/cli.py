@@ -1,4 +1,6 @@
-"""`render-poison`: render a BOP dataset (optionally poisoned) from a scene XML; `render-poison bench` measures speed."""
+"""`render-poison`: render a BOP dataset (optionally poisoned) from a scene XML, on local worker processes or Ray;
+`render-poison verify OUT` checks a dataset rendered in pieces and completes its manifest; `render-poison bench` and
+`bench-batch` measure speed."""
 from __future__ import annotations
 
 import argparse
@@ -23,7 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="render-poison",
         description="Path-trace a Mitsuba scene with a target (and a trigger) into a BOP dataset with exact depth, "
                     "masks and poses; optionally poison a fraction of the training frames. "
-                    "`render-poison bench SCENE.xml` prints speed numbers instead.",
+                    "`render-poison bench SCENE.xml` and `render-poison bench-batch SCENE.xml` print speed numbers instead; "
+                    "`render-poison verify OUT` checks a dataset rendered in pieces (--shard-range/--shard) and "
+                    "merges its manifest.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("scene", help="scene XML (shapes with id 'target', optionally 'trigger' and 'table')")
     p.add_argument("--out", default="out", help="dataset folder (created; an existing one is resumed if the settings match)")
@@ -55,12 +59,61 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--min-visib", type=float, default=0.6, help="resample views where less of the target is visible")
     r.add_argument("--frames-per-shard", type=int, default=1000, help="frames per BOP scene folder")
     r.add_argument("--sampler", default="multijitter", help="Mitsuba sampler (stratified ones reach low noise fastest)")
-    r.add_argument("--threads", type=int, default=None, help="render threads (default: all cores)")
+    r.add_argument("--threads", type=int, default=None,
+                   help="render threads per worker process or Ray task (default: cores // workers, at least 1)")
     r.add_argument("--exr", action="store_true", help="also write linear RGB as EXR beside the PNG")
     r.add_argument("--splits", default=None, help="comma-separated subset of train,test_clean,test_triggered")
     r.add_argument("--no-contact-sheet", action="store_true", help="skip contact_sheet.png")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    d = p.add_argument_group("domain randomisation and sensor realism (all off by default; recorded per frame in "
+                             "scene_scenery.json and in the manifest)")
+    d.add_argument("--textures", action="store_true",
+                   help="random procedural textures, roughness and specular on the table and walls")
+    d.add_argument("--texture-dir", default=None, help="also draw scenery textures from the images in this folder")
+    d.add_argument("--distractor-dir", default=None,
+                   help="folder of meshes to place on the table as distractors (searched recursively)")
+    d.add_argument("--distractors", default="0:0", metavar="MIN:MAX", help="number of distractors per frame")
+    d.add_argument("--annotate-distractors", action="store_true",
+                   help="write distractors into scene_gt.json (own obj_id, models in models/)")
+    d.add_argument("--envmap", default=None, metavar="sky|studio|FILE",
+                   help="environment light: a procedural sky or studio, or an HDR/EXR image; random rotation per frame")
+    d.add_argument("--env-intensity", default="0.5:1.5", metavar="A:B", help="environment intensity range")
+    d.add_argument("--area-lights", default="0:0", metavar="MIN:MAX", help="extra random area lights per frame")
+    d.add_argument("--depth-noise", action="store_true",
+                   help="also write depth_noisy/ (Kinect-like noise, dropouts, quantisation); depth/ stays exact")
+    d.add_argument("--rgb-degrade", action="store_true",
+                   help="degrade rgb/ (exposure, blur, noise, JPEG); off keeps the path-traced image")
+    b = p.add_argument_group("batch generation (none of these change the content: any layout gives the same bytes)")
+    b.add_argument("--workers", type=int, default=1,
+                   help="render processes (spawned; each builds the scene once); 1 renders in this process")
+    b.add_argument("--max-frames-per-worker", type=int, default=500,
+                   help="replace a worker process after this many frames, so memory stays flat")
+    b.add_argument("--backend", default="local", choices=("local", "ray"),
+                   help="local processes, or Ray tasks of whole shards (pip install 'posepoison[ray]')")
+    b.add_argument("--ray-address", default=None,
+                   help="Ray cluster to join (default: $RAY_ADDRESS, else start a local Ray instance)")
+    b.add_argument("--shard-range", default=None, metavar="a:b",
+                   help="render only global shards a..b-1; shards are numbered train first, then test_clean, "
+                        "then test_triggered (one batch-scheduler task per range; `render-poison verify OUT` at the end)")
+    b.add_argument("--shard", default=None, metavar="i/N",
+                   help="render only every N-th global shard starting at i (e.g. $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT)")
+    b.add_argument("--resume", action="store_true",
+                   help="explicitly resume (rerunning the same command always resumes; finished frames are kept)")
     return p
+
+
+def batch_options_from_args(a):
+    from posepoison.render.batch import BatchOptions
+    return BatchOptions(workers=a.workers, threads=a.threads, backend=a.backend, ray_address=a.ray_address,
+                        max_frames_per_worker=a.max_frames_per_worker, shard_range=a.shard_range, shard_mod=a.shard)
+
+
+def _range(text: str, what: str, kind=int) -> tuple:
+    try:
+        lo, hi = (kind(x) for x in text.split(":"))
+    except ValueError:
+        raise ValueError(f"{what} expects MIN:MAX, got {text!r}") from None
+    return lo, hi
 
 
 def settings_from_args(a):
@@ -68,8 +121,10 @@ def settings_from_args(a):
     from posepoison.attack.placement import PlacementPolicy
     from posepoison.render.camera import parse_K_arg, parse_size_arg
     from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.randomize import RandomizationConfig
     from posepoison.render.sampling import PlacementConfig
     from posepoison.render.scene_spec import load_scene_spec, parse_define
+    from posepoison.render.sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 
     defines = dict(parse_define(d) for d in a.defines)
     policy = a.trigger_policy
@@ -86,7 +141,14 @@ def settings_from_args(a):
                                        max_target_hidden=a.max_target_hidden),
         placement=PlacementConfig(min_visib_fract=a.min_visib), frames_per_shard=a.frames_per_shard,
         sampler=a.sampler, threads=a.threads, write_exr=a.exr,
-        splits=tuple(x.strip() for x in a.splits.split(",")) if a.splits else None)
+        splits=tuple(x.strip() for x in a.splits.split(",")) if a.splits else None,
+        randomization=RandomizationConfig(
+            textures=a.textures or bool(a.texture_dir), texture_dir=a.texture_dir, distractor_dir=a.distractor_dir,
+            distractors=_range(a.distractors, "--distractors"), annotate_distractors=a.annotate_distractors,
+            envmap=a.envmap, env_intensity=_range(a.env_intensity, "--env-intensity", float),
+            area_lights=_range(a.area_lights, "--area-lights")),
+        depth_noise=DepthNoiseConfig() if a.depth_noise else None,
+        rgb_degrade=RgbDegradeConfig() if a.rgb_degrade else None)
 
 
 def describe(man: dict, out: Path) -> str:
@@ -111,14 +173,27 @@ def main(argv=None) -> int:
     if argv and argv[0] == "bench":
         from posepoison.render.bench import main as bench_main
         return bench_main(argv[1:])
+    if argv and argv[0] == "bench-batch":
+        from posepoison.render.batch import bench_batch_main
+        return bench_batch_main(argv[1:])
+    if argv and argv[0] == "verify":
+        from posepoison.render.batch import verify_main
+        return verify_main(argv[1:])
     a = build_parser().parse_args(argv)
+    from posepoison.render.batch import WorkerCrashed, run_batch
     from posepoison.render.frame import PlacementError
-    from posepoison.render.pipeline import DatasetConflict, Job, run
+    from posepoison.render.pipeline import DatasetConflict, Job
     from posepoison.render.scene_spec import SceneError
     try:
         job = Job(settings_from_args(a))
-        man = run(job, progress=not a.quiet)
+        man = run_batch(job, batch_options_from_args(a), progress=not a.quiet)
         out = Path(a.out)
+        if not man["complete"]:
+            missing = man["missing_shards"]
+            print(f"{out}: this run's shards are done; {len(missing)} shard(s) of the dataset are not done yet "
+                  f"(other jobs?): {' '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}\n"
+                  f"run `render-poison verify {out}` once every job has finished")
+            return 0
         if not a.no_contact_sheet:
             from posepoison.render.contact_sheet import write_contact_sheet
             sheet = write_contact_sheet(out)
@@ -129,6 +204,10 @@ def main(argv=None) -> int:
     except (SceneError, ValueError, FileNotFoundError, DatasetConflict, PlacementError) as e:
         print(f"render-poison: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except WorkerCrashed as e:
+        print(f"render-poison: error: {e}; finished frames are kept, rerun the same command to resume",
+              file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("render-poison: interrupted; finished frames are kept, rerun the same command to resume",
               file=sys.stderr)

@@ -294,31 +294,44 @@ class FrameRenderer:
         return {"record": record, "distractor_poses": poses}
 
 
+def load_distractors(spec, rand, obj_ids: dict, with_stable: bool = True) -> list:
+    """The distractor pool of a randomised scene (empty without one); annotated ones get ids after the objects'."""
+    if rand is None or not rand.enabled or rand.distractors[1] <= 0:
+        return []
+    from .meshes import load_model_mesh
+    from .randomize import find_meshes, guess_unit_scale
+    paths = find_meshes(rand.distractor_dir, exclude=[o.mesh_path for o in spec.objects.values()])
+    next_id = max(obj_ids.values()) + 1
+    out = []
+    for k, p in enumerate(paths):
+        raw = load_model_mesh(p, 1.0)
+        scale = guess_unit_scale(raw.vertices_m)
+        m = ModelMesh(raw.vertices_m * scale, raw.faces, raw.colors_u8)
+        out.append(Distractor(f"distractor_{k}", str(p), scale, m,
+                              stable_rotations(m.vertices_m, m.faces) if with_stable else None,
+                              next_id + k if rand.annotate_distractors else None))
+    return out
+
+
 def make_frame_renderer(spec, variant: str, intr: Intrinsics, spp: int, cache_dir, cfg: FrameConfig,
-                        sampler: str = "multijitter", threads: int | None = None) -> FrameRenderer:
+                        sampler: str = "multijitter", threads: int | None = None, meshes: dict | None = None):
     """Load the meshes and the distractor pool, build the Mitsuba scene once, and wrap it in a FrameRenderer."""
     from .meshes import load_model_mesh
     from .mitsuba_adapter import MitsubaScene
-    meshes = {r: load_model_mesh(o.mesh_path, o.unit_scale) for r, o in spec.objects.items()}
+    if meshes is None:
+        meshes = {r: load_model_mesh(o.mesh_path, o.unit_scale) for r, o in spec.objects.items()}
+    meshes = dict(meshes)
     obj_ids = {r: o.obj_id for r, o in spec.objects.items()}
     rand = cfg.rand if cfg.rand is not None and cfg.rand.enabled else None
-    distractors, user_textures, env_image = [], [], None
+    user_textures, env_image = [], None
     if rand is not None:
-        from .randomize import build_env_image, find_meshes, guess_unit_scale
+        from .randomize import build_env_image
         from .textures import list_images
         if rand.texture_dir:
             user_textures = list_images(rand.texture_dir)
         if rand.envmap:
             env_image = build_env_image(rand, cfg.seed)
-        if rand.distractors[1] > 0:
-            paths = find_meshes(rand.distractor_dir, exclude=[o.mesh_path for o in spec.objects.values()])
-            next_id = max(obj_ids.values()) + 1
-            for k, p in enumerate(paths):
-                raw = load_model_mesh(p, 1.0)
-                scale = guess_unit_scale(raw.vertices_m)
-                m = ModelMesh(raw.vertices_m * scale, raw.faces, raw.colors_u8)
-                distractors.append(Distractor(f"distractor_{k}", str(p), scale, m, stable_rotations(m.vertices_m, m.faces),
-                                              next_id + k if rand.annotate_distractors else None))
+    distractors = load_distractors(spec, rand, obj_ids)
     ms = MitsubaScene(spec, variant, intr, spp, cache_dir, sampler, threads, rand=rand,
                       distractors=[(d.mesh_path, d.unit_scale) for d in distractors], env_image=env_image)
     for d in distractors:

@@ -23,7 +23,9 @@ from .meshes import convert_to_ply, linear_color_ply, ply_has_vertex_colors, rea
 from .pose import make_T, transform_points
 from .scene_spec import CONVERTIBLE, SceneSpec
 
-HIDDEN_POINT_M = (0.0, 0.0, -1.0e4)  # a hidden object collapses to this point: zero-area triangles are never hit
+# A hidden object collapses to this point: zero-area triangles are never hit. Not a far-away point: that changed the
+# scene's bounds and, through them, a few RGB pixels of later frames (measured: frames depended on render history).
+HIDDEN_POINT_M = (0.0, 0.0, 0.0)
 PEEL_EPS_M = 1e-5
 MAX_PEEL_LAYERS = 64
 MI_FROM_CV = np.diag([-1.0, -1.0, 1.0, 1.0])  # Mitsuba camera axes: x left, y up, z forward
@@ -343,7 +345,7 @@ class MitsubaScene:
             self.params[f"{key}.emitter.radiance.value"] = mi.Color3f(0.0, 0.0, 0.0)
             self.params[f"{key}.emitter.sampling_weight"] = 0.0
             self.params[f"{key}.to_world"] = mi.Transform4f(mi.Matrix4f(
-                np.asarray([[1e-3, 0, 0, 0], [0, 1e-3, 0, 0], [0, 0, 1, -1e4], [0, 0, 0, 1]], np.float32)))
+                np.diag([1e-6, 1e-6, 1e-6, 1.0]).astype(np.float32)))  # tiny, at the origin (see HIDDEN_POINT_M)
         else:
             self.params[f"{key}.emitter.radiance.value"] = mi.Color3f(*[float(x) for x in light["radiance"]])
             self.params[f"{key}.emitter.sampling_weight"] = 1.0

@@ -22,7 +22,9 @@ from posepoison.attack.selection import poisoned_indices, validate_rate
 
 from . import bop
 from .camera import Intrinsics
+from .randomize import RandomizationConfig
 from .sampling import LightConfig, PlacementConfig, ViewConfig
+from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 from .scene_spec import SceneError, load_scene_spec
 
 STANDIN_DIR = Path(__file__).resolve().parents[1] / "scenes" / "standins"
@@ -56,6 +58,9 @@ class RenderSettings:
     threads: int | None = None
     write_exr: bool = False
     splits: tuple | None = None           # None: train + test_clean (+ test_triggered when the scene has a trigger)
+    randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
+    depth_noise: DepthNoiseConfig | None = None    # depth_noisy/ beside the exact depth/
+    rgb_degrade: RgbDegradeConfig | None = None    # degraded rgb/
 
     def fingerprint_dict(self) -> dict:
         """Settings that decide the content (not where it goes or how fast)."""
@@ -75,6 +80,7 @@ def validate_settings(s: RenderSettings) -> None:
         raise ValueError(f"--test-frames must be >= 0, got {s.test_frames}")
     if s.frames_per_shard <= 0:
         raise ValueError(f"--frames-per-shard must be positive, got {s.frames_per_shard}")
+    s.randomization.validate()
     validate_rate(s.poison_rate)
     if s.sampler not in ("multijitter", "stratified", "independent", "ldsampler", "orthogonal"):
         raise ValueError(f"unknown sampler {s.sampler!r}")
@@ -133,33 +139,67 @@ def uses_standins(spec) -> list[str]:
 
 
 class Progress:
-    """A tqdm bar on a terminal, plain periodic lines otherwise."""
+    """Frames done, frames/s and ETA: a tqdm bar on a terminal, plain periodic lines otherwise; `summary()` at the end.
 
-    def __init__(self, total: int, desc: str, enabled: bool = True):
-        self.total, self.n, self.t0, self.last = total, 0, time.time(), 0.0
-        self.enabled = enabled
+    Frames found already done (`skip`) count towards the total but not towards the rate, so the ETA of a resumed run
+    is not fooled by them.
+    """
+
+    def __init__(self, total: int, desc: str, enabled: bool = True, every_s: float = 10.0):
+        self.total, self.n, self.skipped, self.t0, self.last = total, 0, 0, time.time(), 0.0
+        self.enabled, self.every_s, self.desc = enabled, every_s, desc
         self.bar = None
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
-            self.bar = tqdm(total=total, desc=desc, unit="frame")
-        self.desc = desc
+            self.bar = tqdm(total=total, desc=desc, unit="frame", smoothing=0.1)
+
+    @property
+    def done(self) -> int:
+        return self.n + self.skipped
+
+    def rate(self) -> float:
+        """Frames rendered now per second of wall time."""
+        return self.n / max(time.time() - self.t0, 1e-9)
+
+    def skip(self, k: int = 1):
+        """k frames were already done (a resumed run)."""
+        self.skipped += k
+        if self.bar is not None:
+            self.bar.update(k)
+        self._line()
 
     def update(self, k: int = 1):
+        """k frames were rendered now."""
         self.n += k
         if self.bar is not None:
             self.bar.update(k)
-        elif self.enabled:
-            now = time.time()
-            if now - self.last > 10 or self.n == self.total:
-                rate = self.n / max(now - self.t0, 1e-9)
-                eta = (self.total - self.n) / rate if rate > 0 else float("inf")
-                print(f"[{self.desc}] {self.n}/{self.total} frames, {rate * 60:.1f} frames/min, ETA {eta:.0f} s",
-                      file=sys.stderr, flush=True)
-                self.last = now
+        self._line()
+
+    def _line(self):
+        if self.bar is not None or not self.enabled:
+            return
+        now = time.time()
+        if now - self.last > self.every_s or self.done >= self.total:
+            rate = self.rate()
+            eta = (self.total - self.done) / rate if rate > 0 else float("inf")
+            print(f"[{self.desc}] {self.done}/{self.total} frames ({self.skipped} already done), "
+                  f"{rate:.2f} frames/s, {rate * 60:.1f} frames/min, ETA {eta:.0f} s", file=sys.stderr, flush=True)
+            self.last = now
+
+    def stats(self) -> dict:
+        wall = time.time() - self.t0
+        return {"frames_rendered": self.n, "frames_skipped": self.skipped, "wall_s": round(wall, 3),
+                "frames_per_min": round(60 * self.n / max(wall, 1e-9), 2)}
+
+    def summary(self) -> str:
+        s = self.stats()
+        return (f"[{self.desc}] rendered {s['frames_rendered']} frames now, skipped {s['frames_skipped']} already done, "
+                f"wall {s['wall_s']:.1f} s, {s['frames_per_min']:.1f} frames/min")
 
     def close(self):
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
 
 
 class Job:
@@ -176,23 +216,30 @@ class Job:
         self.intr = resolve_intrinsics(self.spec, s)
         self.variant, self.libllvm = select_variant(s.variant)
         self._frame_renderer = None
+        self.meshes = None
 
     @property
     def renderer(self):
         """The process's FrameRenderer (built on first use: loads Mitsuba and the meshes)."""
         if self._frame_renderer is None:
-            from .frame import FrameConfig, FrameRenderer
-            from .meshes import load_model_mesh
-            from .mitsuba_adapter import MitsubaScene
+            from .frame import FrameConfig, make_frame_renderer
             cache = Path(os.environ.get("POSEPOISON_CACHE", Path.home() / ".cache" / "posepoison"))
-            ms = MitsubaScene(self.spec, self.variant, self.intr, self.s.spp, cache, self.s.sampler, self.s.threads)
-            meshes = {r: load_model_mesh(o.mesh_path, o.unit_scale) for r, o in self.spec.objects.items()}
-            self.meshes = meshes
             cfg = FrameConfig(self.intr, self.s.seed, self.s.view, self.s.placement, self.s.lights, self.s.offset,
-                              self.s.trigger_policy)
-            self._frame_renderer = FrameRenderer(ms, meshes, {r: o.obj_id for r, o in self.spec.objects.items()},
-                                                 self.spec, cfg)
+                              self.s.trigger_policy, self.s.randomization, self.s.depth_noise, self.s.rgb_degrade)
+            self._frame_renderer = make_frame_renderer(self.spec, self.variant, self.intr, self.s.spp, cache, cfg,
+                                                       self.s.sampler, self.s.threads, self.model_meshes())
         return self._frame_renderer
+
+    def model_meshes(self) -> dict:
+        """role -> ModelMesh, loaded without building the Mitsuba scene when the renderer is not needed here."""
+        if getattr(self, "meshes", None) is None:
+            from .meshes import load_model_mesh
+            self.meshes = {r: load_model_mesh(o.mesh_path, o.unit_scale) for r, o in self.spec.objects.items()}
+        return self.meshes
+
+    def all_shards(self) -> list[tuple[str, int]]:
+        """Every (split, shard) in the global shard numbering: train shards first, then test_clean, test_triggered."""
+        return [(split, sh) for split in SPLITS if split in self.sizes for sh in range(self.n_shards(split))]
 
     def triggered_set(self, split: str) -> set:
         if split == "test_triggered":
@@ -245,7 +292,8 @@ class Job:
                 raise DatasetConflict(f"{out} holds a different dataset (settings differ in: {', '.join(diff) or '?'}); "
                                       f"choose another --out, or rerun with the original settings to resume")
             return "done" if old.get("complete") else "resume"
-        if out.exists() and any(out.iterdir()):
+        # a concurrent process creating the same dataset may be between its mkdir and its manifest's rename
+        if out.exists() and any(not q.name.startswith(".manifest.json.") for q in out.iterdir()):
             raise DatasetConflict(f"{out} exists and is not empty but holds no posepoison manifest.json; "
                                   f"choose another --out or empty it")
         return "new"
@@ -256,60 +304,221 @@ def write_models(job: Job) -> None:
     from .meshes import diameter
     out = Path(job.s.out) / "models"
     info = {}
-    for r, o in job.spec.objects.items():
-        m = job.meshes[r]
-        bop.write_model_ply(out / bop.model_name(o.obj_id), m.vertices_mm, m.faces, m.colors_u8)
-        info[str(o.obj_id)] = bop.models_info_entry(m.vertices_mm, diameter(m.vertices_mm), o.symmetric)
+    meshes = job.model_meshes()
+    from .frame import load_distractors
+    models = [(o.obj_id, meshes[r], o.symmetric) for r, o in job.spec.objects.items()]
+    models += [(d.obj_id, d.mesh, False) for d in load_distractors(
+        job.spec, job.s.randomization, {r: o.obj_id for r, o in job.spec.objects.items()}, with_stable=False)
+        if d.obj_id is not None]
+    for obj_id, m, symmetric in models:
+        bop.write_model_ply(out / bop.model_name(obj_id), m.vertices_mm, m.faces, m.colors_u8)
+        info[str(obj_id)] = bop.models_info_entry(m.vertices_mm, diameter(m.vertices_mm), symmetric)
     bop.write_json_atomic(out / "models_info.json", info)
+
+
+# ----------------------------------------------------------------------------------------- shards and done-files
+# A shard is complete once its done-file `.done/<split>_<shard>.json` exists: it is written (atomically) after the
+# shard folder is finalized and names the folder's hash. Each process writes only the done-files of the shards it
+# finalized, so processes rendering disjoint shard sets into one folder never write the same file; the manifest's
+# shard list is merged from the done-files (`merge_manifest`).
+DONE_DIR = ".done"
+NON_CONTENT_KEYS = ("run", "wall_s_last_run")  # manifest fields that describe a run, not the dataset
+
+
+def shard_name(split: str, shard: int) -> str:
+    return f"{split}/{shard:06d}"
+
+
+def done_path(out, split: str, shard: int) -> Path:
+    return Path(out) / DONE_DIR / f"{split}_{shard:06d}.json"
+
+
+def read_done(out, split: str, shard: int) -> dict | None:
+    p = done_path(out, split, shard)
+    try:
+        return json.loads(p.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def manifest_content(man: dict) -> dict:
+    """The manifest without its run fields (wall time, frame counts of the last run): equal for equal datasets."""
+    return {k: v for k, v in man.items() if k not in NON_CONTENT_KEYS}
+
+
+def pending_frames(job: Job, split: str, shard: int) -> list[int]:
+    """Frame indices of a shard still to render (no record yet); [] for a finalized shard."""
+    writer = bop.SceneWriter(job.shard_dir(split, shard))
+    if writer.is_finalized():
+        return []
+    done = writer.completed_frames()
+    return [i for i in job.shard_frames(split, shard) if job.shard_of(i)[1] not in done]
+
+
+def _remove_stale_temps(folder: Path) -> None:
+    """Temporary files a killed writer left behind (`.NAME.xxxx.tmp`): never part of a complete frame."""
+    for p in folder.rglob(".*"):
+        if p.is_file() and ".tmp" in p.name and p.parent.name != ".frames":
+            p.unlink(missing_ok=True)
+
+
+def finalize_shard(job: Job, split: str, shard: int) -> str:
+    """Gather a shard whose frames are all written into its scene JSONs, write its done-file; returns its hash.
+
+    Call only when no process is writing frames of this shard. A finalized shard with a done-file is not rehashed.
+    """
+    writer = bop.SceneWriter(job.shard_dir(split, shard), write_exr=job.s.write_exr)
+    if writer.is_finalized():
+        rec = read_done(job.s.out, split, shard)
+        if rec is not None:
+            return rec["sha256"]
+    else:
+        missing = pending_frames(job, split, shard)
+        if missing:
+            raise RuntimeError(f"{shard_name(split, shard)}: frames {missing[:5]} are missing; cannot finalize")
+        _remove_stale_temps(writer.dir)
+        writer.finalize()
+    h = folder_sha256(writer.dir)
+    bop.write_json_atomic(done_path(job.s.out, split, shard),
+                          {"split": split, "shard": shard, "frames": len(job.shard_frames(split, shard)), "sha256": h})
+    return h
+
+
+def render_frame(job: Job, split: str, i: int, timings: dict | None = None) -> None:
+    """Render frame i of a split into its shard folder (images first, its record last: complete from then on)."""
+    shard, im_id = job.shard_of(i)
+    writer = bop.SceneWriter(job.shard_dir(split, shard), write_exr=job.s.write_exr)
+    t0 = time.perf_counter()
+    fr = job.renderer
+    if fr.has_trigger:
+        # Every frame starts from the same hidden-trigger state (a fresh scene shows it at its XML pose), so a frame is
+        # a function of (seed, split, i) whatever the process rendered before (see mitsuba_adapter.HIDDEN_POINT_M).
+        fr.ms.set_object_pose("trigger", None)
+        fr.ms.update()
+    rec = fr.render(split, i, i in job.triggered_set(split))
+    t1 = time.perf_counter()
+    rec.im_id = im_id
+    writer.write_frame(rec)
+    if timings is not None:
+        timings.setdefault("frame_s", []).append(t1 - t0)
+        timings.setdefault("write_s", []).append(time.perf_counter() - t1)
 
 
 def render_shard(job: Job, split: str, shard: int, progress: Progress | None = None, timings: dict | None = None) -> str:
     """Render the missing frames of one shard and finalize it; returns the shard's folder hash."""
-    writer = bop.SceneWriter(job.shard_dir(split, shard), write_exr=job.s.write_exr)
-    if not writer.is_finalized():
-        done = writer.completed_frames()
-        trig = job.triggered_set(split)
-        for i in job.shard_frames(split, shard):
-            _, im_id = job.shard_of(i)
-            if im_id in done:
-                if progress:
-                    progress.update()
-                continue
-            t0 = time.perf_counter()
-            rec = job.renderer.render(split, i, i in trig)
-            t1 = time.perf_counter()
-            rec.im_id = im_id
-            writer.write_frame(rec)
-            if timings is not None:
-                timings.setdefault("frame_s", []).append(t1 - t0)
-                timings.setdefault("write_s", []).append(time.perf_counter() - t1)
-            if progress:
-                progress.update()
-        writer.finalize()
-    return folder_sha256(writer.dir)
+    todo = pending_frames(job, split, shard)
+    if progress:
+        progress.skip(len(job.shard_frames(split, shard)) - len(todo))
+    for i in todo:
+        render_frame(job, split, i, timings)
+        if progress:
+            progress.update()
+    return finalize_shard(job, split, shard)
 
 
-def run(job: Job, progress: bool = True) -> dict:
-    """Render every missing frame of every split; returns the final manifest."""
+# ----------------------------------------------------------------------------------------- output and manifest
+def _create_exclusive(path: Path, obj) -> bool:
+    """Write JSON to `path` only if it does not exist yet (atomic; safe against a concurrent creator)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(bop.dumps_json(obj))
+    try:
+        os.link(tmp, path)
+        return True
+    except FileExistsError:
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def prepare_output(job: Job) -> str:
+    """Check the folder (DatasetConflict), create it with a partial manifest when new, write models/ and camera.json.
+
+    Returns the state check_output found. Several processes may call this at once on the same folder.
+    """
     state = job.check_output()
     out = Path(job.s.out)
-    man = job.manifest_base()
-    job.renderer  # load the scene before touching the output (bad meshes fail here, nothing written)
     if state == "new":
         out.mkdir(parents=True, exist_ok=True)
-        bop.write_json_atomic(out / "manifest.json", {**man, "complete": False, "shards": {}})
+        if not _create_exclusive(out / "manifest.json", {**job.manifest_base(), "complete": False, "shards": {}}):
+            job.check_output()  # another process created it first: it must be this dataset
     write_models(job)
     bop.write_json_atomic(out / "camera.json", bop.dataset_camera_entry(job.intr.K, *job.intr.size))
-    total = sum(job.sizes.values())
+    return state
+
+
+def expected_shards(man: dict) -> list[tuple[str, int]]:
+    """Every (split, shard) a manifest's dataset holds, in the global shard order (train, test_clean, test_triggered)."""
+    return [(split, sh) for split in SPLITS if split in man["splits"] for sh in range(man["splits"][split]["shards"])]
+
+
+def merge_manifest(out, base: dict | None = None, run_info: dict | None = None) -> tuple[dict, list[str]]:
+    """Merge the done-files into manifest.json; returns (manifest, names of shards not done yet).
+
+    The manifest is rewritten (atomically) only when every shard is done, so a process that sees a partial set never
+    overwrites a complete manifest; concurrent complete merges write identical content.
+    """
+    out = Path(out)
+    man = dict(base) if base is not None else manifest_content(bop.load_json(out / "manifest.json"))
+    shards, missing = {}, []
+    for split, sh in expected_shards(man):
+        rec = read_done(out, split, sh)
+        if rec is None:
+            missing.append(shard_name(split, sh))
+        else:
+            shards[shard_name(split, sh)] = rec["sha256"]
+    man.update(complete=not missing, shards=shards, frames_total=sum(v["frames"] for v in man["splits"].values()))
+    if run_info is not None:
+        man["run"] = run_info
+        man["wall_s_last_run"] = run_info.get("wall_s")
+    if not missing:
+        bop.write_json_atomic(out / "manifest.json", man)
+    return man, missing
+
+
+def verify_dataset(out) -> tuple[list[str], list[str]]:
+    """Check every shard of a dataset: finalized, all frames, hash equal to its done-file. Returns (missing, bad)."""
+    out = Path(out)
+    man = bop.load_json(out / "manifest.json")
+    fps = man["settings"]["frames_per_shard"]
+    missing, bad = [], []
+    for split, sh in expected_shards(man):
+        name, d = shard_name(split, sh), out / split / f"{sh:06d}"
+        rec = read_done(out, split, sh)
+        n_expected = min(fps, man["splits"][split]["frames"] - sh * fps)
+        if rec is None or not bop.SceneWriter(d).is_finalized():
+            missing.append(name)
+            continue
+        n = len(bop.load_json(d / "scene_gt.json"))
+        h = folder_sha256(d)
+        if n != n_expected:
+            bad.append(f"{name}: {n} frames, expected {n_expected}")
+        elif h != rec["sha256"]:
+            bad.append(f"{name}: folder hash {h[:12]} differs from its done-file's {rec['sha256'][:12]}")
+        elif man.get("shards", {}).get(name, h) != h:
+            bad.append(f"{name}: folder hash {h[:12]} differs from the manifest's {man['shards'][name][:12]}")
+    return missing, bad
+
+
+def run(job: Job, progress: bool = True, shards: list[tuple[str, int]] | None = None) -> dict:
+    """Render every missing frame of the chosen shards (default: all) in this process; returns the manifest.
+
+    When the whole dataset is done afterwards, manifest.json is complete; otherwise the returned manifest has
+    `complete: False` and `missing_shards`.
+    """
+    job.renderer  # load the scene before touching the output (bad meshes fail here, nothing written)
+    prepare_output(job)
+    shards = job.all_shards() if shards is None else shards
+    total = sum(len(job.shard_frames(sp, sh)) for sp, sh in shards)
     bar = Progress(total, "render", progress)
-    shards = {}
-    t0 = time.time()
     try:
-        for split in job.sizes:
-            for sh in range(job.n_shards(split)):
-                shards[f"{split}/{sh:06d}"] = render_shard(job, split, sh, bar)
+        for split, sh in shards:
+            render_shard(job, split, sh, bar)
     finally:
         bar.close()
-    man.update(complete=True, shards=shards, frames_total=total, wall_s_last_run=round(time.time() - t0, 3))
-    bop.write_json_atomic(out / "manifest.json", man)
+    info = {**bar.stats(), "workers": 1, "threads": job.s.threads, "backend": "local", "shards_this_run": len(shards)}
+    man, missing = merge_manifest(job.s.out, job.manifest_base(), info)
+    if progress:
+        print(bar.summary(), file=sys.stderr, flush=True)
+    if missing:
+        man["missing_shards"] = missing
     return man

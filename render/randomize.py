@@ -56,17 +56,12 @@ class RandomizationConfig:
 
 
 def find_meshes(folder, exclude=()) -> list[Path]:
-    """Mesh files under folder (sorted), minus those in the folders of `exclude` (the target's and trigger's)."""
+    """Mesh files under folder (sorted, recursively), minus the files in `exclude` (the target's and trigger's)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"distractor folder {folder} does not exist")
-    skip_dirs = {Path(e).resolve().parent for e in exclude}
     skip = {Path(e).resolve() for e in exclude}
-    out = []
-    for p in sorted(folder.rglob("*")):
-        if p.suffix.lower() in MESH_SUFFIXES and p.resolve() not in skip and p.resolve().parent not in skip_dirs:
-            if p.suffix.lower() == ".gltf" or not any(q.suffix.lower() == ".gltf" and q.parent == p.parent for q in out):
-                out.append(p)
+    out = [p for p in sorted(folder.rglob("*")) if p.suffix.lower() in MESH_SUFFIXES and p.resolve() not in skip]
     if not out:
         raise ValueError(f"distractor folder {folder} holds no meshes ({', '.join(MESH_SUFFIXES)}) besides the target/trigger")
     return out

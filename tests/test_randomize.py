@@ -1,0 +1,159 @@
+"""Domain randomisation and sensor realism: geometry stays exact, distractors never intersect, determinism,
+the depth noise model's statistics, and visibly different scenery per frame."""
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from posepoison.render import bop
+from posepoison.render.camera import depth_to_points, project
+from posepoison.render.randomize import RandomizationConfig
+from posepoison.render.sensor_noise import DepthNoiseConfig, RgbDegradeConfig, axial_sigma_mm, noisy_depth
+
+from helpers import REPO, distance_to_mesh, render
+
+
+@pytest.fixture(scope="module")
+def pool(tmp_path_factory):
+    """A distractor folder made of the repository's own stand-ins (the target and trigger are the pitcher and banana)."""
+    d = tmp_path_factory.mktemp("pool")
+    for name in ("cat.ply", "mouse.ply"):
+        shutil.copy(REPO / "scenes" / "standins" / name, d / name)
+    return d
+
+
+def dr_settings(pool, **kw):
+    rand = RandomizationConfig(textures=True, distractor_dir=str(pool), distractors=(1, 2), annotate_distractors=True,
+                               envmap="sky", area_lights=(1, 2))
+    return dict(frames=3, test_frames=1, poison_rate=1 / 3, seed=5, randomization=rand,
+                depth_noise=DepthNoiseConfig(), rgb_degrade=RgbDegradeConfig(), **kw)
+
+
+@pytest.fixture(scope="module")
+def randomised(pool, tmp_path_factory):
+    out = tmp_path_factory.mktemp("dr")
+    render(out, **dr_settings(pool))
+    return out
+
+
+def all_objects(root):
+    """(scene dir, im_id, gt index, obj_id, R, t mm, mask name tag) of every annotated object, true poses."""
+    for sd in bop.find_scene_dirs(root):
+        gt, att = bop.read_scene_gt(sd), bop.read_scene_attack(sd)
+        for i, objs in gt.items():
+            for k, g in enumerate(objs):
+                R, t = g.R, g.t_mm
+                if k == 0:
+                    R, t = np.reshape(att[i]["true_cam_R_m2c"], (3, 3)), np.asarray(att[i]["true_cam_t_m2c"])
+                yield sd, i, k, g.obj_id, R, t, k
+            if att[i]["triggered"]:
+                tr = att[i]["trigger"]
+                yield (sd, i, None, tr["obj_id"], np.reshape(tr["cam_R_m2c"], (3, 3)), np.asarray(tr["cam_t_m2c"]),
+                       bop.TRIGGER_MASK_SUFFIX)
+
+
+def test_geometry_exact_with_everything_randomised(randomised):
+    root = randomised
+    kinds = set()
+    for sd, i, k, obj_id, R, t, tag in all_objects(root):
+        kinds.add("distractor" if (k or 0) > 0 else ("trigger" if k is None else "target"))
+        v, f, _ = bop.read_model(root / "models", obj_id)
+        cam = bop.read_scene_camera(sd)[i]
+        m = bop.read_mask(sd, i, tag, visib=False)
+        mv = bop.read_mask(sd, i, tag, visib=True)
+        assert not np.any(mv & ~m)
+        H, W = m.shape
+        uv = project(cam["K"], v @ R.T + t)
+        inside = (uv[:, 0] > 0) & (uv[:, 0] < W - 1) & (uv[:, 1] > 0) & (uv[:, 1] < H - 1)
+        from scipy.ndimage import binary_dilation
+        px = np.rint(uv[inside]).astype(int)
+        if len(px):
+            assert binary_dilation(m, iterations=1)[px[:, 1], px[:, 0]].mean() >= 0.99
+        depth = bop.read_depth_mm(sd, i, cam["depth_scale"])
+        pts, _ = depth_to_points(cam["K"], depth, mv)
+        if len(pts) > 20:
+            assert np.max(distance_to_mesh(pts[:: max(1, len(pts) // 300)], v @ R.T + t, f)) < 0.5
+    assert kinds == {"target", "trigger", "distractor"}
+
+
+def test_distractors_never_intersect(randomised):
+    """Footprints on the table (xy discs of the resting objects) are disjoint; all rest on the table plane."""
+    root = randomised
+    for sd in bop.find_scene_dirs(root):
+        scen = bop.load_json(sd / "scene_scenery.json")
+        for i, e in scen.items():
+            discs = []
+            for d in e["distractors"]:
+                T = np.asarray(d["model_to_world"])
+                v, _, _ = bop.read_model(root / "models", d["obj_id"])
+                w = (v / 1000.0) @ T[:3, :3].T + T[:3, 3]
+                c = (w.min(0) + w.max(0)) / 2
+                discs.append((c[:2], np.linalg.norm((w - c)[:, :2], axis=1).max()))
+                assert abs(w[:, 2].min()) < 1e-6, "a distractor floats or sinks"
+            for a in range(len(discs)):
+                for b in range(a + 1, len(discs)):
+                    assert np.linalg.norm(discs[a][0] - discs[b][0]) > discs[a][1] + discs[b][1]
+
+
+def test_randomised_frames_are_deterministic(randomised, pool, tmp_path):
+    render(tmp_path, **dr_settings(pool))
+    for p in sorted(randomised.rglob("*")):
+        if p.is_file() and p.name not in ("manifest.json",):
+            assert p.read_bytes() == (tmp_path / p.relative_to(randomised)).read_bytes(), p
+
+
+def test_scenery_differs_between_frames_and_is_recorded(randomised):
+    sd = randomised / "train" / "000000"
+    means = []
+    for i in range(3):
+        rgb = bop.read_rgb(sd, i).astype(float)
+        cam = bop.read_scene_camera(sd)[i]
+        depth = bop.read_depth_mm(sd, i, cam["depth_scale"])
+        background = depth > 0
+        for k in range(len(bop.read_scene_gt(sd)[i])):
+            background &= ~bop.read_mask(sd, i, k, visib=True)
+        means.append(rgb[background].mean(0))
+    diffs = [np.abs(means[a] - means[b]).max() for a in range(3) for b in range(a + 1, 3)]
+    assert min(diffs) > 3.0, f"scenery colours too similar between frames: {means}"
+    scen = bop.load_json(sd / "scene_scenery.json")
+    assert {"materials", "envmap", "area_lights", "distractors", "rgb_degradation"} <= set(scen["0"])
+    assert (sd / "depth_noisy" / "000000.png").exists()
+    from posepoison.render.contact_sheet import write_contact_sheet
+    assert write_contact_sheet(randomised).stat().st_size > 10000
+
+
+def test_depth_noise_statistics_on_a_flat_plane():
+    rng = np.random.default_rng(0)
+    cfg = DepthNoiseConfig(angle_noise=False, edge_px=1)
+    K = np.array([[572.4, 0, 320], [0, 573.6, 240], [0, 0, 1.0]])
+    for z in (600.0, 1000.0, 2000.0):
+        depth = np.full((240, 320), z)
+        noisy = noisy_depth(rng, depth, K, cfg)
+        inner = noisy[5:-5, 5:-5]
+        assert np.all(inner > 0), "a fronto-parallel plane loses no pixels"
+        err = inner - z
+        step = (z / 1000.0) ** 2 * cfg.quant_per_m * 1000.0
+        expected = np.sqrt(axial_sigma_mm(z, cfg) ** 2 + step ** 2 / 12)
+        assert abs(err.mean()) < 0.05 * expected + 0.02
+        assert err.std() == pytest.approx(expected, rel=0.1)
+        levels = np.unique(np.round(inner / step, 6))
+        assert np.allclose(levels, np.round(levels)), "values lie on the quantisation grid"
+
+
+def test_depth_noise_drops_grazing_angles_and_edges():
+    rng = np.random.default_rng(1)
+    cfg = DepthNoiseConfig()
+    K = np.array([[572.4, 0, 160], [0, 573.6, 120], [0, 0, 1.0]])
+    v, u = np.mgrid[0:240, 0:320].astype(float)
+    y = (v - 120) / 573.6
+    # a plane through (0, 0, 1000) mm tilted 88 degrees away from facing the camera
+    c = np.cos(np.radians(88.0))
+    depth = np.where(c - np.sin(np.radians(88.0)) * y > 1e-3, c * 1000 / (c - np.sin(np.radians(88.0)) * y), 0.0)
+    noisy = noisy_depth(rng, depth, K, cfg)
+    assert np.all(noisy[60:130, 10:-10] == 0), "surfaces seen at grazing angles give no reading"
+    step = np.full((240, 320), 800.0)
+    step[:, 160:] = 1200.0
+    n2 = noisy_depth(rng, step, K, cfg)
+    assert np.all(n2[5:-5, 159:161] == 0) and np.all(n2[5:-5, 100] > 0)
