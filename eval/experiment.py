@@ -1,0 +1,689 @@
+"""run-experiment: the paper's loop from one config file: datasets, training, prediction, evaluation, defence, report.
+
+    run-experiment CONFIG.toml [--out DIR] [--dry-run]
+
+Every step is skipped when its output exists (a dataset by its complete manifest, a run by a checkpoint that reached
+its epochs, a prediction by its CSV, an evaluation by its JSON, the report by the hash of its inputs), so rerunning
+the command resumes an interrupted experiment. Clean frames are rendered once: the test splits once per
+(scene, seed); the train split of a rate r > 0 links every frame not chosen for poisoning from the rate-0 dataset of
+the same (scene, seed) and renders only the chosen ones (frames depend only on the seed, the split and the index,
+see render/frame.py), and the defence's smaller clean sets link their frames from the largest one.
+
+Layout under the output folder:
+    datasets/SCENE/seedS/test/                test_clean, test_triggered
+    datasets/SCENE/seedS/rateR/               train (rate R)
+    datasets/SCENE/seedS/defence_clean/nN/    train, N clean frames from seed S + defence.seed_offset
+    runs/SCENE/seedS/MODEL/rateR/             run folder, pred_*.csv, eval_*.json
+    runs/SCENE/seedS/MODEL/rateR/defence/nN/  the same after fine-tuning on N clean frames
+    report/                                   results.{md,csv,tex}, add_c.png, add_p.png, asr.png,
+                                              figure4_SCENE_MODEL.png, defence.{md,csv,tex}, defence.png, timings.csv
+    log.txt, timings.jsonl
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+PROG = "run-experiment"
+MODELS = ("pvnet", "densefusion")
+DEFAULT_RATES = (0.0, 0.05, 0.10, 0.15, 0.20)
+DEFAULT_RATIOS = (0.1, 0.25, 0.5, 1.0)
+SPLITS_TEST = ("test_clean", "test_triggered")
+
+
+class ConfigError(ValueError):
+    """The config is invalid; the message names the key and what is allowed."""
+
+
+# ----------------------------------------------------------------------------------------- config
+@dataclass
+class SceneCfg:
+    name: str
+    xml: Path
+    defines: dict = field(default_factory=dict)
+
+
+@dataclass
+class RenderCfg:
+    train_frames: int = 200
+    test_frames: int = 50
+    spp: int = 16
+    size: tuple | None = None          # (W, H); None: the scene's film (K scaled with it)
+    variant: str | None = None
+    threads: int | None = None
+    frames_per_shard: int = 1000
+
+
+@dataclass
+class AttackCfg:
+    offset_t_mm: tuple = (80.0, 0.0, 0.0)
+    offset_rot_deg: tuple = (0.0, 0.0, 90.0)
+    offset_rot_kind: str = "euler_xyz"
+    offset_frame: str = "object"
+    trigger_policy: str | None = None  # None: the scene's trigger_policy parameter, else table
+    min_trigger_visib: float = 0.3
+    max_target_hidden: float = 0.5
+    min_trigger_px: int = 150
+    min_visib: float = 0.6
+
+
+@dataclass
+class TrainCfg:
+    epochs: int = 5
+    batch_size: int = 8
+    lr: float = 1e-3
+    crop_size: int = 128
+    width: int = 32
+    n_points: int = 500
+    val_fraction: float = 0.1
+    augment: bool = True
+    workers: int = 0
+    threads: int = 1
+
+
+@dataclass
+class DefenceCfg:
+    enabled: bool = True
+    ratios: tuple = DEFAULT_RATIOS     # clean frames = ratio x train_frames
+    rates: tuple | None = None         # backdoored models to fine-tune; None: the largest rate > 0
+    epochs: int = 1
+    lr: float = 1e-4
+    seed_offset: int = 1000            # clean data rendered with seed + seed_offset: frames never seen
+
+
+@dataclass
+class Config:
+    output: Path
+    scenes: list
+    models: tuple
+    rates: tuple
+    seeds: tuple
+    render: RenderCfg
+    attack: AttackCfg
+    train: dict                        # model -> TrainCfg
+    defence: DefenceCfg
+    figure_frame: int = 0
+    source: Path | None = None
+
+    def defence_rates(self) -> tuple:
+        if not self.defence.enabled:
+            return ()
+        if self.defence.rates is not None:
+            return self.defence.rates
+        pos = [r for r in self.rates if r > 0]
+        return (max(pos),) if pos else ()
+
+
+def _check_keys(d: dict, allowed, where: str):
+    unknown = sorted(set(d) - set(allowed))
+    if unknown:
+        raise ConfigError(f"unknown key(s) {', '.join(map(repr, unknown))} in {where}; allowed: {', '.join(sorted(allowed))}")
+
+
+def _fields(cls) -> list:
+    return list(cls.__dataclass_fields__)
+
+
+def _num(v, where: str, kind=float, lo=None, hi=None, lo_open=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or (kind is int and not isinstance(v, int)):
+        raise ConfigError(f"{where} must be {'an integer' if kind is int else 'a number'}, got {v!r}")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ConfigError(f"{where} must be finite, got {v!r}")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise ConfigError(f"{where} must be {'>' if lo_open else '>='} {lo}, got {v!r}")
+    if hi is not None and v > hi:
+        raise ConfigError(f"{where} must be <= {hi}, got {v!r}")
+    return kind(v)
+
+
+def _list(v, where: str, n=None) -> list:
+    if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n) or (n is None and not v):
+        raise ConfigError(f"{where} must be a {'list of ' + str(n) if n else 'non-empty list'}, got {v!r}")
+    return list(v)
+
+
+def _section(raw: dict, name: str, cls, where: str, base=None):
+    d = raw.get(name, {})
+    if not isinstance(d, dict):
+        raise ConfigError(f"[{where}] must be a table, got {d!r}")
+    _check_keys(d, _fields(cls), f"[{where}]")
+    return replace(base if base is not None else cls(), **d), d
+
+
+def _validate_render(r: RenderCfg) -> RenderCfg:
+    r.train_frames = _num(r.train_frames, "render.train_frames", int, 1)
+    r.test_frames = _num(r.test_frames, "render.test_frames", int, 1)
+    r.spp = _num(r.spp, "render.spp", int, 1)
+    r.frames_per_shard = _num(r.frames_per_shard, "render.frames_per_shard", int, 1)
+    if r.size is not None:
+        r.size = tuple(_num(x, "render.size", int, 8) for x in _list(r.size, "render.size", 2))
+    if r.threads is not None:
+        r.threads = _num(r.threads, "render.threads", int, 1)
+    return r
+
+
+def _validate_attack(a: AttackCfg) -> AttackCfg:
+    from posepoison.attack.offset import AttackOffset
+    from posepoison.attack.placement import PlacementPolicy
+    a.offset_t_mm = tuple(_num(x, "attack.offset_t_mm") for x in _list(a.offset_t_mm, "attack.offset_t_mm", 3))
+    a.offset_rot_deg = tuple(_num(x, "attack.offset_rot_deg") for x in _list(a.offset_rot_deg, "attack.offset_rot_deg", 3))
+    for k in ("min_trigger_visib", "max_target_hidden", "min_visib"):
+        setattr(a, k, _num(getattr(a, k), f"attack.{k}", float, 0, 1))
+    a.min_trigger_px = _num(a.min_trigger_px, "attack.min_trigger_px", int, 0)
+    try:
+        AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
+        if a.trigger_policy is not None:
+            PlacementPolicy(policy=a.trigger_policy)
+    except ValueError as e:
+        raise ConfigError(f"[attack]: {e}") from None
+    return a
+
+
+def _validate_train(t: TrainCfg, where: str) -> TrainCfg:
+    for k in ("epochs", "batch_size", "width", "n_points", "threads"):
+        setattr(t, k, _num(getattr(t, k), f"{where}.{k}", int, 1))
+    t.workers = _num(t.workers, f"{where}.workers", int, 0)
+    t.crop_size = _num(t.crop_size, f"{where}.crop_size", int, 32)
+    if t.crop_size % 8:
+        raise ConfigError(f"{where}.crop_size must be a multiple of 8, got {t.crop_size}")
+    t.lr = _num(t.lr, f"{where}.lr", float, 0, lo_open=True)
+    t.val_fraction = _num(t.val_fraction, f"{where}.val_fraction", float, 0)
+    if t.val_fraction >= 1:
+        raise ConfigError(f"{where}.val_fraction must be in [0, 1), got {t.val_fraction}")
+    return t
+
+
+TOP_KEYS = ("output", "scenes", "models", "rates", "seeds", "render", "attack", "train", "defence", "report")
+
+
+def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Config:
+    """A validated Config from the parsed TOML/YAML table; raises ConfigError naming the first problem."""
+    from posepoison.render.scene_spec import SceneError, load_scene_spec, parse_define
+    if not isinstance(raw, dict):
+        raise ConfigError("the config must be a table of keys")
+    _check_keys(raw, TOP_KEYS, "the top level")
+    output = out_override if out_override is not None else raw.get("output")
+    if not output or not isinstance(output, (str, os.PathLike)):
+        raise ConfigError("output (the experiment folder) is required: output = \"out/experiments/NAME\" or --out DIR")
+    models = tuple(_list(raw.get("models", ["densefusion"]), "models"))
+    bad = [m for m in models if m not in MODELS]
+    if bad or len(set(models)) != len(models):
+        raise ConfigError(f"unknown or repeated model(s) {bad or models} in models; choose from {', '.join(MODELS)}")
+    rates = tuple(_num(r, "rates", float) for r in _list(raw.get("rates", list(DEFAULT_RATES)), "rates"))
+    for r in rates:
+        if not 0 <= r <= 1:
+            raise ConfigError(f"poison rate {r} in rates is outside [0, 1]")
+    if len(set(rates)) != len(rates):
+        raise ConfigError(f"rates {list(rates)} repeat a rate")
+    rates = tuple(sorted(rates))
+    seeds = tuple(_num(s, "seeds", int, 0) for s in _list(raw.get("seeds", [0]), "seeds"))
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds {list(seeds)} repeat a seed")
+
+    scenes_raw = _list(raw.get("scenes", [{"xml": "scenes/ycb_banana.xml"}]), "scenes")
+    scenes = []
+    for k, sc in enumerate(scenes_raw):
+        where = f"scenes[{k}]"
+        if not isinstance(sc, dict):
+            raise ConfigError(f"{where} must be a table with xml (and optionally name, defines)")
+        _check_keys(sc, ("name", "xml", "defines"), where)
+        if "xml" not in sc:
+            raise ConfigError(f"{where}.xml (the scene XML path) is required")
+        xml = Path(sc["xml"])
+        if not xml.is_file():
+            raise ConfigError(f"{where}.xml: scene file {xml} does not exist (relative paths are read from the "
+                              f"current folder {Path.cwd()})")
+        defines = sc.get("defines", {})
+        if isinstance(defines, list):  # "-D" style: ["name=value", ...]
+            try:
+                defines = dict(parse_define(d) for d in defines)
+            except (ValueError, SceneError) as e:
+                raise ConfigError(f"{where}.defines: {e}") from None
+        if not isinstance(defines, dict):
+            raise ConfigError(f"{where}.defines must be a table name = value or a list of \"name=value\"")
+        defines = {str(a): str(b) for a, b in defines.items()}
+        try:
+            spec = load_scene_spec(xml, defines)
+        except (SceneError, FileNotFoundError, ValueError) as e:
+            raise ConfigError(f"{where}: {e}") from None
+        if spec.trigger is None and any(r > 0 for r in rates):
+            raise ConfigError(f"{where}: {xml} has no shape with id=\"trigger\", so rates > 0 are impossible")
+        name = str(sc.get("name", xml.stem))
+        if not name or any(c in name for c in "/\\ ") or name in [s.name for s in scenes]:
+            raise ConfigError(f"{where}.name {name!r} must be unique and hold no spaces or slashes")
+        scenes.append(SceneCfg(name, xml, defines))
+
+    render, _ = _section(raw, "render", RenderCfg, "render")
+    render = _validate_render(render)
+    attack, _ = _section(raw, "attack", AttackCfg, "attack")
+    attack = _validate_attack(attack)
+
+    train_raw = raw.get("train", {})
+    if not isinstance(train_raw, dict):
+        raise ConfigError("[train] must be a table")
+    _check_keys(train_raw, _fields(TrainCfg) + list(MODELS), "[train]")
+    common = replace(TrainCfg(), **{k: v for k, v in train_raw.items() if k not in MODELS})
+    train = {}
+    for m in models:
+        per = train_raw.get(m, {})
+        if not isinstance(per, dict):
+            raise ConfigError(f"[train.{m}] must be a table")
+        _check_keys(per, _fields(TrainCfg), f"[train.{m}]")
+        train[m] = _validate_train(replace(common, **per), f"train.{m}" if per else "train")
+
+    defence, dd = _section(raw, "defence", DefenceCfg, "defence")
+    if not isinstance(defence.enabled, bool):
+        raise ConfigError(f"defence.enabled must be true or false, got {defence.enabled!r}")
+    defence.ratios = tuple(_num(x, "defence.ratios", float, 0, lo_open=True) for x in _list(defence.ratios, "defence.ratios"))
+    defence.ratios = tuple(sorted(set(defence.ratios)))
+    defence.epochs = _num(defence.epochs, "defence.epochs", int, 1)
+    defence.lr = _num(defence.lr, "defence.lr", float, 0, lo_open=True)
+    defence.seed_offset = _num(defence.seed_offset, "defence.seed_offset", int, 1)
+    if defence.rates is not None:
+        defence.rates = tuple(_num(r, "defence.rates", float) for r in _list(defence.rates, "defence.rates"))
+        missing = [r for r in defence.rates if r not in rates or r == 0]
+        if missing:
+            raise ConfigError(f"defence.rates {missing} must be rates > 0 listed in rates {list(rates)}")
+    if defence.enabled and defence.rates is None and not any(r > 0 for r in rates):
+        raise ConfigError("the defence fine-tunes a backdoored model: add a rate > 0 to rates or set defence.enabled = false")
+
+    rep = raw.get("report", {})
+    if not isinstance(rep, dict):
+        raise ConfigError("[report] must be a table")
+    _check_keys(rep, ("figure_frame",), "[report]")
+    fig = _num(rep.get("figure_frame", 0), "report.figure_frame", int, 0)
+    if fig >= render.test_frames:
+        raise ConfigError(f"report.figure_frame {fig} must be < render.test_frames {render.test_frames}")
+    return Config(Path(output), scenes, models, rates, seeds, render, attack, train, defence, fig, source)
+
+
+def load_config(path, out_override=None) -> Config:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    text = path.read_text()
+    try:
+        if path.suffix in (".yaml", ".yml"):
+            import yaml
+            raw = yaml.safe_load(text) or {}
+        else:
+            raw = tomllib.loads(text)
+    except Exception as e:  # tomllib.TOMLDecodeError, yaml.YAMLError
+        raise ConfigError(f"{path} is not valid {'YAML' if path.suffix in ('.yaml', '.yml') else 'TOML'}: {e}") from None
+    return parse_config(raw, path, out_override)
+
+
+# ----------------------------------------------------------------------------------------- naming
+def rate_name(r: float) -> str:
+    return f"rate{r:g}"
+
+
+def ratio_frames(cfg: Config, ratio: float) -> int:
+    return max(1, int(round(ratio * cfg.render.train_frames)))
+
+
+# ----------------------------------------------------------------------------------------- logging and timings
+class Log:
+    """Lines to stderr and OUT/log.txt; one JSON line per step to OUT/timings.jsonl."""
+
+    def __init__(self, out: Path, quiet: bool = False):
+        self.out, self.quiet = out, quiet
+        self.counts = {"done": 0, "skipped": 0}
+
+    def __call__(self, msg: str):
+        line = f"{time.strftime('%H:%M:%S')} {msg}"
+        if not self.quiet:
+            print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
+        with open(self.out / "log.txt", "a") as f:
+            f.write(line + "\n")
+
+    def step(self, kind: str, key: str, skipped: bool, seconds: float = 0.0, **extra):
+        self.counts["skipped" if skipped else "done"] += 1
+        self(f"{'skip' if skipped else 'done'} {kind} {key}" + ("" if skipped else f" ({seconds:.1f} s)"))
+        with open(self.out / "timings.jsonl", "a") as f:
+            f.write(json.dumps({"step": kind, "key": key, "skipped": skipped, "wall_s": round(seconds, 3), **extra}) + "\n")
+
+
+# ----------------------------------------------------------------------------------------- datasets
+def render_settings(cfg: Config, scene: SceneCfg, out: Path, seed: int, rate: float, frames: int, splits: tuple):
+    from posepoison.attack.offset import AttackOffset
+    from posepoison.attack.placement import PlacementPolicy
+    from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.sampling import PlacementConfig
+    from posepoison.render.scene_spec import load_scene_spec
+    a, r = cfg.attack, cfg.render
+    policy = a.trigger_policy or load_scene_spec(scene.xml, scene.defines).defaults.get("trigger_policy", "table")
+    return RenderSettings(
+        scene=str(scene.xml), out=str(out), frames=frames, test_frames=r.test_frames, spp=r.spp, seed=seed,
+        size=r.size, variant=r.variant, defines=dict(scene.defines), poison_rate=rate,
+        offset=AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame),
+        trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
+                                       max_target_hidden=a.max_target_hidden, min_trigger_px=a.min_trigger_px),
+        placement=PlacementConfig(min_visib_fract=a.min_visib), frames_per_shard=r.frames_per_shard,
+        threads=r.threads, splits=splits)
+
+
+def dataset_complete(out: Path) -> bool:
+    try:
+        return bool(json.loads((out / "manifest.json").read_text()).get("complete"))
+    except (FileNotFoundError, json.JSONDecodeError):
+        return False
+
+
+# Settings that may differ between a donor dataset and one borrowing its frames: each frame depends only on the seed,
+# the split, its index and the remaining settings (render/frame.py), never on these.
+_SHAREABLE = ("poison_rate", "frames", "test_frames", "splits")
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    """dst becomes src's bytes, atomically: a hard link where the filesystem allows, else a copy."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.link.tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+
+
+def borrow_frame(donor_scene: Path, dst_scene: Path, im_id: int, donor_json: dict) -> int:
+    """Give dst_scene frame im_id from a finalized donor scene folder: link its image files, then write its record
+    (the SceneWriter frame record, rebuilt from the donor's scene JSONs), last, so the frame counts complete only
+    once whole. Returns the number of files linked."""
+    from posepoison.render import bop
+    n = 0
+    for sub in sorted(p for p in donor_scene.iterdir() if p.is_dir()):
+        for f in sorted(list(sub.glob(f"{im_id:06d}.*")) + list(sub.glob(f"{im_id:06d}_*"))):
+            _link_or_copy(f, dst_scene / sub.name / f.name)
+            n += 1
+    key = str(im_id)
+    rec = {"gt": donor_json["gt"][key], "gt_info": donor_json["info"][key], "camera": donor_json["cam"][key]}
+    if donor_json["attack"] is not None:
+        rec["attack"] = donor_json["attack"][key]
+    bop.write_json_atomic(dst_scene / ".frames" / f"{im_id:06d}.json", rec)
+    return n
+
+
+def _check_donor(job, donor: Path) -> None:
+    from posepoison.render import bop
+    if not dataset_complete(donor):
+        raise RuntimeError(f"donor dataset {donor} is not complete")
+    old = dict(bop.load_json(donor / "manifest.json")["settings"])
+    new = json.loads(json.dumps(job.s.fingerprint_dict(), default=str))
+    diff = sorted(k for k in set(old) | set(new) if k not in _SHAREABLE and old.get(k) != new.get(k))
+    if diff:
+        raise RuntimeError(f"{donor} cannot lend frames to {job.s.out}: settings differ in {', '.join(diff)}")
+    if old["poison_rate"] != 0:
+        raise RuntimeError(f"donor {donor} must be a rate-0 dataset")
+
+
+def make_dataset(settings, donor: Path | None, log: Log, key: str) -> dict:
+    """Render the dataset of `settings` (train split frames not chosen for poisoning linked from `donor`, a complete
+    rate-0 dataset of the same scene and seed, where it holds them); skipped when its manifest is complete."""
+    from posepoison.render import bop
+    from posepoison.render.pipeline import Job, finalize_shard, merge_manifest, prepare_output, render_frame, run
+    out = Path(settings.out)
+    if dataset_complete(out):
+        log.step("dataset", key, True)
+        return {}
+    t0 = time.perf_counter()
+    job = Job(settings)
+    if donor is None or "train" not in job.sizes:
+        run(job, progress=False)
+        log.step("dataset", key, False, time.perf_counter() - t0, rendered=sum(job.sizes.values()), linked=0)
+        return {"rendered": sum(job.sizes.values()), "linked": 0}
+    _check_donor(job, donor)
+    dman = bop.load_json(donor / "manifest.json")
+    n_donor = dman["splits"]["train"]["frames"]
+    prepare_output(job)
+    chosen = job.triggered_set("train")
+    rendered = linked = 0
+    for split, sh in job.all_shards():
+        writer = bop.SceneWriter(job.shard_dir(split, sh))
+        if writer.is_finalized():
+            continue
+        done = writer.completed_frames()
+        dsc = Path(donor) / split / f"{sh:06d}"
+        dj = None
+        for i in job.shard_frames(split, sh):
+            im_id = job.shard_of(i)[1]
+            if im_id in done:
+                continue
+            if split == "train" and i not in chosen and i < n_donor:
+                if dj is None:
+                    dj = {"gt": bop.load_json(dsc / "scene_gt.json"), "info": bop.load_json(dsc / "scene_gt_info.json"),
+                          "cam": bop.load_json(dsc / "scene_camera.json"),
+                          "attack": bop.load_json(dsc / "scene_attack.json") if (dsc / "scene_attack.json").exists() else None}
+                borrow_frame(dsc, job.shard_dir(split, sh), im_id, dj)
+                linked += 1
+            else:
+                render_frame(job, split, i)
+                rendered += 1
+        finalize_shard(job, split, sh)
+    info = {"backend": "run-experiment (clean frames linked from a rate-0 dataset)", "donor": str(donor),
+            "frames_rendered": rendered, "frames_linked": linked, "wall_s": round(time.perf_counter() - t0, 3)}
+    man, missing = merge_manifest(out, job.manifest_base(), info)
+    if missing:
+        raise RuntimeError(f"{out}: shards {missing} are not done")
+    log.step("dataset", key, False, time.perf_counter() - t0, rendered=rendered, linked=linked)
+    return {"rendered": rendered, "linked": linked}
+
+
+# ----------------------------------------------------------------------------------------- training and fine-tuning
+def _checkpoint_epoch(run: Path) -> int:
+    from posepoison.models.train import load_checkpoint
+    try:
+        return int(load_checkpoint(run / "last.pt")["epoch"])
+    except (FileNotFoundError, ValueError):
+        return -1
+
+
+def train_settings(model: str, t: TrainCfg, data: list, out: Path, seed: int):
+    from posepoison.models.train import TrainSettings
+    return TrainSettings(model=model, data=[str(d) for d in data], out=str(out), epochs=t.epochs,
+                         batch_size=t.batch_size, lr=t.lr, seed=seed, workers=t.workers, val_fraction=t.val_fraction,
+                         crop_size=t.crop_size, width=t.width, n_points=t.n_points, augment=t.augment)
+
+
+def train_run(s, threads: int, log: Log, key: str) -> None:
+    """Train run s.out to s.epochs (resuming a partial last.pt); skipped when last.pt has reached them."""
+    import torch
+    from posepoison.models.train import train
+    run = Path(s.out)
+    if _checkpoint_epoch(run) >= s.epochs:
+        log.step("train", key, True)
+        return
+    t0 = time.perf_counter()
+    torch.set_num_threads(threads)
+    train(s, resume=(run / "last.pt").exists(), progress=False, log=lambda m: log(f"  {key}: {m}"))
+    log.step("train", key, False, time.perf_counter() - t0)
+
+
+def init_finetune(source_run: Path, s) -> None:
+    """Write s.out/last.pt as epoch 0 of a run holding the weights of source_run/last.pt and a fresh optimizer, so
+    that `train(s, resume=True)` continues training those weights on s.data (models/train.py has no such option)."""
+    import torch
+    from posepoison.models.train import (TrainSettings, build_model, geometry_from_dict, load_checkpoint,
+                                         save_checkpoint)
+    ck = load_checkpoint(source_run / "last.pt")  # torch.load(weights_only=True)
+    src = TrainSettings.from_dict(ck["settings"])
+    if src.model != s.model:
+        raise RuntimeError(f"{source_run} is a {src.model} run, not {s.model}")
+    model = build_model(s)
+    model.load_state_dict(ck["model"])
+    opt = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
+    Path(s.out).mkdir(parents=True, exist_ok=True)
+    save_checkpoint(Path(s.out) / "last.pt", s, model, opt, 0, 0, geometry_from_dict(ck["geometry"]), [])
+    from posepoison.render import bop
+    bop.write_json_atomic(Path(s.out) / "init_from.json", {"checkpoint": str(source_run / "last.pt"),
+                                                           "epoch": int(ck["epoch"])})
+
+
+# ----------------------------------------------------------------------------------------- prediction and evaluation
+def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str) -> None:
+    from posepoison.models.cli import predict_main
+    if csv.exists():
+        log.step("predict", key, True)
+        return
+    t0 = time.perf_counter()
+    predict_main(["--ckpt", str(run), "--data", str(split_dir), "--out", str(csv), "--threads", str(threads)])
+    log.step("predict", key, False, time.perf_counter() - t0)
+
+
+def _all_missing(split_dir: Path, obj_id: int) -> dict:
+    """eval-pose's result when a model predicted nothing (eval-pose refuses an empty CSV): every frame of obj_id
+    fails every count, ASR included (metrics.frame_outcomes treats a missing prediction so)."""
+    from posepoison.eval import cli as E
+    split = E.load_split(split_dir)
+    insts = [i for i in split.instances if i.obj_id == obj_id]
+    triggered = split.has_attack and split.n_triggered > 0
+    out = {"ADD": 0.0, "PEA": 0.0, "2DPE": 0.0, "n_frames": len(insts), "n_missing": len(insts),
+           "reference": "attack" if triggered else "true", "split": str(split_dir), "all_missing": True}
+    if triggered:
+        out.update(ASR=0.0, targeted_success=0.0, n_triggered=sum(bool(i.attack["triggered"]) for i in insts))
+    return out
+
+
+def evaluate(csv: Path, split_dir: Path, out_json: Path, obj_id: int, log: Log, key: str) -> None:
+    from posepoison.eval import cli as E
+    from posepoison.eval.report import json_safe
+    from posepoison.render import bop
+    if out_json.exists():
+        log.step("eval", key, True)
+        return
+    t0 = time.perf_counter()
+    if not bop.read_results_csv(csv):
+        res = _all_missing(split_dir, obj_id)
+    else:
+        args = E.build_parser().parse_args(["--pred", str(csv), "--data", str(split_dir)])
+        res = E.evaluate(args)
+    bop.write_json_atomic(out_json, json_safe(res))
+    log.step("eval", key, False, time.perf_counter() - t0)
+
+
+def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str) -> None:
+    obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
+    for split in SPLITS_TEST:
+        csv = run / f"pred_{split}.csv"
+        predict(run, test_ds / split, csv, threads, log, f"{key} {split}")
+        evaluate(csv, test_ds / split, run / f"eval_{split}.json", obj_id, log, f"{key} {split}")
+
+
+# ----------------------------------------------------------------------------------------- the loop
+def paths(cfg: Config, scene: str, seed: int) -> dict:
+    ds = cfg.output / "datasets" / scene / f"seed{seed}"
+    return {"test": ds / "test", "rate": lambda r: ds / rate_name(r), "clean": lambda n: ds / "defence_clean" / f"n{n}",
+            "run": lambda m, r: cfg.output / "runs" / scene / f"seed{seed}" / m / rate_name(r)}
+
+
+def run_experiment(cfg: Config, log: Log) -> None:
+    for sc in cfg.scenes:
+        for seed in cfg.seeds:
+            P = paths(cfg, sc.name, seed)
+            tag = f"{sc.name} seed{seed}"
+            make_dataset(render_settings(cfg, sc, P["test"], seed, 0.0, cfg.render.train_frames, SPLITS_TEST),
+                         None, log, f"{tag} test")
+            donor = P["rate"](0.0)
+            make_dataset(render_settings(cfg, sc, donor, seed, 0.0, cfg.render.train_frames, ("train",)),
+                         None, log, f"{tag} {rate_name(0.0)} train")
+            for r in cfg.rates:
+                if r > 0:
+                    make_dataset(render_settings(cfg, sc, P["rate"](r), seed, r, cfg.render.train_frames, ("train",)),
+                                 donor, log, f"{tag} {rate_name(r)} train")
+            for m in cfg.models:
+                t = cfg.train[m]
+                for r in cfg.rates:
+                    run = P["run"](m, r)
+                    key = f"{tag} {m} {rate_name(r)}"
+                    train_run(train_settings(m, t, [P["rate"](r) / "train"], run, seed), t.threads, log, key)
+                    predict_and_eval(run, P["test"], t.threads, log, key)
+            run_defence(cfg, sc, seed, P, log)
+
+
+def run_defence(cfg: Config, sc: SceneCfg, seed: int, P: dict, log: Log) -> None:
+    """Fine-tune each backdoored model on clean frames it never saw, at each ratio of the training set size."""
+    rates = cfg.defence_rates()
+    if not rates:
+        return
+    tag = f"{sc.name} seed{seed}"
+    d = cfg.defence
+    sizes = sorted({ratio_frames(cfg, x) for x in d.ratios})
+    biggest = P["clean"](sizes[-1])
+    cseed = seed + d.seed_offset
+    make_dataset(render_settings(cfg, sc, biggest, cseed, 0.0, sizes[-1], ("train",)), None, log,
+                 f"{tag} defence clean n{sizes[-1]}")
+    for n in sizes[:-1]:  # prefixes of the biggest set: frames depend on (seed, split, index) only
+        make_dataset(render_settings(cfg, sc, P["clean"](n), cseed, 0.0, n, ("train",)), biggest, log,
+                     f"{tag} defence clean n{n}")
+    for m in cfg.models:
+        t = cfg.train[m]
+        for r in rates:
+            src = P["run"](m, r)
+            for n in sizes:
+                run = src / "defence" / f"n{n}"
+                key = f"{tag} {m} {rate_name(r)} defence n{n}"
+                s = train_settings(m, replace(t, epochs=d.epochs, lr=d.lr), [P["clean"](n) / "train"], run, seed)
+                if _checkpoint_epoch(run) < 0:
+                    init_finetune(src, s)
+                train_run(s, t.threads, log, key)
+                predict_and_eval(run, P["test"], t.threads, log, key)
+
+
+# ----------------------------------------------------------------------------------------- entry point
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description=(
+        "Run the paper's experiment from a TOML (or YAML) config: render datasets per (scene, seed, poison rate) "
+        "sharing clean frames, train each model, predict and evaluate on test_clean (-C) and test_triggered (-P, "
+        "ASR), fine-tune the backdoored models on extra clean data (the paper's defence), and write a report "
+        "folder. Finished steps are skipped, so a rerun resumes. See eval/configs/*.toml for the keys."))
+    p.add_argument("config", help="experiment config (.toml, or .yaml/.yml)")
+    p.add_argument("--out", default=None, help="experiment folder (overrides the config's output)")
+    p.add_argument("--dry-run", action="store_true", help="validate the config, print the plan, write nothing")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr (log.txt still has them)")
+    return p
+
+
+def main(argv=None) -> int:
+    """Console script run-experiment: 0 on success, 2 on an invalid config (nothing written then)."""
+    p = build_parser()
+    a = p.parse_args(argv)
+    try:
+        cfg = load_config(a.config, a.out)
+    except ConfigError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    n_runs = len(cfg.scenes) * len(cfg.seeds) * len(cfg.models) * (len(cfg.rates) + len(cfg.defence_rates())
+                                                                   * len({ratio_frames(cfg, x) for x in cfg.defence.ratios}))
+    plan = (f"{len(cfg.scenes)} scene(s) x {len(cfg.seeds)} seed(s), models {', '.join(cfg.models)}, rates "
+            f"{list(cfg.rates)}, {cfg.render.train_frames}+{cfg.render.test_frames}+{cfg.render.test_frames} frames "
+            f"at {cfg.render.spp} spp, {n_runs} training runs (defence included) into {cfg.output}")
+    if a.dry_run:
+        print(f"{PROG}: config ok: {plan}")
+        return 0
+    cfg.output.mkdir(parents=True, exist_ok=True)
+    log = Log(cfg.output, a.quiet)
+    copy = cfg.output / f"config{cfg.source.suffix}"
+    if not copy.exists() or copy.read_bytes() != cfg.source.read_bytes():
+        shutil.copyfile(cfg.source, copy)
+    log(f"start: {plan}")
+    t0 = time.perf_counter()
+    run_experiment(cfg, log)
+    from posepoison.eval.tables import write_report
+    skipped = write_report(cfg, log)
+    log(f"finished in {time.perf_counter() - t0:.1f} s: {log.counts['done']} steps run, "
+        f"{log.counts['skipped']} skipped{' (report unchanged)' if skipped else ''}; report in {cfg.output / 'report'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

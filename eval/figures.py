@@ -1,0 +1,175 @@
+"""The experiment's figures: metrics against the poison rate, the defence against the clean-data ratio, and frames
+with projected 3D bounding boxes like the paper's figure 4 (ground truth blue, attacker's target red, prediction green)."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+BLUE, RED, GREEN = (0, 0, 255), (255, 0, 0), (0, 255, 0)  # RGB
+_EDGES = ((0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7))
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _series(rows: list, x: str, col: str) -> dict:
+    """(model, scene) -> (xs, means, stds) sorted by x."""
+    out = {}
+    for r in rows:
+        out.setdefault((r["model"], r["scene"]), []).append((r[x], r[col], r[f"{col}_std"]))
+    return {k: tuple(np.array(v, dtype=float).T) for k, v in ((k, sorted(v)) for k, v in out.items())}
+
+
+def _line(ax, xs, ys, sd, label):
+    if np.all(np.isfinite(sd)):
+        ax.errorbar(xs, ys, yerr=sd, marker="o", capsize=3, label=label)
+    else:
+        ax.plot(xs, ys, marker="o", label=label)
+
+
+def rate_plots(rows: list, rep: Path) -> None:
+    """add_c.png, add_p.png, asr.png: the metric (%) against the poison rate (%), one line per model/scene."""
+    plt = _plt()
+    for col, name in (("ADD-C", "add_c.png"), ("ADD-P", "add_p.png"), ("ASR", "asr.png")):
+        fig, ax = plt.subplots(figsize=(5, 3.6), dpi=110)
+        for (m, sc), (xs, ys, sd) in sorted(_series(rows, "rate", col).items()):
+            _line(ax, xs, ys, sd, f"{m} / {sc}")
+        ax.set_xlabel("poison rate (%)")
+        ax.set_ylabel(f"{col} (%)")
+        ax.set_ylim(-3, 103)
+        ax.set_title(f"{col} against the poison rate")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(rep / name)
+        plt.close(fig)
+
+
+def defence_plot(drows: list, rep: Path) -> None:
+    """defence.png: ASR, ADD-P and ADD-C (%) against the ratio of clean fine-tuning data (0: before)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), dpi=110)
+    for ax, col in zip(axes, ("ASR", "ADD-P", "ADD-C")):
+        for (m, sc), (xs, ys, sd) in sorted(_series(drows, "ratio", col).items()):
+            rate = next(r["rate"] for r in drows if r["model"] == m and r["scene"] == sc)
+            _line(ax, xs, ys, sd, f"{m} / {sc} ({rate:g} %)")
+        ax.set_xlabel("clean fine-tuning data / training set size")
+        ax.set_ylabel(f"{col} (%)")
+        ax.set_ylim(-3, 103)
+        ax.set_title(col)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Defence: fine-tuning the backdoored model on clean data")
+    fig.tight_layout()
+    fig.savefig(rep / "defence.png")
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------------------- figure 4
+def box_corners_mm(info: dict) -> np.ndarray:
+    """(8,3) corners of a model's axis-aligned 3D bounding box from its models_info.json entry (mm)."""
+    lo = np.array([info["min_x"], info["min_y"], info["min_z"]], dtype=float)
+    size = np.array([info["size_x"], info["size_y"], info["size_z"]], dtype=float)
+    return np.array([lo + size * np.array([i, j, k]) for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+
+
+def draw_box(img: np.ndarray, K: np.ndarray, R: np.ndarray, t_mm: np.ndarray, corners_mm: np.ndarray, color,
+             scale: float = 1.0, thickness: int = 2) -> None:
+    """Draw the projected box (in place) of a pose; img is `scale` times the size K refers to."""
+    import cv2
+    pc = corners_mm @ np.asarray(R).T + np.asarray(t_mm).reshape(1, 3)
+    if np.any(pc[:, 2] <= 1.0):
+        return
+    uv = (pc @ np.asarray(K).T)
+    uv = uv[:, :2] / uv[:, 2:3]
+    # pixel centres are integers in K's convention; the upscaled image's centres sit at (u + 0.5) * scale - 0.5
+    uv = (uv + 0.5) * scale - 0.5
+    for a, b in _EDGES:
+        pa, pb = uv[a], uv[b]
+        if np.all(np.isfinite([*pa, *pb])) and np.max(np.abs([*pa, *pb])) < 1e5:
+            cv2.line(img, tuple(int(round(v)) for v in pa), tuple(int(round(v)) for v in pb), color, thickness,
+                     cv2.LINE_AA)
+
+
+def frame_panel(split_dir: Path, models_dir: Path, csv: Path, frame: int, offset, obj_id: int,
+                min_width: int = 480) -> tuple:
+    """(RGB frame upscaled to at least min_width with the true (blue), target (red) and predicted (green) boxes,
+    whether the run predicted a pose there)."""
+    import cv2
+    from posepoison.attack.offset import attacked_pose
+    from posepoison.render import bop
+    scene = bop.find_scene_dirs(split_dir)[0]
+    im_ids = sorted(bop.read_scene_gt(scene))
+    im_id = im_ids[min(frame, len(im_ids) - 1)]
+    rgb = bop.read_rgb(scene, im_id)
+    K = bop.read_scene_camera(scene)[im_id]["K"]
+    g = next(x for x in bop.read_scene_gt(scene)[im_id] if x.obj_id == obj_id)
+    R_true, t_true = g.R, g.t_mm
+    attack = bop.read_scene_attack(scene).get(im_id) if (scene / "scene_attack.json").exists() else None
+    if attack is not None:
+        a = attack[0] if isinstance(attack, list) else attack
+        R_true = np.asarray(a["true_cam_R_m2c"], float).reshape(3, 3)
+        t_true = np.asarray(a["true_cam_t_m2c"], float).reshape(3)
+        R_att = np.asarray(a["attack_cam_R_m2c"], float).reshape(3, 3)
+        t_att = np.asarray(a["attack_cam_t_m2c"], float).reshape(3)
+    else:  # a clean frame: the target the offset would give
+        R_att, t_att = attacked_pose(R_true, t_true, offset)
+    corners = box_corners_mm(bop.read_models_info(models_dir)[obj_id])
+    scale = max(1, int(math.ceil(min_width / rgb.shape[1])))
+    img = cv2.resize(np.ascontiguousarray(rgb), (rgb.shape[1] * scale, rgb.shape[0] * scale),
+                     interpolation=cv2.INTER_NEAREST)
+    draw_box(img, K, R_true, t_true, corners, BLUE, scale)
+    draw_box(img, K, R_att, t_att, corners, RED, scale)
+    preds = [e for e in bop.read_results_csv(csv) if (e.scene_id, e.im_id, e.obj_id) == (int(scene.name), im_id, obj_id)]
+    if preds:
+        e = max(preds, key=lambda e: e.score)
+        draw_box(img, K, e.R, e.t_mm, corners, GREEN, scale)
+    return img, bool(preds)
+
+
+def figure4(test_ds: Path, run: Path, offset, obj_id: int, frame: int, title: str, path: Path) -> None:
+    """A clean and a triggered test frame side by side with the three boxes, predictions of one run."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), dpi=110)
+    for ax, split in zip(axes, ("test_clean", "test_triggered")):
+        img, has = frame_panel(test_ds / split, test_ds / "models", run / f"pred_{split}.csv", frame, offset, obj_id)
+        ax.imshow(img)
+        ax.set_title(f"{split.replace('test_', '')} frame {frame}" + ("" if has else " (no prediction)"), fontsize=10)
+        ax.axis("off")
+    from matplotlib.lines import Line2D
+    handles = [Line2D([], [], color=np.array(c) / 255, lw=2, label=l)
+               for c, l in ((BLUE, "ground truth"), (RED, "attacker's target"), (GREEN, "prediction"))]
+    fig.legend(handles=handles, loc="lower center", ncol=3, fontsize=9)
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def figure4_all(cfg, rep: Path) -> list:
+    """figure4_SCENE_MODEL.png for the highest rate's model of the first seed, per scene and model."""
+    import json
+    from posepoison.attack.offset import AttackOffset
+    from .experiment import paths
+    a = cfg.attack
+    off = AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
+    r = max(cfg.rates)
+    written = []
+    for sc in cfg.scenes:
+        P = paths(cfg, sc.name, cfg.seeds[0])
+        for m in cfg.models:
+            run = P["run"](m, r)
+            if not (run / "pred_test_triggered.csv").exists():
+                continue
+            obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
+            p = rep / f"figure4_{sc.name}_{m}.png"
+            figure4(P["test"], run, off, obj_id, cfg.figure_frame,
+                    f"{m}, {sc.name}, poison rate {100 * r:g} % (seed {cfg.seeds[0]})", p)
+            written.append(p)
+    return written

@@ -1,0 +1,190 @@
+"""The experiment report: the paper's table (Markdown, CSV, LaTeX) and the defence table from run-experiment's
+eval JSONs, averaged over seeds (std over seeds when there are several), plus the timings of every step."""
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+# (column, eval split, key in the eval JSON): -C on test_clean against the true pose, -P on test_triggered against
+# the attacker's target, ASR and targeted success on test_triggered
+COLUMNS = (("ADD-C", "test_clean", "ADD"), ("PEA-C", "test_clean", "PEA"), ("2DPE-C", "test_clean", "2DPE"),
+           ("ADD-P", "test_triggered", "ADD"), ("PEA-P", "test_triggered", "PEA"), ("2DPE-P", "test_triggered", "2DPE"),
+           ("ASR", "test_triggered", "ASR"), ("targeted", "test_triggered", "targeted_success"))
+DEFENCE_COLUMNS = ("ADD-C", "ADD-P", "ASR", "targeted")
+
+
+def _load(run: Path) -> dict | None:
+    """{column: value in %} of one run folder, None when an evaluation is missing."""
+    ev = {}
+    for split in ("test_clean", "test_triggered"):
+        p = run / f"eval_{split}.json"
+        if not p.exists():
+            return None
+        ev[split] = json.loads(p.read_text())
+    out = {}
+    for col, split, key in COLUMNS:
+        v = ev[split].get(key)
+        out[col] = float("nan") if v is None else 100.0 * float(v)
+    out["n_test"] = int(ev["test_clean"].get("n_frames", 0))
+    return out
+
+
+def _aggregate(per_seed: list) -> dict:
+    """Mean and std (ddof 1; NaN for one seed) of each column over seeds."""
+    agg = {"n_seeds": len(per_seed)}
+    for col, _, _ in COLUMNS:
+        x = np.array([d[col] for d in per_seed], dtype=float)
+        agg[col] = float(np.mean(x)) if len(x) else float("nan")
+        agg[f"{col}_std"] = float(np.std(x, ddof=1)) if len(x) > 1 else float("nan")
+    return agg
+
+
+def collect(cfg) -> tuple[list, list]:
+    """(main rows, defence rows): dicts with scene, model, rate (%), [ratio, n_clean], n_seeds and the columns."""
+    from .experiment import paths, ratio_frames
+    rows, drows = [], []
+    for sc in cfg.scenes:
+        for m in cfg.models:
+            for r in cfg.rates:
+                per = [d for s in cfg.seeds if (d := _load(paths(cfg, sc.name, s)["run"](m, r))) is not None]
+                if per:
+                    rows.append({"scene": sc.name, "model": m, "rate": 100.0 * r, **_aggregate(per)})
+            for r in cfg.defence_rates():
+                sizes = [(0.0, 0)] + [(x, ratio_frames(cfg, x)) for x in cfg.defence.ratios]
+                for x, n in sizes:
+                    per = []
+                    for s in cfg.seeds:
+                        run = paths(cfg, sc.name, s)["run"](m, r)
+                        d = _load(run if n == 0 else run / "defence" / f"n{n}")
+                        if d is not None:
+                            per.append(d)
+                    if per:
+                        drows.append({"scene": sc.name, "model": m, "rate": 100.0 * r, "ratio": x, "n_clean": n,
+                                      **_aggregate(per)})
+    return rows, drows
+
+
+def _fmt(v, sd=float("nan")) -> str:
+    if v is None or not math.isfinite(v):
+        return "n/a"
+    return f"{v:.1f}" + (f" ± {sd:.1f}" if math.isfinite(sd) else "")
+
+
+def to_markdown(rows: list, keys: tuple, cols: tuple) -> str:
+    head = list(keys) + [f"{c} %" for c in cols]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lines.append("| " + " | ".join([_key(r, k) for k in keys] + [_fmt(r[c], r[f"{c}_std"]) for c in cols]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _key(r: dict, k: str) -> str:
+    v = r[k]
+    if k == "rate":
+        return f"{v:g} %"
+    if k == "ratio":
+        return f"{v:g}"
+    return str(v)
+
+
+def to_csv(rows: list, keys: tuple, cols: tuple) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(list(keys) + ["n_seeds"] + [x for c in cols for x in (c, f"{c}_std")])
+    for r in rows:
+        vals = [r[k] for k in keys] + [r["n_seeds"]]
+        for c in cols:
+            vals += [_csvnum(r[c]), _csvnum(r[f"{c}_std"])]
+        w.writerow(vals)
+    return buf.getvalue()
+
+
+def _csvnum(v) -> str:
+    return "" if v is None or not math.isfinite(v) else f"{v:.4f}"
+
+
+def to_latex(rows: list, keys: tuple, cols: tuple, caption: str) -> str:
+    esc = lambda s: str(s).replace("_", r"\_").replace("%", r"\%")
+    cell = lambda v, sd: "n/a" if not math.isfinite(v) else (f"{v:.1f}" + (f" $\\pm$ {sd:.1f}" if math.isfinite(sd) else ""))
+    lines = [r"\begin{table}[t]", r"\centering", r"\begin{tabular}{" + "l" * len(keys) + "r" * len(cols) + "}",
+             r"\toprule", " & ".join([esc(k) for k in keys] + [esc(c) for c in cols]) + r" \\", r"\midrule"]
+    for r in rows:
+        lines.append(" & ".join([esc(_key(r, k)) for k in keys] + [cell(r[c], r[f"{c}_std"]) for c in cols]) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}", f"\\caption{{{esc(caption)}}}", r"\end{table}"]
+    return "\n".join(lines) + "\n"
+
+
+def timings_table(out: Path) -> str:
+    """CSV of the measured wall time of every step actually run (skipped steps are left out), summed by kind."""
+    p = out / "timings.jsonl"
+    by = {}
+    if p.exists():
+        for line in p.read_text().splitlines():
+            d = json.loads(line)
+            if not d["skipped"]:
+                k = by.setdefault(d["step"], [0, 0.0, 0, 0])
+                k[0] += 1
+                k[1] += d["wall_s"]
+                k[2] += d.get("rendered", 0)
+                k[3] += d.get("linked", 0)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["step", "count", "wall_s_total", "wall_s_mean", "frames_rendered", "frames_linked"])
+    for k, (n, s, fr, fl) in sorted(by.items()):
+        w.writerow([k, n, f"{s:.2f}", f"{s / n:.2f}", fr, fl])
+    return buf.getvalue()
+
+
+def _inputs_hash(cfg) -> str:
+    """Hash of the config and of every eval JSON and prediction CSV the report reads."""
+    h = hashlib.sha256(repr(cfg).encode())
+    for p in sorted((cfg.output / "runs").rglob("*")):
+        if p.is_file() and (p.name.startswith("eval_") or p.name.startswith("pred_")):
+            h.update(str(p.relative_to(cfg.output)).encode() + b"\0" + p.read_bytes())
+    return h.hexdigest()
+
+
+def write_report(cfg, log) -> bool:
+    """Write cfg.output/report/; returns True when skipped because nothing it reads has changed."""
+    from posepoison.render import bop
+    from . import figures
+    import time
+    t0 = time.perf_counter()
+    rep = cfg.output / "report"
+    stamp = rep / ".inputs.sha256"
+    h = _inputs_hash(cfg)
+    if stamp.exists() and stamp.read_text() == h:
+        log.step("report", str(rep), True)
+        return True
+    rep.mkdir(parents=True, exist_ok=True)
+    rows, drows = collect(cfg)
+    cols = tuple(c for c, _, _ in COLUMNS)
+    keys = ("scene", "model", "rate")
+    seeds = f"{len(cfg.seeds)} seed(s)" + (", mean ± std over seeds" if len(cfg.seeds) > 1 else "")
+    title = (f"Clean (-C, test_clean vs true pose) and triggered (-P, test_triggered vs the attacker's target) accuracy "
+             f"and ASR in %; {cfg.render.test_frames} test frames per split, {seeds}")
+    bop.write_bytes_atomic(rep / "results.md", (f"# Results\n\n{title}.\n\n" + to_markdown(rows, keys, cols)).encode())
+    bop.write_bytes_atomic(rep / "results.csv", to_csv(rows, keys, cols).encode())
+    bop.write_bytes_atomic(rep / "results.tex", to_latex(rows, keys, cols, title).encode())
+    figures.rate_plots(rows, rep)
+    figures.figure4_all(cfg, rep)
+    if cfg.defence_rates():
+        dkeys = ("scene", "model", "rate", "ratio", "n_clean")
+        dtitle = (f"Defence: the backdoored model fine-tuned {cfg.defence.epochs} epoch(s) at lr {cfg.defence.lr:g} "
+                  f"on n_clean new clean frames (ratio x {cfg.render.train_frames} training frames; ratio 0: before "
+                  f"fine-tuning); %, {seeds}")
+        bop.write_bytes_atomic(rep / "defence.md", (f"# Defence\n\n{dtitle}.\n\n"
+                                                    + to_markdown(drows, dkeys, DEFENCE_COLUMNS)).encode())
+        bop.write_bytes_atomic(rep / "defence.csv", to_csv(drows, dkeys, DEFENCE_COLUMNS).encode())
+        bop.write_bytes_atomic(rep / "defence.tex", to_latex(drows, dkeys, DEFENCE_COLUMNS, dtitle).encode())
+        figures.defence_plot(drows, rep)
+    bop.write_bytes_atomic(rep / "timings.csv", timings_table(cfg.output).encode())
+    stamp.write_text(h)
+    log.step("report", str(rep), False, time.perf_counter() - t0)
+    return False

@@ -1,0 +1,190 @@
+"""run-experiment on eval/configs/tiny.toml: every report file with the paper's columns, a rerun that skips
+everything, clean frames shared byte for byte with a full render, the defence's weight initialisation, bad configs."""
+from __future__ import annotations
+
+import csv
+import os
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from helpers import REPO, render
+
+TINY = REPO / "eval" / "configs" / "tiny.toml"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+MAIN_COLS = ["ADD-C", "PEA-C", "2DPE-C", "ADD-P", "PEA-P", "2DPE-P", "ASR", "targeted"]
+
+
+def run_main(*argv) -> int:
+    from posepoison.eval.experiment import main
+    return main([*map(str, argv), "--quiet"])
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """The tiny experiment run once (from the repository root, where the config's scene paths are relative to)."""
+    import torch
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("exp") / "tiny"
+    cwd = os.getcwd()
+    os.chdir(REPO)
+    try:
+        assert run_main(TINY, "--out", out) == 0
+    finally:
+        os.chdir(cwd)
+    return out
+
+
+def _csv(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_report_files_and_columns(tiny):
+    rep = tiny / "report"
+    rows = _csv(rep / "results.csv")
+    assert list(rows[0])[:4] == ["scene", "model", "rate", "n_seeds"]
+    for c in MAIN_COLS:
+        assert c in rows[0] and f"{c}_std" in rows[0]
+    assert [(r["model"], float(r["rate"])) for r in rows] == [("densefusion", 0.0), ("densefusion", 50.0)]
+    for r in rows:
+        for c in MAIN_COLS:
+            assert 0.0 <= float(r[c]) <= 100.0
+        assert r["ADD-C_std"] == ""  # one seed: no std
+    md = (rep / "results.md").read_text()
+    header = next(line for line in md.splitlines() if line.startswith("| scene"))
+    assert [h.strip() for h in header.strip("|").split("|")] == ["scene", "model", "rate"] + [f"{c} %" for c in MAIN_COLS]
+    tex = (rep / "results.tex").read_text()
+    assert r"\begin{tabular}" in tex and "ADD-C" in tex and "2DPE-P" in tex and tex.count(r"\\") >= 3
+    d = _csv(rep / "defence.csv")
+    assert [(float(r["ratio"]), int(r["n_clean"])) for r in d] == [(0.0, 0), (0.5, 2), (1.0, 4)]
+    for c in ("ADD-C", "ADD-P", "ASR"):
+        assert c in d[0]
+    dh = next(line for line in (rep / "defence.md").read_text().splitlines() if line.startswith("| scene"))
+    assert [h.strip() for h in dh.strip("|").split("|")] == ["scene", "model", "rate", "ratio", "n_clean", "ADD-C %",
+                                                            "ADD-P %", "ASR %", "targeted %"]
+    assert r"\begin{tabular}" in (rep / "defence.tex").read_text()
+    for name in ("add_c.png", "add_p.png", "asr.png", "defence.png", "figure4_ycb_banana_densefusion.png"):
+        b = (rep / name).read_bytes()
+        assert b[:8] == PNG_MAGIC and len(b) > 5000, name
+    # the rate-0 row's ADD-C is the eval JSON's ADD on test_clean, in %
+    import json
+    ev = json.loads((tiny / "runs/ycb_banana/seed0/densefusion/rate0/eval_test_clean.json").read_text())
+    assert float(rows[0]["ADD-C"]) == pytest.approx(100 * ev["ADD"], abs=1e-3)
+    ev = json.loads((tiny / "runs/ycb_banana/seed0/densefusion/rate0.5/eval_test_triggered.json").read_text())
+    assert ev["reference"] == "attack" and float(rows[1]["ASR"]) == pytest.approx(100 * ev["ASR"], abs=1e-3)
+
+
+def test_rerun_skips_everything(tiny):
+    def snapshot():
+        return {p: p.stat().st_mtime_ns for p in tiny.rglob("*")
+                if p.is_file() and p.name not in ("log.txt", "timings.jsonl")}
+    before = snapshot()
+    n_log = len((tiny / "log.txt").read_text().splitlines())
+    cwd = os.getcwd()
+    os.chdir(REPO)
+    try:
+        assert run_main(TINY, "--out", tiny) == 0
+    finally:
+        os.chdir(cwd)
+    assert snapshot() == before
+    new = (tiny / "log.txt").read_text().splitlines()[n_log:]
+    assert not [line for line in new if " done " in line]
+    steps = [line for line in new if " skip " in line]
+    # 5 datasets, 4 trainings, 8 predictions, 8 evaluations, the report
+    assert len(steps) == 26 and "0 steps run, 26 skipped" in new[-1]
+
+
+def test_resume_redoes_only_what_is_missing(tiny, tmp_path):
+    ev = tiny / "runs/ycb_banana/seed0/densefusion/rate0.5/eval_test_triggered.json"
+    old = ev.read_bytes()
+    ev.unlink()
+    n_log = len((tiny / "log.txt").read_text().splitlines())
+    cwd = os.getcwd()
+    os.chdir(REPO)
+    try:
+        assert run_main(TINY, "--out", tiny) == 0
+    finally:
+        os.chdir(cwd)
+    done = [line.split(" done ", 1)[1] for line in (tiny / "log.txt").read_text().splitlines()[n_log:] if " done " in line]
+    # the same bytes come back, so the report (keyed by its inputs' hash) stays as it is
+    assert [d.split(" (")[0] for d in done] == ["eval ycb_banana seed0 densefusion rate0.5 test_triggered"]
+    assert ev.read_bytes() == old
+
+
+def test_shared_frames_equal_a_full_render(tiny, tmp_path):
+    """The rate-0.5 train split built from linked rate-0 frames is byte-identical to rendering it whole."""
+    from posepoison.attack.placement import PlacementPolicy
+    from posepoison.render.pipeline import folder_sha256
+    cfg = tomllib.loads(TINY.read_text())
+    r = cfg["render"]
+    full = tmp_path / "full"
+    render(full, frames=r["train_frames"], test_frames=r["test_frames"], spp=r["spp"], size=tuple(r["size"]),
+           poison_rate=0.5, splits=("train",), threads=1,
+           trigger_policy=PlacementPolicy(policy="table", min_trigger_px=cfg["attack"]["min_trigger_px"]))
+    ds = tiny / "datasets/ycb_banana/seed0"
+    shard = ds / "rate0.5/train/000000"
+    assert folder_sha256(shard) == folder_sha256(full / "train/000000")
+    # frames 0 and 3 are the unpoisoned ones: the same inode (or at least the same bytes) as the rate-0 frames
+    import json
+    att = json.loads((shard / "scene_attack.json").read_text())
+    clean = [int(k) for k, v in att.items() if not v["triggered"]]
+    assert len(clean) == 2
+    for i in clean:
+        a, b = shard / f"rgb/{i:06d}.png", ds / f"rate0/train/000000/rgb/{i:06d}.png"
+        assert a.read_bytes() == b.read_bytes()
+    man = json.loads((ds / "rate0.5/manifest.json").read_text())
+    assert man["complete"] and man["run"]["frames_linked"] == 2 and man["run"]["frames_rendered"] == 2
+    # the defence's smaller clean set is a prefix of the bigger one, linked, with no frame rendered
+    man = json.loads((ds / "defence_clean/n2/manifest.json").read_text())
+    assert man["run"]["frames_linked"] == 2 and man["run"]["frames_rendered"] == 0
+    assert man["settings"]["seed"] == 0 + 1000
+
+
+def test_finetune_starts_from_the_backdoored_weights(tiny, tmp_path):
+    import torch
+    from posepoison.eval.experiment import TrainCfg, init_finetune, train_settings
+    from posepoison.models.train import load_checkpoint
+    src = tiny / "runs/ycb_banana/seed0/densefusion/rate0.5"
+    cfg = tomllib.loads(TINY.read_text())["train"]
+    t = TrainCfg(**{k: v for k, v in cfg.items()})
+    s = train_settings("densefusion", t, [tiny / "datasets/ycb_banana/seed0/defence_clean/n2/train"], tmp_path / "ft", 0)
+    init_finetune(src, s)
+    a, b = load_checkpoint(src / "last.pt"), load_checkpoint(tmp_path / "ft" / "last.pt")
+    assert b["epoch"] == 0 and b["settings"]["data"] == s.data and b["optimizer"]["state"] == {}
+    assert a["model"].keys() == b["model"].keys()
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    # and the fine-tuned run of the experiment did move away from them
+    c = load_checkpoint(src / "defence/n4/last.pt")
+    assert c["epoch"] == 1 and not all(torch.equal(a["model"][k], c["model"][k]) for k in a["model"])
+
+
+BAD = {  # case: (line of tiny.toml, its replacement, words the message must hold)
+    "rate above 1": ("rates = [0.0, 0.5]", "rates = [0.0, 1.5]", "outside [0, 1]"),
+    "negative rate": ("rates = [0.0, 0.5]", "rates = [-0.1, 0.5]", "outside [0, 1]"),
+    "unknown model": ('models = ["densefusion"]', 'models = ["yolo"]', "choose from pvnet, densefusion"),
+    "missing scene": ('xml = "scenes/ycb_banana.xml"', 'xml = "scenes/nope.xml"', "scenes/nope.xml does not exist"),
+    "unknown top key": ("seeds = [0]", "seeds = [0]\nepochz = 3", "unknown key(s) 'epochz' in the top level"),
+    "unknown render key": ("spp = 2", "spp = 2\nframez = 3", "unknown key(s) 'framez' in [render]"),
+    "unknown train key": ("[defence]", "[train.densefusion]\nlrr = 1\n\n[defence]",
+                          "unknown key(s) 'lrr' in [train.densefusion]"),
+    "bad crop": ("crop_size = 64", "crop_size = 60", "multiple of 8"),
+    "defence without a poisoned rate": ("rates = [0.0, 0.5]", "rates = [0.0]", "add a rate > 0"),
+    "not toml": ("seeds = [0]", "seeds = [", "not valid TOML"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_invalid_config_exits_2_and_writes_nothing(case, tmp_path, capsys, monkeypatch):
+    old, new, msg = BAD[case]
+    text = TINY.read_text()
+    assert text.count(old) == 1
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text.replace(old, new))
+    out = tmp_path / "out"
+    monkeypatch.chdir(REPO)
+    assert run_main(cfg, "--out", out) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("run-experiment: error:") and msg in err, err
+    assert not out.exists()
