@@ -263,6 +263,11 @@ class FrameRenderer:
         if rand is None or not rand.enabled:
             return None
         record = {}
+        if rand.jitter_object_colors:
+            tints = {r: rng.uniform(0.85, 1.15, 3) for r in ("target", "trigger") if r in self.spec.objects}
+            for r, t in tints.items():
+                self.ms.set_object_tint(r, t)
+            record["object_tints"] = {r: t.tolist() for r, t in tints.items()}
         if rand.textures:
             mats = {}
             for sid in self.ms.scenery_ids:

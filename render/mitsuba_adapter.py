@@ -351,6 +351,26 @@ class MitsubaScene:
             self.params[f"{key}.emitter.sampling_weight"] = 1.0
             self.params[f"{key}.to_world"] = mi.Transform4f(mi.Matrix4f(np.asarray(light["to_world"], np.float32)))
 
+    def set_object_tint(self, role: str, tint) -> None:
+        """Multiply an object's own colours (vertex colours or bitmap texture) by a per-channel RGB tint."""
+        if not hasattr(self, "_tint_base"):
+            self._tint_base = {}
+        tint = np.asarray(tint, dtype=np.float64).reshape(3)
+        for key in (f"{role}.vertex_color", f"{role}.bsdf.reflectance.data"):
+            if key not in self.params:
+                continue
+            if key not in self._tint_base:
+                self._tint_base[key] = np.array(self.params[key])
+            base = self._tint_base[key]
+            if key.endswith("vertex_color"):
+                self.params[key] = mi.Float((base.reshape(-1, 3) * tint).reshape(-1).astype(np.float32))
+            else:
+                hi = 255.0 if base.dtype == np.uint8 else np.inf
+                new = np.clip(base.astype(np.float64) * tint[: base.shape[-1]], 0, hi).astype(base.dtype)
+                self.params[key] = type(self.params[key])(new)
+            return
+        raise ValueError(f"colour jitter of the {role} needs vertex colours or a bitmap texture; its material has neither")
+
     def update(self) -> None:
         self.params.update()
 

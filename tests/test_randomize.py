@@ -157,3 +157,18 @@ def test_depth_noise_drops_grazing_angles_and_edges():
     step[:, 160:] = 1200.0
     n2 = noisy_depth(rng, step, K, cfg)
     assert np.all(n2[5:-5, 159:161] == 0) and np.all(n2[5:-5, 100] > 0)
+
+
+def test_object_colour_jitter_changes_colours_not_geometry(tmp_path):
+    render(tmp_path / "plain", frames=1, test_frames=0, size=(320, 240), seed=2)
+    render(tmp_path / "tint", frames=1, test_frames=0, size=(320, 240), seed=2,
+           randomization=RandomizationConfig(jitter_object_colors=True))
+    a, b = tmp_path / "plain" / "train" / "000000", tmp_path / "tint" / "train" / "000000"
+    m = bop.read_mask(a, 0, 0, visib=True)
+    assert np.array_equal(m, bop.read_mask(b, 0, 0, visib=True))
+    assert (a / "depth" / "000000.png").read_bytes() == (b / "depth" / "000000.png").read_bytes()
+    tint = np.asarray(bop.load_json(b / "scene_scenery.json")["0"]["object_tints"]["target"])
+    ca, cb = bop.read_rgb(a, 0)[m].astype(float).mean(0), bop.read_rgb(b, 0)[m].astype(float).mean(0)
+    ratio = cb / ca
+    # brighter channels of the tint come out brighter (sRGB encoding compresses the ratio)
+    assert np.argmax(ratio) == np.argmax(tint) and np.argmin(ratio) == np.argmin(tint)
