@@ -45,6 +45,9 @@ def main(argv=None) -> int:
     fr = job.renderer
     t_build = time.perf_counter() - t0
     ms = fr.ms
+    import drjit as dr
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    compiled, jit_ms = [], []  # per frame: kernels compiled afresh (in no cache), JIT codegen + backend time
     stages = {k: [] for k in ("scene_update", "geometry", "render", "encode_write")}
     rss = []
     writer = bop.SceneWriter(s.out + "/bench")
@@ -68,6 +71,9 @@ def main(argv=None) -> int:
         rec.im_id = i
         writer.write_frame(rec)
         t4 = time.perf_counter()
+        jit = [k for k in dr.kernel_history() if str(k.get("type")) == "KernelType.JIT"]
+        compiled.append(sum(1 for k in jit if not k.get("cache_hit")))
+        jit_ms.append(sum(k.get("codegen_time", 0.0) + k.get("backend_time", 0.0) for k in jit))
         if i == 0:
             first = t4 - t
             continue
@@ -84,6 +90,9 @@ def main(argv=None) -> int:
     r = np.mean(stages["render"])
     print(f"  geometry / render = {np.mean(stages['geometry']) / r * 100:.1f} %")
     print(f"render {W * H * a.spp / r / 1e6:.2f} Msamples/s; total {60 / total:.1f} frames/min")
+    print(f"kernels compiled afresh: {compiled[0]} in the first frame, {sum(compiled[1:])} in the {len(compiled) - 1} "
+          f"frames after it (JIT time {jit_ms[0]:.1f} ms, then {np.mean(jit_ms[1:]):.2f} ms/frame; "
+          f"a warm disk cache, ~/.drjit, also serves the first frame)")
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     print(f"memory: RSS {rss[0]:.0f} MB after frame 1, {rss[-1]:.0f} MB after frame {len(rss)}; peak {peak:.0f} MB")
     return 0

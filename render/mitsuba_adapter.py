@@ -31,6 +31,19 @@ MAX_PEEL_LAYERS = 64
 MI_FROM_CV = np.diag([-1.0, -1.0, 1.0, 1.0])  # Mitsuba camera axes: x left, y up, z forward
 
 
+def aligned_f32(a: np.ndarray, align: int = 64) -> np.ndarray:
+    """A float32 copy of a 1-D array starting on a 64-byte boundary.
+
+    drjit reads numpy memory in place and compiles loads for its alignment: an unaligned buffer gives a different
+    kernel, so geometry casts recompiled about 6 kernels per frame (77 ms) depending on where numpy allocated."""
+    a = np.asarray(a, dtype=np.float32).reshape(-1)
+    buf = np.empty(a.size + align // 4, dtype=np.float32)
+    off = (-buf.ctypes.data % align) // 4
+    out = buf[off:off + a.size]
+    out[:] = a
+    return out
+
+
 # ----------------------------------------------------------------------------------------- camera conventions
 def cv_to_mitsuba_to_world(T_c2w_cv: np.ndarray) -> np.ndarray:
     """OpenCV camera-to-world (x right, y down, z forward) to Mitsuba's sensor to_world (x left, y up)."""
@@ -293,9 +306,9 @@ class MitsubaScene:
         else:
             v = transform_points(T_m2w, v0)
             n = None if n0 is None else n0 @ np.asarray(T_m2w)[:3, :3].T
-        self.params[f"{role}.vertex_positions"] = mi.Float(v.astype(np.float32).reshape(-1))
+        self.params[f"{role}.vertex_positions"] = mi.Float(aligned_f32(v))
         if n is not None:
-            self.params[f"{role}.vertex_normals"] = mi.Float(n.astype(np.float32).reshape(-1))
+            self.params[f"{role}.vertex_normals"] = mi.Float(aligned_f32(n))
 
     # ---- lights
     def _init_lights(self):
@@ -363,7 +376,7 @@ class MitsubaScene:
                 self._tint_base[key] = np.array(self.params[key])
             base = self._tint_base[key]
             if key.endswith("vertex_color"):
-                self.params[key] = mi.Float((base.reshape(-1, 3) * tint).reshape(-1).astype(np.float32))
+                self.params[key] = mi.Float(aligned_f32(base.reshape(-1, 3) * tint))
             else:
                 hi = 255.0 if base.dtype == np.uint8 else np.inf
                 new = np.clip(base.astype(np.float64) * tint[: base.shape[-1]], 0, hi).astype(base.dtype)
@@ -391,8 +404,9 @@ class MitsubaScene:
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
         """First hits of rays (N,3) origins and unit directions: (t (N,) metres, hit key (N,) or -1)."""
         if self.vectorized:
-            o = mi.Point3f(*[mi.Float(origins[:, j].astype(np.float32)) for j in range(3)])
-            d = mi.Vector3f(*[mi.Float(dirs[:, j].astype(np.float32)) for j in range(3)])
+            col = lambda a, j: mi.Float(aligned_f32(a[:, j]))
+            o = mi.Point3f(*[col(origins, j) for j in range(3)])
+            d = mi.Vector3f(*[col(dirs, j) for j in range(3)])
             pi = self.scene.ray_intersect_preliminary(mi.Ray3f(o, d), coherent=True)
             valid = np.array(pi.is_valid(), dtype=bool)
             t = np.array(pi.t, dtype=np.float64)
