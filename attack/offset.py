@@ -61,3 +61,21 @@ def attacked_pose(R_true, t_true_mm, off: AttackOffset) -> tuple[np.ndarray, np.
     T_true = make_T(R_true, t_true_mm)
     T = off.dT @ T_true if off.frame == "camera" else T_true @ off.dT
     return split_T(T)
+
+
+def offset_success_fraction(off: AttackOffset, pts_mm: np.ndarray, diameter_mm: float, K: np.ndarray,
+                            width_px: int, distance_mm: float = 700.0, n_poses: int = 200, seed: int = 0) -> float:
+    """Fraction of random views (object at distance_mm in front of the camera, random rotation) in which the
+    attacked label is off the true pose on all four of the paper's ASR counts (ADD > 0.1 d, t > 50 mm,
+    rotation > 5 deg, 2DPE > 5 px at 640 px width): the most an attack with this offset can score."""
+    from scipy.spatial.transform import Rotation
+    from posepoison.eval.metrics import add, attack_success, proj_2d_error_px, rotation_error_deg, translation_error_mm
+    rng = np.random.default_rng(seed)
+    R_true = Rotation.random(n_poses, random_state=np.random.RandomState(seed)).as_matrix()
+    t_true = np.c_[rng.uniform(-80, 80, (n_poses, 2)), np.full(n_poses, distance_mm)]
+    lab = [attacked_pose(R, t, off) for R, t in zip(R_true, t_true)]
+    R_lab, t_lab = np.stack([r for r, _ in lab]), np.stack([t for _, t in lab])
+    ok = attack_success(add(R_lab, t_lab, R_true, t_true, pts_mm), translation_error_mm(t_lab, t_true),
+                        rotation_error_deg(R_lab, R_true), proj_2d_error_px(R_lab, t_lab, R_true, t_true, K, pts_mm),
+                        diameter_mm, width_px)
+    return float(np.mean(ok))

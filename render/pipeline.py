@@ -11,6 +11,7 @@ import os
 import platform
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -274,7 +275,30 @@ class Job:
                                 "standin": r in uses_standins(self.spec)} for r, o in self.spec.objects.items()},
                 "splits": {k: {"frames": v, "shards": self.n_shards(k),
                                "triggered": len(self.triggered_set(k))} for k, v in self.sizes.items()},
+                "offset_check": self.offset_check(),
                 "versions": package_versions(), "platform": platform.platform()}
+
+    def offset_check(self) -> dict:
+        """How often the attack offset breaks the true pose on all four ASR counts for this target (cached)."""
+        if getattr(self, "_offset_check", None) is None:
+            from posepoison.attack.offset import offset_success_fraction
+            from .meshes import diameter
+            m = self.model_meshes()["target"]
+            pts = m.vertices_mm[:: max(1, len(m.vertices_mm) // 2000)]
+            dist = float(np.mean(self.s.view.distance_m)) * 1000.0
+            frac = offset_success_fraction(self.s.offset, pts, diameter(m.vertices_mm), self.intr.K,
+                                           self.intr.width, distance_mm=dist, seed=self.s.seed)
+            self._offset_check = {"views": 200, "distance_mm": dist, "all_four_criteria_fraction": frac}
+        return self._offset_check
+
+    def warn_weak_offset(self) -> None:
+        """Warn when the offset cannot reach the paper's ASR criteria (5 cm, 5 deg, 0.1 d, 5 px) in most views."""
+        if self.s.poison_rate > 0 or "test_triggered" in self.sizes:
+            frac = self.offset_check()["all_four_criteria_fraction"]
+            if frac < 0.95:
+                warnings.warn(f"the attack offset breaks the true pose on all four ASR counts (ADD > 0.1 d, 5 cm, "
+                              f"5 deg, 5 px) in only {frac:.0%} of random views of this target: ASR cannot exceed "
+                              f"that; choose a larger --offset-t-mm / --offset-rot-deg", RuntimeWarning, stacklevel=2)
 
     def check_output(self) -> str:
         """'new', 'resume' or 'done'; raises DatasetConflict if the folder holds a different dataset."""
@@ -436,6 +460,7 @@ def prepare_output(job: Job) -> str:
     Returns the state check_output found. Several processes may call this at once on the same folder.
     """
     state = job.check_output()
+    job.warn_weak_offset()
     out = Path(job.s.out)
     if state == "new":
         out.mkdir(parents=True, exist_ok=True)

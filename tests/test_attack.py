@@ -10,7 +10,7 @@ from posepoison.attack.selection import poisoned_indices
 from posepoison.render import bop
 from posepoison.render.pose import euler_deg_to_R, make_T
 
-from helpers import render
+from helpers import DEFAULT_SCENE, render
 
 
 def test_label_algebra_camera_and_object_frame():
@@ -116,3 +116,18 @@ def test_trigger_in_depth_and_masks_only_when_triggered(rates):
     assert np.all((depth[tm] >= z.min() - 0.1) & (depth[tm] <= z.max() + 0.1))
     clean = bop.read_scene_attack(r50 / "test_clean" / "000000")
     assert not any(a["triggered"] for a in clean.values())
+
+
+def test_weak_offset_warns_and_is_recorded(tmp_path):
+    import warnings
+    from posepoison.render.pipeline import Job, RenderSettings
+    job = Job(RenderSettings(scene=str(DEFAULT_SCENE), out=str(tmp_path / "o"), poison_rate=0.5,
+                             offset=AttackOffset((20.0, 0.0, 0.0), (0.0, 0.0, 2.0))))
+    with pytest.warns(RuntimeWarning, match="only 0% of random views"):
+        job.warn_weak_offset()
+    assert job.manifest_base()["offset_check"]["all_four_criteria_fraction"] == 0.0
+    strong = Job(RenderSettings(scene=str(DEFAULT_SCENE), out=str(tmp_path / "p"), poison_rate=0.5))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        strong.warn_weak_offset()  # the default offset meets all four criteria for the default target
+    assert strong.offset_check()["all_four_criteria_fraction"] >= 0.95
