@@ -27,6 +27,10 @@ class PlacementPolicy:
     def __post_init__(self):
         if self.policy not in POLICIES:
             raise ValueError(f"unknown trigger placement policy {self.policy!r}; choose one of {', '.join(POLICIES)}")
+        for name in ("min_trigger_visib", "max_target_hidden"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"--{name.replace('_', '-')} is a fraction between 0 and 1, got {v}")
 
     def to_dict(self):
         return asdict(self)

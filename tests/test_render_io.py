@@ -190,16 +190,30 @@ def cli(args, cwd):
     (None, ["DEFAULT", "--variant", "cuda_magic"], "unknown variant"),
     (None, ["DEFAULT", "-D", "nonexistent=1"], "has no <default"),
     (None, ["DEFAULT", "--poison-rate", "1.5"], "between 0 and 1"),
+    ('<scene version="3.0.0"><shape type="ply" id="target"><string name="filename" value="REPO/scenes/standins/cat.ply"/>'
+     '<transform name="to_world"><scale value="0.001"/></transform></shape></scene>',
+     ["bad.xml", "--poison-rate", "0.5"], 'needs a shape with id="trigger"'),
+    (None, ["DEFAULT", "--trigger-policy", "floating"], "invalid choice"),
+    (None, ["DEFAULT", "--min-trigger-visib", "1.5"], "fraction between 0 and 1"),
 ])
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, make, args, message):
     if make is not None:
-        (tmp_path / "bad.xml").write_text(make)
+        (tmp_path / "bad.xml").write_text(make.replace("REPO", str(REPO)))
     args = [str(DEFAULT_SCENE) if a == "DEFAULT" else a for a in args]
     r = cli([*args, "--out", str(tmp_path / "out"), "--frames", "1", "--spp", args[args.index("--spp") + 1]
              if "--spp" in args else "1"], tmp_path)
     assert r.returncode == 2, r.stderr
     assert message in r.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_trigger_that_cannot_be_placed_visibly_fails_naming_the_constraint(tmp_path):
+    """Attached 5 m away from the target, the trigger is never in view: the run stops with the constraint named."""
+    from posepoison.attack.placement import PlacementPolicy
+    from posepoison.render.frame import PlacementError
+    with pytest.raises(PlacementError, match="trigger visible pixels"):
+        render(tmp_path / "out", frames=2, test_frames=0, poison_rate=1.0,
+               trigger_policy=PlacementPolicy(policy="attached", attach_t_mm=(0.0, 0.0, 5000.0), max_tries=3))
 
 
 def test_output_with_another_dataset_is_refused(small, tmp_path):
