@@ -25,6 +25,8 @@ import numpy as np
 DEPTH_SCALE_MM = 0.1  # uint16 depth * 0.1 = mm: exact to 0.1 mm, up to 6.5535 m
 TRIGGER_MASK_SUFFIX = "trigger"  # trigger masks: mask/IIIIII_trigger.png, kept out of scene_gt.json's gt indices
 _FRAMES = ".frames"
+_UMASK = os.umask(0)
+os.umask(_UMASK)
 
 
 # ----------------------------------------------------------------------------------------- atomic file writes
@@ -34,6 +36,7 @@ def write_bytes_atomic(path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; datasets are shared, so as open() would
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.replace(tmp, path)
