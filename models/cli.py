@@ -24,14 +24,15 @@ def _fail(prog: str, msg: str):
 
 
 def train_main(argv=None):
-    from .train import MODELS, TrainSettings, train
+    from .train import DEFAULT_LR, MODELS, TrainSettings, train
     p = _Parser(prog="train-pose", description="Train a PVNet- or DenseFusion-style pose network on BOP scene folders.")
     p.add_argument("--model", required=True, choices=MODELS)
     p.add_argument("--data", required=True, nargs="+", help="dataset split folders or scene folders (scene_gt.json)")
     p.add_argument("--epochs", type=int, required=True)
     p.add_argument("--out", required=True, help="run folder: settings.json, last.pt, best.pt, log.jsonl")
     p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float, default=None,
+                   help="peak learning rate of the cosine schedule (default: 2e-3 densefusion, 1e-3 pvnet)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--val-fraction", type=float, default=0.1)
@@ -50,7 +51,8 @@ def train_main(argv=None):
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     s = TrainSettings(model=a.model, data=[str(d) for d in a.data], out=a.out, epochs=a.epochs, batch_size=a.batch_size,
-                      lr=a.lr, seed=a.seed, workers=a.workers, val_fraction=a.val_fraction, crop_size=a.crop_size,
+                      lr=DEFAULT_LR[a.model] if a.lr is None else a.lr, seed=a.seed, workers=a.workers,
+                      val_fraction=a.val_fraction, crop_size=a.crop_size,
                       width=a.width, n_points=a.n_points, augment=not a.no_augment)
     try:
         s.validate()

@@ -4,6 +4,11 @@ A CNN embeds every pixel of the object crop; a PointNet embeds the depth points 
 colour feature of each point's pixel is fused with its geometric feature and a global (average-pooled) feature, and
 every point predicts a unit quaternion (w, x, y, z), a translation as an offset from the point, and a confidence.
 Units inside the network are metres (DenseFusion's); the sample dicts carry mm and are converted here.
+The translation hypotheses are those of the model's 3D bounding-box centre c (keypoint 8), not of the model origin:
+LINEMOD and YCB models, which DenseFusion was built for, are centred, but a BOP model may have its origin anywhere
+(the pitcher stand-in's is on its base, 120 mm from the centre), and then the origin's offset from each depth point
+depends on the rotation, so every rotation error also became a translation error of the same size. The pose of the
+origin is recovered exactly as t = t_c - R c (`per_point_add_m`, `best_pose`).
 """
 from __future__ import annotations
 
@@ -17,6 +22,10 @@ from .quaternion import quat_normalize, quat_to_R
 W_CONF = 0.015     # DenseFusion's weight of the -log(confidence) regulariser
 N_SYM_POINTS = 64  # model points used by the (quadratic) ADD-S term for symmetric objects
 N_LOSS_POINTS = 200  # model points in the training loss (DenseFusion uses 500; the cost is B*P*M on a CPU)
+# The centred cloud spans only +-0.1 m: fed raw, the geometric features are ~100x smaller than the layers' biases and
+# Adam needs thousands of steps just to scale the first weights up (translation, an offset from each point, depends on
+# exactly that signal). Geometry goes in, and offsets come out, in units of GEOM_SCALE_M so both are O(1).
+GEOM_SCALE_M = 0.1
 
 
 class ColourEmbedding(nn.Module):
@@ -60,23 +69,26 @@ class DenseFusion(nn.Module):
         emb = self.cnn(rgb).flatten(2)                                          # (B,E,S*S)
         ce = torch.gather(emb, 2, choose[:, None, :].expand(-1, emb.shape[1], -1))  # (B,E,P)
         centre = pts.mean(1, keepdim=True)
-        g = torch.relu(self.g1((pts - centre).transpose(1, 2)))  # centred geometry; the centre returns via the offset
+        g = torch.relu(self.g1(((pts - centre) / GEOM_SCALE_M).transpose(1, 2)))  # centred, O(1); centre via the offset
         c = torch.relu(self.c1(ce))
         g2, c2 = torch.relu(self.g2(g)), torch.relu(self.c2(c))
         local = torch.cat([g, c, g2, c2], dim=1)                                # (B,6w,P)
         glob = torch.relu(self.f2(torch.relu(self.f1(local)))).mean(2, keepdim=True).expand(-1, -1, P)
         h = self.head(torch.cat([local, glob], dim=1))
         q = quat_normalize(self.out_q(h).transpose(1, 2))
-        t = pts + self.out_t(h).transpose(1, 2)
+        t = pts + GEOM_SCALE_M * self.out_t(h).transpose(1, 2)
         conf = torch.sigmoid(self.out_c(h))[:, 0]
         return q, t, conf
 
 
-def per_point_add_m(q, t_m, model_points_mm, R_gt, t_gt_mm, symmetric):
-    """(B,P) ADD (ADD-S where `symmetric` (B,) is True) in metres of each point's pose hypothesis."""
+def per_point_add_m(q, t_m, model_points_mm, R_gt, t_gt_mm, symmetric, centre_mm=None):
+    """(B,P) ADD (ADD-S where `symmetric` (B,) is True) in metres of each point's pose hypothesis.
+
+    t_m are translations of the model point `centre_mm` (B,3) (None: of the model origin)."""
     mp = model_points_mm.to(torch.float32) * 1e-3                                 # (B,M,3)
     R = quat_to_R(q)                                                              # (B,P,3,3)
-    pred = torch.matmul(mp[:, None], R.transpose(-1, -2)) + t_m[:, :, None, :]    # (B,P,M,3)
+    mc = mp if centre_mm is None else mp - centre_mm.to(torch.float32)[:, None] * 1e-3
+    pred = torch.matmul(mc[:, None], R.transpose(-1, -2)) + t_m[:, :, None, :]    # (B,P,M,3)
     target = mp @ R_gt.to(torch.float32).transpose(1, 2) + t_gt_mm.to(torch.float32)[:, None] * 1e-3  # (B,M,3)
     dis = (pred - target[:, None]).norm(dim=-1).mean(-1)
     if bool(symmetric.any()):
@@ -91,15 +103,20 @@ def per_point_add_m(q, t_m, model_points_mm, R_gt, t_gt_mm, symmetric):
 def densefusion_loss(q, t_m, conf, batch, n_model_points: int = N_LOSS_POINTS):
     """DenseFusion's loss: mean over points of ADD * confidence - W_CONF * log(confidence), and the mean ADD (m).
 
-    Uses the first `n_model_points` of the (randomly ordered) model points."""
+    Uses the first `n_model_points` of the (randomly ordered) model points; t_m are translations of the model's
+    bounding-box centre (keypoint 8, see the module docstring)."""
     mp = batch["model_points_mm"][:, :n_model_points]
-    dis = per_point_add_m(q, t_m, mp, batch["R"], batch["t_mm"], batch["symmetric"])
+    dis = per_point_add_m(q, t_m, mp, batch["R"], batch["t_mm"], batch["symmetric"], batch["keypoints_mm"][:, -1])
     loss = (dis * conf - W_CONF * torch.log(conf.clamp_min(1e-8))).mean()
     return loss, dis.detach().mean()
 
 
-def best_pose(q, t_m, conf):
-    """The most confident hypothesis per sample: (R (B,3,3), t_mm (B,3), score (B,))."""
+def best_pose(q, t_m, conf, centre_mm):
+    """The most confident hypothesis per sample: (R (B,3,3), t_mm (B,3) of the model origin, score (B,)).
+
+    centre_mm (B,3) or (3,): the model point whose translation the network predicts (keypoint 8, the bbox centre)."""
     b = torch.arange(q.shape[0])
     i = conf.argmax(1)
-    return quat_to_R(q[b, i]), t_m[b, i] * 1e3, conf[b, i]
+    R = quat_to_R(q[b, i])
+    c = torch.as_tensor(centre_mm, dtype=R.dtype).expand(q.shape[0], 3)
+    return R, t_m[b, i] * 1e3 - (R @ c[:, :, None])[:, :, 0], conf[b, i]

@@ -53,7 +53,7 @@ def predict_densefusion(model, ref: data.FrameRef, frame: data.Frame, geom: Obje
     if s["n_valid_points"] == 0:
         return None
     b = _to_batch(s)
-    R, t, c = best_pose(*model(b["rgb"], b["points_mm"], b["choose"]))
+    R, t, c = best_pose(*model(b["rgb"], b["points_mm"], b["choose"]), b["keypoints_mm"][:, -1])
     return R[0].double().numpy(), t[0].double().numpy(), float(c[0])
 
 

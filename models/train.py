@@ -28,6 +28,9 @@ from .pvnet import PVNet, pvnet_loss
 
 CKPT_FORMAT = "posepoison.models.checkpoint/1"
 MODELS = ("pvnet", "densefusion")
+# train-pose's --lr default per model: DenseFusion reached 90 % ADD-0.1d on 2000 clean frames of the default scene in
+# 12 epochs at 2e-3 but only 40 % in 9 epochs at 1e-3 (issue 5); PVNet was only measured at 1e-3
+DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3}
 
 
 @dataclass

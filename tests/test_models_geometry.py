@@ -102,3 +102,20 @@ def test_fps_keypoints_spread():
     field = keypoints.vector_field(np.array([[3.0, 4.0]]), 8, 8)
     assert field.shape == (2, 8, 8)
     assert np.allclose(field[:, 0, 0], [0.6, 0.8])
+
+
+def test_densefusion_centre_parametrisation_recovers_origin_pose():
+    # the network predicts the translation of the bbox centre c; loss and best_pose must agree with the origin's pose
+    from posepoison.models import densefusion
+    rng = np.random.default_rng(3)
+    R = Rotation.random(random_state=4).as_matrix()
+    t = np.array([30.0, -20.0, 700.0])
+    c = np.array([-26.0, 0.0, 120.0])                      # off-centre origin, like the pitcher stand-in's
+    mp = rng.normal(size=(50, 3)) * 60 + c
+    q = quaternion.R_to_quat(torch.tensor(R))[None, None].repeat(1, 4, 1).float()
+    t_c = torch.tensor((R @ c + t) * 1e-3)[None, None].repeat(1, 4, 1).float()
+    dis = densefusion.per_point_add_m(q, t_c, torch.tensor(mp)[None], torch.tensor(R)[None], torch.tensor(t)[None],
+                                      torch.tensor([False]), torch.tensor(c)[None])
+    assert float(dis.max()) < 1e-6
+    R_est, t_est, _ = densefusion.best_pose(q, t_c, torch.rand(1, 4), torch.tensor(c, dtype=torch.float32))
+    assert np.allclose(R_est[0].numpy(), R, atol=1e-5) and np.allclose(t_est[0].numpy(), t, atol=1e-2)

@@ -115,7 +115,7 @@ def test_densefusion_overfits_16_samples(dataset, tmp_path):
         opt.step()
     net.eval()
     with torch.no_grad():
-        R, t_mm, _ = densefusion.best_pose(*net(b["rgb"], b["points_mm"], b["choose"]))
+        R, t_mm, _ = densefusion.best_pose(*net(b["rgb"], b["points_mm"], b["choose"]), b["keypoints_mm"][:, -1])
     err = _add_over_diameter(R, t_mm, b)
     assert err.mean() < 0.1, err  # the ADD-0.1d criterion, on average over the 16 training frames
 
