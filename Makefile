@@ -16,8 +16,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch pinned to the CPU build (a looser pin pulls a multi-GB CUDA build)
 	$(BIN)/python -m pip install -q torch==2.13.0
-	# the tests also start a local Ray instance (the optional distributed backend)
-	$(BIN)/python -m pip install -q -e '.[test,ray]'
+	# the tests also use the optional extras: a local Ray instance, pybullet physics
+	$(BIN)/python -m pip install -q -e '.[test,ray,physics]'
 	touch $(STAMP)
 
 setup: $(STAMP)

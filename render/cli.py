@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="environment light: a procedural sky or studio, or an HDR/EXR image; random rotation per frame")
     d.add_argument("--env-intensity", default="0.5:1.5", metavar="A:B", help="environment intensity range")
     d.add_argument("--area-lights", default="0:0", metavar="MIN:MAX", help="extra random area lights per frame")
+    d.add_argument("--physics", action="store_true",
+                   help="drop the target, distractors and (table policy) trigger onto the table and let them settle "
+                        "in pybullet (pip install 'posepoison[physics]'); default: trimesh's stable resting poses")
     d.add_argument("--jitter-object-colors", action="store_true",
                    help="tint the target's and trigger's own colours per frame (kept unchanged otherwise)")
     d.add_argument("--depth-noise", action="store_true",
@@ -148,7 +151,8 @@ def settings_from_args(a):
             textures=a.textures or bool(a.texture_dir), texture_dir=a.texture_dir, distractor_dir=a.distractor_dir,
             distractors=_range(a.distractors, "--distractors"), annotate_distractors=a.annotate_distractors,
             envmap=a.envmap, env_intensity=_range(a.env_intensity, "--env-intensity", float),
-            area_lights=_range(a.area_lights, "--area-lights"), jitter_object_colors=a.jitter_object_colors),
+            area_lights=_range(a.area_lights, "--area-lights"), jitter_object_colors=a.jitter_object_colors,
+            physics=a.physics),
         depth_noise=DepthNoiseConfig() if a.depth_noise else None,
         rgb_degrade=RgbDegradeConfig() if a.rgb_degrade else None)
 

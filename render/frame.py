@@ -143,6 +143,8 @@ class FrameRenderer:
             if self.has_trigger:
                 self.ms.set_object_pose("trigger", None)
             scenery = self._apply_scenery(rng_r, T_target)
+            if self.cfg.rand is not None and self.cfg.rand.physics:
+                T_target = self._settle(rng_r, T_target, scenery)
             self.ms.update()
             geo = self._measure(T_c2w, {"target": T_target, **self._annotated(scenery)})
             ok, why = self._target_ok(geo)
@@ -154,6 +156,8 @@ class FrameRenderer:
             placed = False
             for _ in range(pol.max_tries):
                 T_trig = self._place_trigger(rng_t, T_target, T_c2w)
+                if T_trig is not None and pol.policy == "table" and self.cfg.rand is not None and self.cfg.rand.physics:
+                    T_trig = self._settle_trigger(rng_t, T_trig, T_target, scenery)
                 if T_trig is None:
                     failures["free spot on the table for the trigger"] = failures.get(
                         "free spot on the table for the trigger", 0) + 1
@@ -252,6 +256,53 @@ class FrameRenderer:
             return {}
         return {d.role: T for d, T in zip(self.distractors, scenery["distractor_poses"])
                 if T is not None and d.obj_id is not None}
+
+    def _table_objects(self, T_target, scenery) -> list:
+        """(vertices_m, pose) of the target and the placed distractors."""
+        objs = [(self.meshes["target"].vertices_m, T_target)]
+        if scenery:
+            objs += [(d.mesh.vertices_m, T) for d, T in zip(self.distractors, scenery["distractor_poses"]) if T is not None]
+        return objs
+
+    def _settle(self, rng, T_target, scenery) -> np.ndarray:
+        """Physics: drop the target and the distractors (tilted, lifted) and let them settle; returns the target pose."""
+        from .physics import drop_pose, settle
+        if not self.spec.has_table:
+            raise PlacementError("--physics drops objects onto the table: the scene needs a shape with id=\"table\"")
+        objs = self._table_objects(T_target, scenery)
+        final = settle([(v, drop_pose(rng, T, v, self.table_z)) for v, T in objs], [], self.table_z)
+        T_target = final[0]
+        self.ms.set_object_pose("target", T_target)
+        if scenery:
+            it = iter(final[1:])
+            poses = [None if T is None else next(it) for T in scenery["distractor_poses"]]
+            scenery["distractor_poses"] = poses
+            for d, T in zip(self.distractors, poses):
+                if T is not None:
+                    self.ms.set_object_pose(d.role, T)
+            if "distractors" in scenery["record"]:
+                scenery["record"]["distractors"] = [
+                    {"mesh": d.mesh_path, "obj_id": d.obj_id, "model_to_world": T.tolist()}
+                    for d, T in zip(self.distractors, poses) if T is not None]
+            scenery["record"]["physics"] = "pybullet settle"
+        self._occupied = self._footprints(T_target, scenery)
+        return T_target
+
+    def _settle_trigger(self, rng, T_trig, T_target, scenery) -> np.ndarray:
+        """Physics: drop the trigger among the (static) target and distractors."""
+        from .physics import drop_pose, settle
+        v = self.meshes["trigger"].vertices_m
+        return settle([(v, drop_pose(rng, T_trig, v, self.table_z))], self._table_objects(T_target, scenery),
+                      self.table_z)[0]
+
+    def _footprints(self, T_target, scenery) -> list:
+        """[(xy centre, radius)] of the target and the placed distractors on the table."""
+        out = []
+        for v, T in self._table_objects(T_target, scenery):
+            w = transform_points(T, v)
+            c = (w.min(0) + w.max(0)) / 2
+            out.append((c[:2], float(np.linalg.norm((w - c)[:, :2], axis=1).max())))
+        return out
 
     def _apply_scenery(self, rng, T_target):
         """Draw and apply this frame's scenery from its own stream; returns what was drawn (None when off)."""

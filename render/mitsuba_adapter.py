@@ -225,8 +225,10 @@ class MitsubaScene:
                  rand=None, distractors=(), env_image=None):
         mi.set_variant(variant)
         self.alpha = alpha
-        if threads:
-            dr.set_thread_count(int(threads))
+        # Loading a scene with bitmaps or an envmap hung with a pool of one thread (measured, Mitsuba 3.9): load with
+        # at least two, then use the requested count for rendering.
+        n_render = int(threads) if threads else dr.thread_count()
+        dr.set_thread_count(max(2, n_render))
         self.variant, self.intr, self.spp = variant, intr, int(spp)
         self.vectorized = not variant.startswith("scalar")
         cache_dir = Path(cache_dir)
@@ -238,6 +240,7 @@ class MitsubaScene:
             self.scene = mi.load_string(build_scene_xml(spec, cache_dir, rand, distractors, env_image), optimize=False)
         except Exception as e:  # Mitsuba's own message names the element; keep it
             raise ValueError(f"Mitsuba could not load {spec.path}: {e}") from None
+        dr.set_thread_count(n_render)
         self.params = mi.traverse(self.scene)
         self.roles = [r for r in ("target", "trigger") if r in spec.objects] + \
             [f"distractor_{k}" for k in range(len(distractors))]
@@ -306,9 +309,13 @@ class MitsubaScene:
         else:
             v = transform_points(T_m2w, v0)
             n = None if n0 is None else n0 @ np.asarray(T_m2w)[:3, :3].T
-        self.params[f"{role}.vertex_positions"] = mi.Float(aligned_f32(v))
+        self._set_buffer(f"{role}.vertex_positions", v)
         if n is not None:
-            self.params[f"{role}.vertex_normals"] = mi.Float(aligned_f32(n))
+            self._set_buffer(f"{role}.vertex_normals", n)
+
+    def _set_buffer(self, key: str, values: np.ndarray) -> None:
+        """Assign a flat float buffer parameter in the variant's own array type."""
+        self.params[key] = type(self.params[key])(aligned_f32(values))
 
     # ---- lights
     def _init_lights(self):
@@ -376,7 +383,7 @@ class MitsubaScene:
                 self._tint_base[key] = np.array(self.params[key])
             base = self._tint_base[key]
             if key.endswith("vertex_color"):
-                self.params[key] = mi.Float(aligned_f32(base.reshape(-1, 3) * tint))
+                self._set_buffer(key, base.reshape(-1, 3) * tint)
             else:
                 hi = 255.0 if base.dtype == np.uint8 else np.inf
                 new = np.clip(base.astype(np.float64) * tint[: base.shape[-1]], 0, hi).astype(base.dtype)

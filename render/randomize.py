@@ -33,11 +33,12 @@ class RandomizationConfig:
     area_lights: tuple = (0, 0)            # (min, max) extra random area lights
     light_temperature_k: tuple = (2700.0, 7500.0)
     jitter_object_colors: bool = False     # multiply target/trigger colours by a small random tint
+    physics: bool = False                  # drop the table objects and let them settle in pybullet (render/physics.py)
 
     @property
     def enabled(self) -> bool:
         return bool(self.textures or self.distractors[1] > 0 or self.envmap or self.area_lights[1] > 0
-                    or self.jitter_object_colors)
+                    or self.jitter_object_colors or self.physics)
 
     def to_dict(self):
         return asdict(self)
@@ -51,6 +52,9 @@ class RandomizationConfig:
             raise ValueError("distractors need a folder of meshes: pass --distractor-dir DIR")
         if self.texture_dir:
             list_images(self.texture_dir)
+        if self.physics:
+            from .physics import _require
+            _require()
         if self.envmap not in (None, "sky", "studio") and not Path(self.envmap).exists():
             raise FileNotFoundError(f"environment map {self.envmap} does not exist (or use 'sky' / 'studio')")
 

@@ -83,7 +83,10 @@ def select_variant(requested: str | None = None) -> tuple[str, str | None]:
 
 def _working_libllvm() -> str | None:
     if "drjit" in sys.modules:  # too late to choose: use whatever the running drjit has
-        return os.environ.get("DRJIT_LIBLLVM_PATH") or None
+        dr = sys.modules["drjit"]
+        if not dr.has_backend(dr.JitBackend.LLVM):
+            return None
+        return os.environ.get("DRJIT_LIBLLVM_PATH") or "(chosen by drjit)"
     verified = os.environ.get(_VERIFIED_ENV)
     if verified and os.path.exists(verified):
         os.environ["DRJIT_LIBLLVM_PATH"] = verified

@@ -54,8 +54,8 @@ def all_objects(root):
                        bop.TRIGGER_MASK_SUFFIX)
 
 
-def test_geometry_exact_with_everything_randomised(randomised):
-    root = randomised
+def check_geometry(root) -> set:
+    """Exact masks and depth for every annotated object and the trigger; returns the kinds of objects seen."""
     kinds = set()
     for sd, i, k, obj_id, R, t, tag in all_objects(root):
         kinds.add("distractor" if (k or 0) > 0 else ("trigger" if k is None else "target"))
@@ -75,7 +75,11 @@ def test_geometry_exact_with_everything_randomised(randomised):
         pts, _ = depth_to_points(cam["K"], depth, mv)
         if len(pts) > 20:
             assert np.max(distance_to_mesh(pts[:: max(1, len(pts) // 300)], v @ R.T + t, f)) < 0.5
-    assert kinds == {"target", "trigger", "distractor"}
+    return kinds
+
+
+def test_geometry_exact_with_everything_randomised(randomised):
+    assert check_geometry(randomised) == {"target", "trigger", "distractor"}
 
 
 def test_distractors_never_intersect(randomised):
@@ -172,3 +176,50 @@ def test_object_colour_jitter_changes_colours_not_geometry(tmp_path):
     ratio = cb / ca
     # brighter channels of the tint come out brighter (sRGB encoding compresses the ratio)
     assert np.argmax(ratio) == np.argmax(tint) and np.argmin(ratio) == np.argmin(tint)
+
+
+@pytest.fixture(scope="module")
+def settled(pool, tmp_path_factory):
+    pytest.importorskip("pybullet")
+    out = tmp_path_factory.mktemp("physics")
+    rand = RandomizationConfig(distractor_dir=str(pool), distractors=(2, 2), annotate_distractors=True, physics=True)
+    render(out, frames=2, test_frames=1, poison_rate=0.5, seed=4, size=(320, 240), randomization=rand)
+    return out
+
+
+def test_physics_settled_objects_rest_on_the_table_without_interpenetrating(settled):
+    from scipy.spatial import Delaunay
+    root = settled
+    for sd in bop.find_scene_dirs(root):
+        gt, cam, att = bop.read_scene_gt(sd), bop.read_scene_camera(sd), bop.read_scene_attack(sd)
+        for i in gt:
+            T_w2c = np.eye(4)
+            T_w2c[:3, :3], T_w2c[:3, 3] = cam[i]["R_w2c"], cam[i]["t_w2c_mm"]
+            T_c2w = np.linalg.inv(T_w2c)
+            poses = [(g.obj_id, np.reshape(att[i]["true_cam_R_m2c"], (3, 3)) if k == 0 else g.R,
+                      np.asarray(att[i]["true_cam_t_m2c"]) if k == 0 else g.t_mm) for k, g in enumerate(gt[i])]
+            if att[i]["triggered"]:
+                tr = att[i]["trigger"]
+                poses.append((tr["obj_id"], np.reshape(tr["cam_R_m2c"], (3, 3)), np.asarray(tr["cam_t_m2c"])))
+            world = []
+            for obj_id, R, t in poses:
+                v, _, _ = bop.read_model(root / "models", obj_id)
+                w = (v @ R.T + t) @ T_c2w[:3, :3].T + T_c2w[:3, 3]  # mm, world
+                world.append(w)
+            # nothing sinks into the table; all rest on it but at most one leaning on another object
+            lowest = [w[:, 2].min() for w in world]
+            assert min(lowest) > -1.0 and sum(z < 1.0 for z in lowest) >= len(world) - 1, lowest
+            for a in range(len(world)):
+                for b in range(len(world)):
+                    if a != b:
+                        hull = Delaunay(world[b][np.random.default_rng(0).choice(len(world[b]), 800)])
+                        inside = hull.find_simplex(world[a][::5]) >= 0
+                        assert inside.mean() < 0.02, f"objects {a} and {b} interpenetrate"
+
+
+def test_physics_frames_are_deterministic_and_geometry_exact(settled, pool, tmp_path):
+    rand = RandomizationConfig(distractor_dir=str(pool), distractors=(2, 2), annotate_distractors=True, physics=True)
+    render(tmp_path, frames=2, test_frames=1, poison_rate=0.5, seed=4, size=(320, 240), randomization=rand)
+    for p in sorted(settled.rglob("*.png")):
+        assert p.read_bytes() == (tmp_path / p.relative_to(settled)).read_bytes(), p
+    assert check_geometry(settled) == {"target", "trigger", "distractor"}

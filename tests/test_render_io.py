@@ -240,3 +240,28 @@ def test_optional_linear_exr_matches_the_png(tmp_path):
     lin = OpenEXR.File(str(sd / "rgb" / "000000.exr")).channels()["RGB"].pixels
     assert lin.dtype == np.float32 and lin.shape == (480, 640, 3)
     assert np.array_equal(srgb_u8(lin), bop.read_rgb(sd, 0))
+
+
+def test_scalar_fallback_variant_renders_exact_geometry(tmp_path):
+    """The scalar variant (no libLLVM) with fx != fy: slow Python sensor, same exact geometry."""
+    render(tmp_path, scene=CAT_SCENE, frames=1, test_frames=0, spp=1, size=(160, 120), variant="scalar_rgb",
+           poison_rate=1.0)
+    sd = tmp_path / "train" / "000000"
+    man = json.loads((tmp_path / "manifest.json").read_text())
+    assert man["variant"] == "scalar_rgb" and man["libllvm"] is None
+    att = bop.read_scene_attack(sd)[0]
+    cam = bop.read_scene_camera(sd)[0]
+    v, _, _ = bop.read_model(tmp_path / "models", 6)
+    uv = project(cam["K"], v @ np.reshape(att["true_cam_R_m2c"], (3, 3)).T + att["true_cam_t_m2c"])
+    m = bop.read_mask(sd, 0, 0, visib=False)
+    from scipy.ndimage import binary_dilation
+    px = np.rint(uv).astype(int)
+    assert binary_dilation(m, iterations=1)[px[:, 1].clip(0, 119), px[:, 0].clip(0, 159)].mean() >= 0.99
+
+
+def test_one_thread_loads_textured_scenes(tmp_path):
+    """Regression: loading bitmaps/envmaps with a one-thread pool hung inside Mitsuba."""
+    from posepoison.render.randomize import RandomizationConfig
+    render(tmp_path, frames=1, test_frames=0, spp=1, size=(64, 48), threads=1,
+           randomization=RandomizationConfig(textures=True, envmap="sky"))
+    assert (tmp_path / "train" / "000000" / "scene_gt.json").exists()
