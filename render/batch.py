@@ -26,8 +26,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from . import bop
-from .pipeline import (Job, Progress, RenderSettings, finalize_shard, folder_sha256, merge_manifest, pending_frames,
-                       prepare_output, render_frame, render_shard, run, verify_dataset)
+from .pipeline import (Job, Progress, RenderSettings, finalize_shard, finish_run, folder_sha256, merge_manifest,
+                       pending_frames, prepare_output, render_frame, render_shard, run, verify_dataset)
 
 STAGES = ("scene_update", "geometry", "render", "encode_write", "other")
 
@@ -393,14 +393,8 @@ def run_batch(job: Job, opts: BatchOptions, progress: bool = True) -> dict:
         bar.close()
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
-    info = {**bar.stats(), "workers": opts.workers, "threads": opts.threads_per_worker(), "backend": opts.backend,
-            "shards_this_run": len(shards)}
-    man, missing = merge_manifest(job.s.out, job.manifest_base(), info)
-    if progress:
-        print(bar.summary(), file=sys.stderr, flush=True)
-    if missing:
-        man["missing_shards"] = missing
-    return man
+    return finish_run(job, bar, progress, workers=opts.workers, threads=opts.threads_per_worker(),
+                      backend=opts.backend, shards_this_run=len(shards))
 
 
 def verify_main(argv=None) -> int:

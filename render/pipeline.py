@@ -540,8 +540,12 @@ def run(job: Job, progress: bool = True, shards: list[tuple[str, int]] | None = 
             render_shard(job, split, sh, bar)
     finally:
         bar.close()
-    info = {**bar.stats(), "workers": 1, "threads": job.s.threads, "backend": "local", "shards_this_run": len(shards)}
-    man, missing = merge_manifest(job.s.out, job.manifest_base(), info)
+    return finish_run(job, bar, progress, workers=1, threads=job.s.threads, backend="local", shards_this_run=len(shards))
+
+
+def finish_run(job: Job, bar: Progress, progress: bool, **run_info) -> dict:
+    """Merge the done-files into the manifest, print the run summary; the manifest lists missing shards, if any."""
+    man, missing = merge_manifest(job.s.out, job.manifest_base(), {**bar.stats(), **run_info})
     if progress:
         print(bar.summary(), file=sys.stderr, flush=True)
     if missing:
