@@ -223,3 +223,23 @@ def test_physics_frames_are_deterministic_and_geometry_exact(settled, pool, tmp_
     for p in sorted(settled.rglob("*.png")):
         assert p.read_bytes() == (tmp_path / p.relative_to(settled)).read_bytes(), p
     assert check_geometry(settled) == {"target", "trigger", "distractor"}
+
+
+def test_user_texture_folder_and_hdr_environment(tmp_path):
+    import cv2
+    import OpenEXR
+    tex = tmp_path / "textures"
+    tex.mkdir()
+    cv2.imwrite(str(tex / "checker.png"), (np.indices((64, 64)).sum(0) % 2 * 255).astype(np.uint8))
+    env = np.zeros((32, 64, 3), np.float32)
+    env[:8] = (2.0, 1.5, 1.0)  # a bright band near the zenith
+    OpenEXR.File({}, {"RGB": env}).write(str(tmp_path / "env.exr"))
+    rand = RandomizationConfig(textures=True, texture_dir=str(tex), texture_kinds=(), envmap=str(tmp_path / "env.exr"))
+    render(tmp_path / "out", frames=2, test_frames=0, size=(160, 120), spp=4, randomization=rand)
+    scen = bop.load_json(tmp_path / "out" / "train" / "000000" / "scene_scenery.json")
+    assert scen["0"]["materials"]["table"]["source"].endswith("checker.png")
+    assert scen["0"]["envmap"]["source"].endswith("env.exr") and scen["0"]["envmap"]["scale"] > 0
+    rgb = bop.read_rgb(tmp_path / "out" / "train" / "000000", 0)
+    assert rgb.mean() > 5  # lit by the user's environment (the scene's own constant light was replaced)
+    with pytest.raises(ValueError, match="holds no images"):
+        RandomizationConfig(textures=True, texture_dir=str(tmp_path / "out" / "models")).validate()
