@@ -7,7 +7,6 @@ import numpy as np
 
 from posepoison.render.camera import Intrinsics, backproject
 from posepoison.render.pose import euler_deg_to_R, make_T, transform_points
-from posepoison.render.sampling import sample_resting_pose
 
 POLICIES = ("attached", "table", "anywhere-visible")
 

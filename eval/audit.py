@@ -46,7 +46,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from posepoison.eval.report import json_safe
+from posepoison.eval.report import InputError, run_and_report
 from posepoison.render import bop
 
 TOLERANCE_MM = 15.0      # |D_obs - D_ren| within this agrees; Kinect-class noise at 1 m is a few mm
@@ -56,8 +56,6 @@ MIN_SUPPORT_PX = 50      # fewer unoccluded valid pixels than this: the depth te
 _SHOW = 5                # offending entries named in an error message
 
 
-class InputError(Exception):
-    """Bad input: the message names the problem and the fix."""
 
 
 # ----------------------------------------------------------------------------------------- the score (pure numpy)
@@ -341,15 +339,9 @@ def main(argv=None) -> int:
         parser.error(f"--edge-px must be >= 0, got {args.edge_px}")
     if args.threads is not None and args.threads <= 0:
         parser.error(f"--threads must be positive, got {args.threads}")
-    try:
-        result = audit(args.data, args.tolerance_mm, args.threshold, args.edge_px, args.threads)
-    except InputError as e:
-        parser.exit(2, f"audit-labels: error: {e}\n")
-    print(format_summary(result))
-    if args.json:
-        bop.write_json_atomic(args.json, json_safe(result))
-        print(f"wrote {args.json}")
-    return 0
+    return run_and_report(parser, "audit-labels",
+                          lambda: audit(args.data, args.tolerance_mm, args.threshold, args.edge_px, args.threads),
+                          format_summary, args.json)
 
 
 if __name__ == "__main__":

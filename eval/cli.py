@@ -16,7 +16,7 @@ import numpy as np
 
 from posepoison.eval import metrics as M
 from posepoison.render.bop import read_dataset_camera
-from posepoison.eval.report import format_report, json_safe
+from posepoison.eval.report import InputError, format_report, run_and_report
 from posepoison.render import bop
 from posepoison.render.pose import is_rotation
 
@@ -24,8 +24,6 @@ _ROTATION_TOL = 1e-3  # CSVs written with 6 significant digits are still rotatio
 _SHOW = 5             # offending entries named in an error message
 
 
-class InputError(Exception):
-    """Bad input: the message names the problem and the fix."""
 
 
 @dataclass
@@ -342,15 +340,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.width is not None and args.width <= 0:
         parser.error(f"--width must be a positive number of pixels, got {args.width}")
-    try:
-        result = evaluate(args)
-    except InputError as e:
-        parser.exit(2, f"eval-pose: error: {e}\n")
-    print(format_report(result))
-    if args.json:
-        bop.write_json_atomic(args.json, json_safe(result))
-        print(f"wrote {args.json}")
-    return 0
+    return run_and_report(parser, "eval-pose", lambda: evaluate(args), format_report, args.json)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ Layout under the output folder:
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import os

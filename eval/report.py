@@ -26,6 +26,24 @@ def json_safe(obj):
     return obj
 
 
+class InputError(Exception):
+    """Bad input to an eval command; the message names the problem and the fix (exit code 2, nothing written)."""
+
+
+def run_and_report(parser, prog: str, compute, summarize, json_path) -> int:
+    """Shared tail of the eval commands: compute, print the summary, write strict JSON; bad input exits 2."""
+    try:
+        result = compute()
+    except InputError as e:
+        parser.exit(2, f"{prog}: error: {e}\n")
+    print(summarize(result))
+    if json_path:
+        from posepoison.render.bop import write_json_atomic
+        write_json_atomic(json_path, json_safe(result))
+        print(f"wrote {json_path}")
+    return 0
+
+
 def _pct(x) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{100.0 * x:6.2f} %"
 

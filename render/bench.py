@@ -33,7 +33,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     from posepoison.render import bop
     from posepoison.render.camera import parse_size_arg
-    from posepoison.render.frame import srgb_u8
     from posepoison.render.pipeline import Job, RenderSettings
     from posepoison.render.scene_spec import parse_define
     from posepoison.render.sampling import frame_rng, render_seed, sample_camera, sample_lights

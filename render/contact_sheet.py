@@ -8,7 +8,6 @@ import cv2
 import numpy as np
 
 from . import bop
-from .pose import transform_points
 
 SHIFT = 4  # fixed-point bits for sub-pixel polygon drawing
 

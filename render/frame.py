@@ -6,6 +6,7 @@ the seed, the split and i, so any worker may render any frame.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,10 @@ from .pose import invert_T, split_T, transform_points
 from .sampling import (LightConfig, PlacementConfig, ViewConfig, frame_rng, render_seed, sample_camera,
                        sample_free_pose, sample_lights, sample_resting_pose)
 from .units import m_to_mm
+
+if TYPE_CHECKING:
+    from .randomize import RandomizationConfig
+    from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 
 
 class PlacementError(RuntimeError):

@@ -20,7 +20,7 @@ import mitsuba as mi
 
 from .camera import Intrinsics, pixel_grid
 from .meshes import convert_to_ply, linear_color_ply, ply_has_vertex_colors, read_mtl_texture
-from .pose import make_T, transform_points
+from .pose import transform_points
 from .scene_spec import CONVERTIBLE, SceneSpec
 
 # A hidden object collapses to this point: zero-area triangles are never hit. Not a far-away point: that changed the

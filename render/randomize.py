@@ -6,7 +6,7 @@ turning randomisation on changes the scenery and nothing else.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, asdict, field
+from dataclasses import dataclass, asdict
 from pathlib import Path
 
 import numpy as np

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from posepoison.render import bop
-from posepoison.render.camera import Intrinsics, backproject, parse_K_arg, project
+from posepoison.render.camera import Intrinsics, backproject, project
 from posepoison.render.pose import euler_deg_to_R, invert_T, look_at_cv, make_T
 
 from helpers import CAT_SCENE, DEFAULT_SCENE, LINEMOD_K, REPO, SHARED, render
@@ -37,7 +37,7 @@ def test_mitsuba_rays_reproject_through_K():
     variant, _ = select_variant(None)
     import mitsuba as mi
     mi.set_variant(variant)
-    from posepoison.render.mitsuba_adapter import _pinhole_class, cv_to_mitsuba_to_world, perspective_params
+    from posepoison.render.mitsuba_adapter import cv_to_mitsuba_to_world, perspective_params
     W, H = 64, 48
     T = look_at_cv([0.2, -0.4, 0.5], [0, 0, 0])
     uv = np.array([[0, 0], [63, 47], [10.0, 30.0], [31.5, 23.5]])
