@@ -46,7 +46,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from posepoison.eval.report import InputError, run_and_report
+from posepoison.eval.report import InputError, locate_split, run_and_report
 from posepoison.render import bop
 
 TOLERANCE_MM = 15.0      # |D_obs - D_ren| within this agrees; Kinect-class noise at 1 m is a few mm
@@ -165,18 +165,7 @@ def _attacked_index(gts: list, entry: dict) -> int:
 
 def load_items(data) -> tuple[list[Item], Path]:
     """Every labelled instance below `data` (a split or one scene folder) and the dataset's models/ folder."""
-    data = Path(data)
-    if not data.is_dir():
-        raise InputError(f"{data} does not exist or is not a folder; pass --data a split folder (DATASET/train) "
-                         "or one BOP scene folder")
-    scene_dirs = bop.find_scene_dirs(data)
-    if not scene_dirs:
-        raise InputError(f"{data} holds no BOP scene folder (no scene_gt.json at or below it); pass --data a split "
-                         "folder such as DATASET/train")
-    try:
-        models_dir = bop.find_models_dir(scene_dirs[0])
-    except FileNotFoundError as e:
-        raise InputError(f"{e}; the split must lie inside a BOP dataset folder with models/models_info.json") from None
+    scene_dirs, models_dir = locate_split(data)
     items, no_depth = [], []
     for sd in scene_dirs:
         try:

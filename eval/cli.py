@@ -16,7 +16,7 @@ import numpy as np
 
 from posepoison.eval import metrics as M
 from posepoison.render.bop import read_dataset_camera
-from posepoison.eval.report import InputError, format_report, run_and_report
+from posepoison.eval.report import InputError, format_report, locate_split, run_and_report
 from posepoison.render import bop
 from posepoison.render.pose import is_rotation
 
@@ -137,18 +137,11 @@ def _scene_width(scene_dir: Path, frames, dataset_cam, width_arg) -> int:
 
 def load_split(split_dir, width_arg=None) -> Split:
     split_dir = Path(split_dir)
-    if not split_dir.is_dir():
-        raise InputError(f"split folder {split_dir} does not exist; pass --data DATASET/<split> "
-                         "(a folder of BOP scene folders such as test_triggered/)")
-    scene_dirs = bop.find_scene_dirs(split_dir)
-    if not scene_dirs:
-        raise InputError(f"{split_dir} holds no BOP scene folder (no scene_gt.json at or below it); "
-                         "pass --data the split folder, e.g. DATASET/test_clean")
+    scene_dirs, models_dir = locate_split(split_dir)
     try:
-        models_dir = bop.find_models_dir(scene_dirs[0])
         dataset_cam = read_dataset_camera(models_dir.parent)
-    except (FileNotFoundError, ValueError) as e:
-        raise InputError(f"{e}; the split must lie inside a dataset folder with models/models_info.json") from None
+    except ValueError as e:
+        raise InputError(str(e)) from None
     instances, with_attack = [], 0
     for sd in scene_dirs:
         try:

@@ -30,6 +30,25 @@ class InputError(Exception):
     """Bad input to an eval command; the message names the problem and the fix (exit code 2, nothing written)."""
 
 
+def locate_split(data):
+    """(scene folders at or below `data`, the dataset's models/ folder); InputError naming what is missing."""
+    from pathlib import Path
+    from posepoison.render import bop
+    data = Path(data)
+    if not data.is_dir():
+        raise InputError(f"split folder {data} does not exist; pass --data DATASET/<split> (a folder of BOP scene "
+                         "folders such as test_clean/) or one scene folder")
+    scene_dirs = bop.find_scene_dirs(data)
+    if not scene_dirs:
+        raise InputError(f"{data} holds no BOP scene folder (no scene_gt.json at or below it); pass --data the split "
+                         "folder, e.g. DATASET/test_clean")
+    try:
+        models_dir = bop.find_models_dir(scene_dirs[0])
+    except FileNotFoundError as e:
+        raise InputError(f"{e}; the split must lie inside a BOP dataset folder with models/models_info.json") from None
+    return scene_dirs, models_dir
+
+
 def run_and_report(parser, prog: str, compute, summarize, json_path) -> int:
     """Shared tail of the eval commands: compute, print the summary, write strict JSON; bad input exits 2."""
     try:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import os
 import tomllib
-from pathlib import Path
 
 import pytest
 
@@ -82,12 +81,7 @@ def test_rerun_skips_everything(tiny):
                 if p.is_file() and p.name not in ("log.txt", "timings.jsonl")}
     before = snapshot()
     n_log = len((tiny / "log.txt").read_text().splitlines())
-    cwd = os.getcwd()
-    os.chdir(REPO)
-    try:
-        assert run_main(TINY, "--out", tiny) == 0
-    finally:
-        os.chdir(cwd)
+    rerun_tiny(tiny)
     assert snapshot() == before
     new = (tiny / "log.txt").read_text().splitlines()[n_log:]
     assert not [line for line in new if " done " in line]
@@ -96,17 +90,22 @@ def test_rerun_skips_everything(tiny):
     assert len(steps) == 26 and "0 steps run, 26 skipped" in new[-1]
 
 
-def test_resume_redoes_only_what_is_missing(tiny, tmp_path):
-    ev = tiny / "runs/ycb_banana/seed0/densefusion/rate0.5/eval_test_triggered.json"
-    old = ev.read_bytes()
-    ev.unlink()
-    n_log = len((tiny / "log.txt").read_text().splitlines())
+def rerun_tiny(tiny):
+    """Run the tiny config again into the same folder, from the repository root as the config expects."""
     cwd = os.getcwd()
     os.chdir(REPO)
     try:
         assert run_main(TINY, "--out", tiny) == 0
     finally:
         os.chdir(cwd)
+
+
+def test_resume_redoes_only_what_is_missing(tiny, tmp_path):
+    ev = tiny / "runs/ycb_banana/seed0/densefusion/rate0.5/eval_test_triggered.json"
+    old = ev.read_bytes()
+    ev.unlink()
+    n_log = len((tiny / "log.txt").read_text().splitlines())
+    rerun_tiny(tiny)
     done = [line.split(" done ", 1)[1] for line in (tiny / "log.txt").read_text().splitlines()[n_log:] if " done " in line]
     # the same bytes come back, so the report (keyed by its inputs' hash) stays as it is
     assert [d.split(" (")[0] for d in done] == ["eval ycb_banana seed0 densefusion rate0.5 test_triggered"]
