@@ -9,6 +9,7 @@ from posepoison.render.camera import Intrinsics, backproject
 from posepoison.render.pose import euler_deg_to_R, make_T, transform_points
 
 POLICIES = ("attached", "table", "anywhere-visible")
+TABLE_MIN_GAP_M = 0.005
 
 
 @dataclass(frozen=True)
@@ -17,7 +18,7 @@ class PlacementPolicy:
     # attached: rigid offset in the target's model frame (the paper's reference code: 180 deg about y, (50, 10, -70) mm)
     attach_rot_deg: tuple = (0.0, 180.0, 0.0)
     attach_t_mm: tuple = (50.0, 10.0, -70.0)
-    table_radius_m: float = 0.25        # table: trigger centre within this distance of the target centre
+    table_max_gap_m: float = 0.05       # table: the trigger rests 5 mm to this far from the target (see table_pose)
     min_trigger_visib: float = 0.3      # the trigger's visible fraction must reach this
     min_trigger_px: int = 150
     max_target_hidden: float = 0.5      # fraction of the target's silhouette the trigger may hide
@@ -26,6 +27,8 @@ class PlacementPolicy:
     def __post_init__(self):
         if self.policy not in POLICIES:
             raise ValueError(f"unknown trigger placement policy {self.policy!r}; choose one of {', '.join(POLICIES)}")
+        if self.table_max_gap_m < 0:
+            raise ValueError(f"--table-max-gap-mm must be >= 0, got {self.table_max_gap_m * 1000:g}")
         for name in ("min_trigger_visib", "max_target_hidden"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -41,32 +44,37 @@ def attached_pose(T_target_m2w: np.ndarray, pol: PlacementPolicy) -> np.ndarray:
     return T_target_m2w @ T_att
 
 
-def footprint_radius_m(vertices_m: np.ndarray, R: np.ndarray) -> float:
-    """Radius in xy of the rotated model about its bbox centre."""
-    v = vertices_m @ R.T
-    c = (v.min(0) + v.max(0)) / 2
-    return float(np.linalg.norm((v - c)[:, :2], axis=1).max())
+def support_m(points_xy: np.ndarray, u: np.ndarray) -> float:
+    """Support function of an (N,2) point set in the unit direction u (2,): max over the points of p . u, in m."""
+    return float((points_xy @ u).max())
 
 
 def table_pose(rng, T_target_m2w, target_v_m, trigger_v_m, stable_R, stable_p, z_plane, pol: PlacementPolicy,
                occupied=()):
-    """Trigger resting on the table near the target, its footprint clear of the target's and of the `occupied`
-    circles [(xy, radius)] of other objects (no intersection); None if no spot was free."""
+    """Trigger resting on the table beside the target, its footprint clear of the target's and of the `occupied`
+    circles [(xy, radius)] of other objects (no intersection); None if no spot was free.
+
+    A direction u is drawn around the target; the trigger's bbox centre goes to t_center + r u with
+    r = h_target(u) + h_trigger(-u) + gap, h the support functions of the two footprints (xy of the vertices about
+    their bbox centres), so their projections on u are `gap` apart and they cannot overlap; gap is drawn from
+    [TABLE_MIN_GAP_M, table_max_gap_m]. (Bounding circles put an elongated trigger 25 cm from a pitcher lying on its
+    side, outside the crops that pose networks look at.)"""
     tv = transform_points(T_target_m2w, target_v_m)
     t_center = (tv.min(0) + tv.max(0)) / 2
-    r_target = float(np.linalg.norm((tv - t_center)[:, :2], axis=1).max())
+    A = (tv - t_center)[:, :2]
     k = rng.choice(len(stable_R), p=stable_p)
     yaw = rng.uniform(0, 2 * np.pi)
     from posepoison.render.pose import rot_z
     R = rot_z(yaw) @ stable_R[k]
-    r_trig = footprint_radius_m(trigger_v_m, R)
-    r_min = r_target + r_trig + 0.005
-    r_max = max(pol.table_radius_m, r_min + 0.02)
+    bv = trigger_v_m @ R.T
+    B = (bv - (bv.min(0) + bv.max(0)) / 2)[:, :2]
+    r_trig = float(np.linalg.norm(B, axis=1).max())
     from posepoison.render.sampling import rest_on_plane
     for _ in range(20):
-        r = rng.uniform(r_min, r_max)
         phi = rng.uniform(0, 2 * np.pi)
-        xy = t_center[:2] + r * np.array([np.cos(phi), np.sin(phi)])
+        u = np.array([np.cos(phi), np.sin(phi)])
+        gap = rng.uniform(TABLE_MIN_GAP_M, max(pol.table_max_gap_m, TABLE_MIN_GAP_M))
+        xy = t_center[:2] + (support_m(A, u) + support_m(B, -u) + gap) * u
         if all(np.linalg.norm(xy - o_xy) > r_trig + o_r + 0.005 for o_xy, o_r in occupied):
             return rest_on_plane(R, trigger_v_m, xy, z_plane)
     return None

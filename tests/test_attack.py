@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from posepoison.attack.offset import AttackOffset, attacked_pose, offset_from_matrix
-from posepoison.attack.placement import PlacementPolicy
+from posepoison.attack.placement import PlacementPolicy, table_pose
 from posepoison.attack.selection import poisoned_indices
 from posepoison.render import bop
 from posepoison.render.pose import euler_deg_to_R, make_T
@@ -30,6 +30,36 @@ def test_label_algebra_camera_and_object_frame():
     # composing with the inverse offset gives the true pose back
     T_lab = make_T(*attacked_pose(R, t, off_o))
     assert np.allclose(T_lab @ np.linalg.inv(off_o.dT), make_T(R, t), atol=1e-9)
+
+
+def _footprint_hull(v_world):
+    import cv2
+    return cv2.convexHull((v_world[:, :2] * 1e4).astype(np.float32))  # 0.1 mm units
+
+
+def test_table_trigger_rests_beside_the_target_without_overlap():
+    import cv2
+    from posepoison.render.pose import transform_points
+    box = lambda sx, sy, sz: np.array([[x, y, z] for x in (0, sx) for y in (0, sy) for z in (0, sz)], float)
+    target_v, trigger_v = box(0.24, 0.14, 0.2) - [0.12, 0.07, 0.0], box(0.19, 0.05, 0.035)  # lying pitcher, banana
+    T_target = make_T(euler_deg_to_R((0, 0, 30)), [0.1, -0.05, 0.0])
+    pol = PlacementPolicy(policy="table", table_max_gap_m=0.04)
+    rng = np.random.default_rng(3)
+    hull_t = _footprint_hull(transform_points(T_target, target_v))
+    gaps = []
+    for _ in range(100):
+        T = table_pose(rng, T_target, target_v, trigger_v, [np.eye(3)], [1.0], 0.0, pol)
+        w = transform_points(T, trigger_v)
+        assert abs(w[:, 2].min()) < 1e-12                                   # resting on the table plane
+        hull_b = _footprint_hull(w)
+        area, _ = cv2.intersectConvexConvex(hull_t, hull_b)
+        assert area == 0.0                                                  # footprints never overlap
+        dist = lambda P, hull: min(abs(cv2.pointPolygonTest(hull, (float(x), float(y)), True)) for x, y in P[:, 0]) / 1e4
+        gaps.append(min(dist(hull_b, hull_t), dist(hull_t, hull_b)))          # distance of two disjoint convex sets
+    gaps = np.array(gaps)
+    assert gaps.min() >= 0.005 - 1e-4 and np.median(gaps) <= 0.04 and gaps.max() <= 0.12  # beside it, not 25 cm off
+    with pytest.raises(ValueError, match="table-max-gap-mm"):
+        PlacementPolicy(policy="table", table_max_gap_m=-0.01)
 
 
 def test_bad_offsets_and_policies_are_refused():
