@@ -14,7 +14,7 @@ import time
 import torch
 from torch.utils.data import DataLoader
 
-from . import data, infer
+from . import MODELS, data, infer
 from .train import TrainSettings, batch_loss, build_model, make_dataset, prepare
 
 
@@ -60,10 +60,10 @@ def bench_model(kind: str, data_dirs, batch_size: int, steps: int, workers: int,
         with torch.no_grad():
             t0 = time.perf_counter()
             for b in batches:
-                model(b["rgb"]) if kind == "pvnet" else model(b["rgb"], b["points_mm"], b["choose"])
+                model(b["rgb"]) if kind != "densefusion" else model(b["rgb"], b["points_mm"], b["choose"])
             t_fwd = time.perf_counter() - t0
         refs = tr[:min(len(tr), 2 * batch_size)]
-        frames = [data.load_frame(r, need_mask=kind == "densefusion") for r in refs]
+        frames = [data.load_frame(r, need_mask=kind != "pvnet") for r in refs]
         t0 = time.perf_counter()
         for r, f in zip(refs, frames):
             infer.predict_frame(kind, model, r, f, geom, crop, s.n_points, 0)
@@ -77,7 +77,7 @@ def bench_model(kind: str, data_dirs, batch_size: int, steps: int, workers: int,
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m posepoison.models.bench", description=__doc__.splitlines()[0])
     p.add_argument("--data", nargs="+", required=True, help="BOP split/scene folders to load from")
-    p.add_argument("--models", nargs="+", default=["densefusion", "pvnet"])
+    p.add_argument("--models", nargs="+", default=list(MODELS), choices=MODELS)
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--steps", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)

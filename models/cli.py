@@ -32,7 +32,8 @@ def train_main(argv=None):
     p.add_argument("--out", required=True, help="run folder: settings.json, last.pt, best.pt, log.jsonl")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=None,
-                   help="peak learning rate of the cosine schedule (default: 2e-3 densefusion, 1e-3 pvnet)")
+                   help="peak learning rate of the cosine schedule (default per model: "
+                        + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_LR.items()) + ")")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--val-fraction", type=float, default=0.1)
@@ -71,6 +72,8 @@ def predict_main(argv=None):
     p.add_argument("--data", required=True, nargs="+", help="split or scene folders (frames from scene_camera.json)")
     p.add_argument("--out", required=True, help="results CSV path")
     p.add_argument("--best", action="store_true", help="use RUN/best.pt instead of RUN/last.pt")
+    p.add_argument("--refine", choices=("none", "icp"), default="none",
+                   help="icp: refine each pose by ICP on the frame's depth inside its mask_visib (needs depth and masks)")
     p.add_argument("--threads", type=int, default=0)
     a = p.parse_args(argv)
     ck_path = Path(a.ckpt)
@@ -83,17 +86,25 @@ def predict_main(argv=None):
         refs = data.index_frames(a.data, labelled=False)
     except (ValueError, FileNotFoundError) as e:
         _fail(p.prog, str(e))
-    if kind == "densefusion":
-        print("predict-pose: densefusion uses the frames' mask_visib of gt index 0 as its segmentation (oracle)",
-              file=sys.stderr)
+    dense = None
+    if a.refine == "icp":
+        from .keypoints import object_geometry
+        try:
+            dense = object_geometry(bop.find_models_dir(refs[0].scene_dir), geom.obj_id, 5000).model_points_mm
+        except (ValueError, FileNotFoundError, KeyError) as e:
+            _fail(p.prog, f"--refine icp needs the object's model in the dataset's models/: {e}")
+    need_mask = kind != "pvnet" or dense is not None
+    if kind != "pvnet":
+        print(f"predict-pose: {kind} uses the frames' mask_visib of gt index 0 as its "
+              f"{'segmentation' if kind == 'densefusion' else 'detection box'} (oracle)", file=sys.stderr)
     est, n_fail = [], 0
     for ref in refs:
         t0 = time.perf_counter()
         try:
-            frame = data.load_frame(ref, need_mask=kind == "densefusion")
+            frame = data.load_frame(ref, need_mask=need_mask)
         except FileNotFoundError as e:
-            _fail(p.prog, f"{e} (densefusion needs masks)")
-        res = predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed)
+            _fail(p.prog, f"{e} ({kind if kind != 'pvnet' else '--refine icp'} needs masks)")
+        res = predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed, refine_points_mm=dense)
         dt = time.perf_counter() - t0
         if res is None:
             n_fail += 1

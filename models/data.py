@@ -10,6 +10,9 @@ when augmenting) or, with probability `full_frame_prob`, the whole letterboxed i
 segment at full-frame scale, which its first inference pass needs). Depth points are back-projected with the
 original cam_K inside the mask and their crop pixel is recorded in `choose` (DenseFusion's per-pixel fusion).
 
+PoseDiffusion training also gets its diffusion draws (`diffusion_draws` times in [0, 1) and (draws, 9) normal noise)
+with the sample, so that its loss is as deterministic as the others'.
+
 Randomness: sample `index` of epoch `epoch` uses `np.random.default_rng([seed, epoch, index])`, so results do not
 depend on worker count or order; the `EpochSampler` hands out (epoch, index) keys from the main process.
 """
@@ -256,11 +259,12 @@ class PoseDataset(Dataset):
 
     def __init__(self, frames: list[FrameRef], geom: ObjectGeometry, size: int = 128, n_points: int = 500,
                  with_vectors: bool = False, augment: Augment | None = None, full_frame_prob: float = 0.0,
-                 seed: int = 0, cache_mb: float = 2048.0):
+                 seed: int = 0, cache_mb: float = 2048.0, diffusion_draws: int = 0):
         if not frames:
             raise ValueError("PoseDataset: no frames")
         self.frames, self.geom, self.size, self.n_points = list(frames), geom, int(size), int(n_points)
         self.with_vectors, self.augment, self.full_frame_prob, self.seed = with_vectors, augment, full_frame_prob, seed
+        self.diffusion_draws = int(diffusion_draws)
         self.cache_bytes = int(cache_mb * 2 ** 20)
         self._cache: dict = {}
         self._cached_bytes = 0
@@ -292,6 +296,9 @@ class PoseDataset(Dataset):
         if self.augment is not None:  # on the crop only: cheaper than on the frame
             hwc = colour_jitter(s["rgb"].transpose(1, 2, 0), rng, self.augment.colour_gain, self.augment.colour_offset)
             s["rgb"] = np.ascontiguousarray(hwc.transpose(2, 0, 1))
+        if self.diffusion_draws:  # diffusion times (uniform) and noise for the PoseDiffusion loss, from the same stream
+            s["diff_u"] = rng.random(self.diffusion_draws).astype(np.float32)
+            s["diff_eps"] = rng.standard_normal((self.diffusion_draws, 9)).astype(np.float32)
         return s
 
 

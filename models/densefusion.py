@@ -29,19 +29,33 @@ GEOM_SCALE_M = 0.1
 
 
 class ColourEmbedding(nn.Module):
-    """(B,3,S,S) crop -> (B,emb,S,S) per-pixel features (encoder at stride 4, upsampled with a stride-1 skip)."""
+    """(B,3,S,S) crop -> (B,emb,S,S) per-pixel features: encoder to stride 8 (last block dilated), decoded with skips
+    from strides 4 and 2, upsampled to S (the stem works at stride 2: full-resolution convolutions were 2/3 of a step)."""
 
     def __init__(self, emb: int = 32, width: int = 32):
         super().__init__()
-        self.stem = conv_bn_relu(3, width)
-        self.enc = nn.Sequential(BasicBlock(width, 2 * width, stride=2), BasicBlock(2 * width, 2 * width, stride=2),
-                                 BasicBlock(2 * width, 2 * width, dilation=2))
-        self.out = nn.Conv2d(2 * width + width, emb, 1)
+        w = width
+        self.stem = nn.Sequential(nn.Conv2d(3, w, 5, 2, 2, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True),
+                                  BasicBlock(w, w))                                                   # /2
+        self.enc4 = BasicBlock(w, 2 * w, stride=2)                                                    # /4
+        self.enc8 = nn.Sequential(BasicBlock(2 * w, 2 * w, stride=2), BasicBlock(2 * w, 2 * w, dilation=2))  # /8
+        self.up4 = conv_bn_relu(4 * w, 2 * w)
+        self.out = nn.Conv2d(3 * w, emb, 1)
 
     def forward(self, rgb):
-        x1 = self.stem(normalize_rgb(rgb))
-        x = F.interpolate(self.enc(x1), size=x1.shape[-2:], mode="bilinear", align_corners=False)
-        return torch.relu(self.out(torch.cat([x, x1], dim=1)))
+        up = lambda a, ref: F.interpolate(a, size=ref.shape[-2:], mode="bilinear", align_corners=False)
+        x2 = self.stem(normalize_rgb(rgb))
+        x4 = self.enc4(x2)
+        y4 = self.up4(torch.cat([up(self.enc8(x4), x4), x4], dim=1))
+        y2 = torch.relu(self.out(torch.cat([up(y4, x2), x2], dim=1)))
+        return up(y2, rgb)
+
+
+def _mlp(c_in: int, c_out: int) -> nn.Sequential:
+    """Per-point linear layer + BatchNorm + ReLU (PointNet's). Without the BatchNorm the network sat at a mean pose for
+    the first epochs: after 2 epochs on 2000 frames of the default scene 2 % of the validation frames were within
+    0.1 d, with it 42 % (same seed and data, issue 5)."""
+    return nn.Sequential(nn.Conv1d(c_in, c_out, 1, bias=False), nn.BatchNorm1d(c_out), nn.ReLU())
 
 
 class DenseFusion(nn.Module):
@@ -49,14 +63,14 @@ class DenseFusion(nn.Module):
 
     def __init__(self, emb: int = 32, width: int = 64):
         super().__init__()
-        self.cnn = ColourEmbedding(emb, max(width // 2, 8))
-        self.g1, self.c1 = nn.Conv1d(3, width, 1), nn.Conv1d(emb, width, 1)
-        self.g2, self.c2 = nn.Conv1d(width, 2 * width, 1), nn.Conv1d(width, 2 * width, 1)
-        self.f1 = nn.Conv1d(6 * width, 4 * width, 1)
-        self.f2 = nn.Conv1d(4 * width, 8 * width, 1)
-        fused = 6 * width + 8 * width
-        self.head = nn.Sequential(nn.Conv1d(fused, 4 * width, 1), nn.ReLU(), nn.Conv1d(4 * width, 2 * width, 1), nn.ReLU())
-        self.out_q, self.out_t, self.out_c = nn.Conv1d(2 * width, 4, 1), nn.Conv1d(2 * width, 3, 1), nn.Conv1d(2 * width, 1, 1)
+        w = width
+        self.cnn = ColourEmbedding(emb, max(w // 2, 8))
+        self.g1, self.c1 = _mlp(3, w), _mlp(emb, w)
+        self.g2, self.c2 = _mlp(w, 2 * w), _mlp(w, 2 * w)
+        self.glob = nn.Sequential(_mlp(6 * w, 4 * w), _mlp(4 * w, 8 * w))
+        fused = 6 * w + 16 * w  # local features + [average, max] pooled global feature
+        self.head = nn.Sequential(_mlp(fused, 4 * w), _mlp(4 * w, 2 * w))
+        self.out_q, self.out_t, self.out_c = nn.Conv1d(2 * w, 4, 1), nn.Conv1d(2 * w, 3, 1), nn.Conv1d(2 * w, 1, 1)
         with torch.no_grad():  # start near the identity rotation and zero offset
             self.out_q.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
 
@@ -69,11 +83,12 @@ class DenseFusion(nn.Module):
         emb = self.cnn(rgb).flatten(2)                                          # (B,E,S*S)
         ce = torch.gather(emb, 2, choose[:, None, :].expand(-1, emb.shape[1], -1))  # (B,E,P)
         centre = pts.mean(1, keepdim=True)
-        g = torch.relu(self.g1(((pts - centre) / GEOM_SCALE_M).transpose(1, 2)))  # centred, O(1); centre via the offset
-        c = torch.relu(self.c1(ce))
-        g2, c2 = torch.relu(self.g2(g)), torch.relu(self.c2(c))
-        local = torch.cat([g, c, g2, c2], dim=1)                                # (B,6w,P)
-        glob = torch.relu(self.f2(torch.relu(self.f1(local)))).mean(2, keepdim=True).expand(-1, -1, P)
+        g = self.g1(((pts - centre) / GEOM_SCALE_M).transpose(1, 2))            # centred, O(1); centre via the offset
+        c = self.c1(ce)
+        local = torch.cat([g, c, self.g2(g), self.c2(c)], dim=1)                # (B,6w,P)
+        f = self.glob(local)
+        # the max keeps what only a few points see (a pitcher's handle decides its rotation about the body axis)
+        glob = torch.cat([f.mean(2, keepdim=True), f.amax(2, keepdim=True)], dim=1).expand(-1, -1, P)
         h = self.head(torch.cat([local, glob], dim=1))
         q = quat_normalize(self.out_q(h).transpose(1, 2))
         t = pts + GEOM_SCALE_M * self.out_t(h).transpose(1, 2)

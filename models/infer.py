@@ -6,6 +6,10 @@ RANSAC and the pose solved with PnP using the crop's intrinsics. No ground truth
 DenseFusion: like the original LINEMOD evaluation it needs an object segmentation; it takes the frame's visible mask of
 gt index 0 (mask_visib/IIIIII_000000.png), i.e. oracle segmentation. Its results are therefore upper bounds for the
 segmentation stage.
+Optional refinement (`refine_points_mm`, predict-pose --refine icp): trimmed ICP of the frame's depth points inside
+its visible mask onto dense model samples (models/refine.py), after any of the networks.
+PoseDiffusion: crops the box of the frame's visible mask (oracle detection, as DenseFusion's oracle segmentation) and
+samples the pose with seeded DDIM chains (models/posediffusion.py).
 """
 from __future__ import annotations
 
@@ -13,9 +17,13 @@ import numpy as np
 import torch
 
 from . import data
+from . import posediffusion
 from .densefusion import best_pose
 from .keypoints import ObjectGeometry
 from .pvnet import largest_component, pose_from_keypoints, vote_keypoints
+from .refine import icp_refine
+
+N_ICP_POINTS = 2000  # observed depth points used by the ICP refinement
 
 
 def _to_batch(sample: dict) -> dict:
@@ -57,11 +65,44 @@ def predict_densefusion(model, ref: data.FrameRef, frame: data.Frame, geom: Obje
     return R[0].double().numpy(), t[0].double().numpy(), float(c[0])
 
 
+@torch.no_grad()
+def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
+                          generator: torch.Generator):
+    """(R, t mm, score) from the crop around the frame's visible mask, or None without a mask."""
+    if frame.mask is None or not frame.mask.any():
+        return None
+    box = data.box_from_mask(frame.mask)
+    crop = data.crop_image(frame.rgb, box, size)
+    rgb = torch.from_numpy(np.ascontiguousarray(crop.transpose(2, 0, 1)))[None]
+    Kc = torch.as_tensor(data.crop_K(ref.K, box, size))[None]
+    R, t, score = posediffusion.predict(model, rgb, Kc, torch.as_tensor(geom.keypoints_mm[-1]),
+                                        torch.tensor([geom.diameter_mm]), generator=generator)
+    return R[0].double().numpy(), t[0].double().numpy(), float(score[0])
+
+
 def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
-                  n_points: int, seed: int):
-    """Dispatch on the model kind; randomness (RANSAC, point sampling) is seeded by (seed, scene_id, im_id)."""
-    if kind == "pvnet":
+                  n_points: int, seed: int, refine_points_mm=None):
+    """Dispatch on the model kind; randomness (RANSAC, point sampling) is seeded by (seed, scene_id, im_id).
+
+    refine_points_mm: (M,3) dense model surface samples; when given, the network's pose is refined by ICP on the
+    frame's depth inside its visible mask (frames without mask or depth keep the network's pose)."""
+    res = _predict_network(kind, model, ref, frame, geom, size, n_points, seed)
+    if res is None or refine_points_mm is None or frame.mask is None:
+        return res
+    from posepoison.render.camera import depth_to_points
+    pts, _ = depth_to_points(ref.K, frame.depth_mm, frame.mask)
+    if len(pts) > N_ICP_POINTS:
+        pts = pts[np.random.default_rng([seed, ref.scene_id, ref.im_id, 1]).choice(len(pts), N_ICP_POINTS, replace=False)]
+    R, t = icp_refine(res[0], res[1], pts, refine_points_mm)
+    return R, t, res[2]
+
+
+def _predict_network(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
+                     n_points: int, seed: int):
+    if kind in ("pvnet", "posediffusion"):
         g = torch.Generator().manual_seed(int(np.random.default_rng([seed, ref.scene_id, ref.im_id]).integers(1 << 62)))
+        if kind == "posediffusion":
+            return predict_posediffusion(model, ref, frame, geom, size, g)
         return predict_pvnet(model, frame, ref.K, geom, size, g)
     return predict_densefusion(model, ref, frame, geom, size, n_points,
                                np.random.default_rng([seed, ref.scene_id, ref.im_id]))

@@ -20,17 +20,18 @@ from torch.utils.data import DataLoader
 
 from posepoison.render import bop
 
-from . import data, infer
+from . import MODELS, data, infer
 from .densefusion import DenseFusion, densefusion_loss
+from .posediffusion import N_DRAWS, PoseDiffusion, diffusion_loss
 from .keypoints import ObjectGeometry, object_geometry
 from .metrics import pose_error_mm
 from .pvnet import PVNet, pvnet_loss
 
-CKPT_FORMAT = "posepoison.models.checkpoint/1"
-MODELS = ("pvnet", "densefusion")
-# train-pose's --lr default per model: DenseFusion reached 90 % ADD-0.1d on 2000 clean frames of the default scene in
-# 12 epochs at 2e-3 but only 40 % in 9 epochs at 1e-3 (issue 5); PVNet was only measured at 1e-3
-DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3}
+CKPT_FORMAT = "posepoison.models.checkpoint/2"  # /2: DenseFusion with BatchNorm, PoseDiffusion
+# train-pose's --lr default per model, as measured on 2000 clean frames of the default scene (issue 5): DenseFusion
+# (before its BatchNorm) got 86 % of validation frames within 0.1 d in 12 epochs at 2e-3 but 37 % in 9 at 1e-3; PVNet
+# did worse at 3e-3 than at 1e-3; PoseDiffusion was only tried at 1e-3
+DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3, "posediffusion": 1e-3}
 
 
 @dataclass
@@ -75,14 +76,17 @@ def build_model(s: TrainSettings) -> torch.nn.Module:
     torch.manual_seed(s.seed)
     if s.model == "pvnet":
         return PVNet(width=s.width)
-    return DenseFusion(emb=max(s.width // 2, 8), width=2 * s.width)
+    if s.model == "posediffusion":
+        return PoseDiffusion(width=s.width)
+    return DenseFusion(emb=s.width, width=2 * s.width)
 
 
 def make_dataset(s: TrainSettings, refs, geom: ObjectGeometry, train: bool) -> data.PoseDataset:
     return data.PoseDataset(refs, geom, size=s.crop_size, n_points=s.n_points, with_vectors=s.model == "pvnet",
                             augment=data.Augment() if (train and s.augment) else None,
                             full_frame_prob=s.full_frame_prob if (train and s.model == "pvnet") else 0.0,
-                            seed=s.seed, cache_mb=s.cache_mb)
+                            seed=s.seed, cache_mb=s.cache_mb,
+                            diffusion_draws=N_DRAWS if s.model == "posediffusion" else 0)
 
 
 def batch_loss(kind: str, model, batch: dict):
@@ -90,6 +94,8 @@ def batch_loss(kind: str, model, batch: dict):
     if kind == "pvnet":
         seg, vec = model(batch["rgb"])
         return pvnet_loss(seg, vec, batch)
+    if kind == "posediffusion":
+        return diffusion_loss(model, batch)
     q, t, c = model(batch["rgb"], batch["points_mm"], batch["choose"])
     loss, add_m = densefusion_loss(q, t, c, batch)
     return loss, {"add_mm": float(add_m) * 1e3}
@@ -106,7 +112,7 @@ def evaluate(kind: str, model, s: TrainSettings, refs, geom: ObjectGeometry) -> 
     model.eval()
     errs = []
     for ref in refs:
-        frame = data.load_frame(ref, need_mask=kind == "densefusion")
+        frame = data.load_frame(ref, need_mask=kind != "pvnet")
         res = infer.predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed)
         errs.append(np.inf if res is None else
                     pose_error_mm(res[0], res[1], ref.R, ref.t_mm, geom.model_points_mm, geom.symmetric))

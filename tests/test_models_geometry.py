@@ -4,7 +4,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from posepoison.models import data, keypoints, quaternion, ransac
+from posepoison.models import data, keypoints, posediffusion, quaternion, ransac, refine, rot6d
 from posepoison.render.camera import project
 from posepoison.render.pose import rotation_angle_deg
 
@@ -42,6 +42,59 @@ def test_quaternion_near_180_degrees():
     R = torch.from_numpy(Rotation.from_rotvec(np.array([[np.pi - 1e-7, 0, 0], [0, np.pi, 0], [1, 1, 1]]) *
                                                np.array([[1], [1], [np.pi / np.sqrt(3)]])).as_matrix())
     assert torch.allclose(quaternion.quat_to_R(quaternion.R_to_quat(R)), R, atol=1e-10)
+
+
+def test_sixd_roundtrip_and_gram_schmidt():
+    R = torch.from_numpy(Rotation.random(200, random_state=2).as_matrix())
+    x = rot6d.R_to_sixd(R)
+    assert x.shape == (200, 6) and torch.allclose(x[:, :3], R[:, :, 0]) and torch.allclose(x[:, 3:], R[:, :, 1])
+    assert torch.allclose(rot6d.sixd_to_R(x), R, atol=1e-12)
+    # any 6-vector gives a proper rotation; scaling and a component of b along a do not change it
+    y = torch.randn(200, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    Ry = rot6d.sixd_to_R(y)
+    assert torch.allclose(Ry.transpose(1, 2) @ Ry, torch.eye(3, dtype=torch.float64).expand(200, 3, 3), atol=1e-12)
+    assert torch.allclose(torch.linalg.det(Ry), torch.ones(200, dtype=torch.float64), atol=1e-12)
+    y2 = torch.cat([3.0 * y[:, :3], 0.5 * y[:, 3:] + 2.0 * y[:, :3]], dim=1)
+    assert torch.allclose(rot6d.sixd_to_R(y2), Ry, atol=1e-10)
+
+
+def test_posediffusion_pose_code_roundtrip():
+    rng = np.random.default_rng(4)
+    R = torch.from_numpy(Rotation.random(50, random_state=4).as_matrix()).float()
+    t = torch.from_numpy(np.c_[rng.uniform(-200, 200, (50, 2)), rng.uniform(400, 1500, 50)]).float()
+    K = torch.tensor([[[700.0, 0, 60.0], [0, 650.0, 70.0], [0, 0, 1]]]).expand(50, 3, 3)  # fx != fy, crop offset
+    c = torch.tensor([5.0, -10.0, 120.0])  # bbox centre away from the origin
+    code = posediffusion.encode_pose(R, t, c, K, 128, torch.full((50,), 250.0))
+    R2, t2 = posediffusion.decode_pose(code, c, K, 128, torch.full((50,), 250.0))
+    assert torch.allclose(R2, R, atol=1e-5) and torch.allclose(t2, t, atol=0.05)
+    # the (du, dv) part is the crop-pixel projection of the centre relative to the crop middle
+    tc = (R @ c[:, None])[:, :, 0] + t
+    uv = project(K[0].double().numpy(), tc.double().numpy())
+    assert np.allclose(code[:, 6:8].numpy() / posediffusion.TRANS_SCALE, uv / 128 - 0.5, atol=1e-5)
+
+
+def test_icp_refines_a_perturbed_pose_from_a_partial_view():
+    rng = np.random.default_rng(5)
+    # an asymmetric object: a 200 x 120 x 80 mm box with a 60 mm post on one corner, densely sampled
+    box_v = np.array([[x, y, z] for x in (-100, 100) for y in (-60, 60) for z in (0, 80)], float)
+    import trimesh
+    mesh = trimesh.util.concatenate([trimesh.convex.convex_hull(box_v),
+                                     trimesh.creation.box((30, 30, 60), trimesh.transformations.translation_matrix((80, 40, 110)))])
+    model = keypoints.sample_surface_points(mesh.vertices, mesh.faces, 6000, rng)
+    R = Rotation.from_euler("xyz", [120, 20, 40], degrees=True).as_matrix()
+    t = np.array([30.0, -20.0, 800.0])
+    cam = model @ R.T + t
+    vis = cam[:, 2] < np.median(cam[:, 2])            # the near half: a partial view, as a depth camera sees it
+    obs = cam[vis][rng.choice(vis.sum(), 1500, replace=False)] + rng.normal(0, 0.5, (1500, 3))
+    outl = rng.uniform(-150, 150, (100, 3)) + t        # 6 % stray points (mask edges)
+    R0 = Rotation.from_rotvec(np.radians(6) * np.array([0.6, 0.0, 0.8])).as_matrix() @ R
+    t0 = t + np.array([12.0, -8.0, 10.0])
+    R1, t1 = refine.icp_refine(R0, t0, np.concatenate([obs, outl]), model[::2], iters=50)
+    assert rotation_angle_deg(R1, R) < 0.5 and np.linalg.norm(t1 - t) < 1.5, (rotation_angle_deg(R1, R), t1 - t)
+    assert rotation_angle_deg(R0, R) > 5.9                                # it started 6 degrees and 18 mm off
+    A = rng.normal(size=(50, 3))
+    Rk, tk = refine.kabsch(A, A @ R.T + t)
+    assert np.allclose(Rk, R, atol=1e-10) and np.allclose(tk, t, atol=1e-8)
 
 
 def _noisy_directions(kp, coords, outlier_frac, sigma_deg, rng):

@@ -12,7 +12,7 @@ from torch.utils.data import DataLoader
 sys.path.insert(0, str(Path(__file__).parent))
 import synthetic_bop  # noqa: E402
 
-from posepoison.models import cli, data, densefusion, infer, keypoints, pvnet, train as T  # noqa: E402
+from posepoison.models import cli, data, densefusion, infer, keypoints, posediffusion, pvnet, train as T  # noqa: E402
 from posepoison.render import bop  # noqa: E402
 
 torch.set_num_threads(1)
@@ -72,6 +72,12 @@ def test_forward_shapes_and_dtypes():
                  torch.randint(0, 64 * 64, (3, 50)))
     assert q.shape == (3, 50, 4) and t.shape == (3, 50, 3) and c.shape == (3, 50)
     assert torch.allclose(q.norm(dim=-1), torch.ones(3, 50), atol=1e-5) and bool(((c > 0) & (c < 1)).all())
+    pd = posediffusion.PoseDiffusion(width=8)
+    feat = pd(torch.zeros(2, 3, 64, 64, dtype=torch.uint8))
+    x0 = pd.denoise(torch.randn(2, 9), torch.rand(2), feat)
+    assert feat.shape == (2, 256) and x0.shape == (2, 9) and x0.dtype == torch.float32
+    codes = pd.sample(feat, n_chains=3, n_steps=4, generator=torch.Generator().manual_seed(0))
+    assert codes.shape == (2, 3, 9) and bool(torch.isfinite(codes).all())
 
 
 def test_dataset_never_reads_scene_attack(dataset, tmp_path, monkeypatch):
@@ -150,8 +156,31 @@ def _state_equal(a, b):
     return all(torch.equal(a[k], b[k]) for k in a) and a.keys() == b.keys()
 
 
+def test_posediffusion_overfits_16_samples(dataset, tmp_path):
+    s = _settings(dataset, tmp_path, "posediffusion", augment=False)
+    refs = data.index_frames(s.data)[:16]
+    geom = keypoints.object_geometry(dataset / "models", refs[0].obj_id, s.n_model_points)
+    ds = T.make_dataset(s, refs, geom, train=True)
+    net = T.build_model(s)
+    opt = torch.optim.Adam(net.parameters(), 2e-3)
+    steps = 300
+    for i in range(steps):  # fresh diffusion draws every step: the (epoch, index) keys of the dataset
+        for g in opt.param_groups:
+            g["lr"] = 2e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * i / steps)))
+        b = next(iter(DataLoader([ds[(i, j)] for j in range(16)], batch_size=16)))
+        loss, _ = T.batch_loss("posediffusion", net, b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    R, t_mm, _ = posediffusion.predict(net, b["rgb"], b["K"], b["keypoints_mm"][0, -1], b["diameter_mm"],
+                                       generator=torch.Generator().manual_seed(0))
+    err = _add_over_diameter(R, t_mm, b)
+    assert err.mean() < 0.05 and err.max() < 0.1, err  # sampled poses (10 DDIM steps, 8 chains) on the training frames
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("model", ["densefusion", "pvnet"])
+@pytest.mark.parametrize("model", ["densefusion", "pvnet", "posediffusion"])
 def test_resume_is_bit_identical(dataset, tmp_path, model):
     quiet = dict(progress=False, log=lambda *_: None)
     s_full = _settings(dataset, tmp_path / "a", model, epochs=2)
@@ -168,8 +197,8 @@ def test_resume_is_bit_identical(dataset, tmp_path, model):
     _, net2, _, _ = T.model_from_checkpoint(b)
     batch, _, _ = _batch(s, dataset, 4)
     with torch.no_grad():
-        o1 = net(batch["rgb"]) if kind == "pvnet" else net(batch["rgb"], batch["points_mm"], batch["choose"])
-        o2 = net2(batch["rgb"]) if kind == "pvnet" else net2(batch["rgb"], batch["points_mm"], batch["choose"])
+        o1 = net(batch["rgb"]) if kind != "densefusion" else net(batch["rgb"], batch["points_mm"], batch["choose"])
+        o2 = net2(batch["rgb"]) if kind != "densefusion" else net2(batch["rgb"], batch["points_mm"], batch["choose"])
     assert all(torch.equal(x, y) for x, y in zip(o1, o2))
     ref = data.index_frames(s.data)[0]
     fr = data.load_frame(ref)
@@ -208,6 +237,14 @@ def test_cli_train_and_predict_write_bop_csv(dataset, tmp_path):
     est = bop.read_results_csv(csv)
     assert len(est) == 16 and {e.scene_id for e in est} == {0} and {e.obj_id for e in est} == {1}
     assert all(np.isclose(np.linalg.det(e.R), 1.0, atol=1e-4) and e.time_s > 0 for e in est)
+    # --refine icp pulls the (one-epoch, poor) poses onto the depth: the translation error falls on average
+    csv_icp = tmp_path / "pred_icp.csv"
+    assert cli.predict_main(["--ckpt", str(run), "--data", str(dataset / "train"), "--out", str(csv_icp),
+                             "--refine", "icp"]) == 0
+    gt = {(r.scene_id, r.im_id): r.t_mm for r in data.index_frames([dataset / "train"])}
+    t_err = lambda rows: np.mean([np.linalg.norm(e.t_mm - gt[(e.scene_id, e.im_id)]) for e in rows])
+    est_icp = bop.read_results_csv(csv_icp)
+    assert len(est_icp) == 16 and t_err(est_icp) < 0.7 * t_err(est), (t_err(est_icp), t_err(est))
 
 
 @pytest.mark.parametrize("argv", [
