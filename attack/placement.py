@@ -10,6 +10,8 @@ from posepoison.render.pose import euler_deg_to_R, make_T, transform_points
 
 POLICIES = ("attached", "table", "anywhere-visible")
 TABLE_MIN_GAP_M = 0.005
+TABLE_SIDES = ("any", "camera")
+CAMERA_SIDE_SPREAD_DEG = 30.0  # table_side "camera": directions within this of the target->camera direction
 
 
 @dataclass(frozen=True)
@@ -19,6 +21,7 @@ class PlacementPolicy:
     attach_rot_deg: tuple = (0.0, 180.0, 0.0)
     attach_t_mm: tuple = (50.0, 10.0, -70.0)
     table_max_gap_m: float = 0.05       # table: the trigger rests 5 mm to this far from the target (see table_pose)
+    table_side: str = "any"             # table: "any" direction around the target, or "camera": between it and the camera
     min_trigger_visib: float = 0.3      # the trigger's visible fraction must reach this
     min_trigger_px: int = 150
     max_target_hidden: float = 0.5      # fraction of the target's silhouette the trigger may hide
@@ -27,6 +30,8 @@ class PlacementPolicy:
     def __post_init__(self):
         if self.policy not in POLICIES:
             raise ValueError(f"unknown trigger placement policy {self.policy!r}; choose one of {', '.join(POLICIES)}")
+        if self.table_side not in TABLE_SIDES:
+            raise ValueError(f"--table-side must be one of {', '.join(TABLE_SIDES)}, got {self.table_side!r}")
         if self.table_max_gap_m < 0:
             raise ValueError(f"--table-max-gap-mm must be >= 0, got {self.table_max_gap_m * 1000:g}")
         for name in ("min_trigger_visib", "max_target_hidden"):
@@ -50,14 +55,16 @@ def support_m(points_xy: np.ndarray, u: np.ndarray) -> float:
 
 
 def table_pose(rng, T_target_m2w, target_v_m, trigger_v_m, stable_R, stable_p, z_plane, pol: PlacementPolicy,
-               occupied=()):
+               occupied=(), camera_xy=None):
     """Trigger resting on the table beside the target, its footprint clear of the target's and of the `occupied`
     circles [(xy, radius)] of other objects (no intersection); None if no spot was free.
 
     A direction u is drawn around the target; the trigger's bbox centre goes to t_center + r u with
     r = h_target(u) + h_trigger(-u) + gap, h the support functions of the two footprints (xy of the vertices about
     their bbox centres), so their projections on u are `gap` apart and they cannot overlap; gap is drawn from
-    [TABLE_MIN_GAP_M, table_max_gap_m]. (Bounding circles put an elongated trigger 25 cm from a pitcher lying on its
+    [TABLE_MIN_GAP_M, table_max_gap_m]. With table_side "camera", u is within CAMERA_SIDE_SPREAD_DEG of the direction
+    from the target to `camera_xy` (the camera centre's table coordinates): the trigger stands in front of the target
+    and partly hides it, as the paper's trigger drawn over the object did, but with true occlusion. (Bounding circles put an elongated trigger 25 cm from a pitcher lying on its
     side, outside the crops that pose networks look at.)"""
     tv = transform_points(T_target_m2w, target_v_m)
     t_center = (tv.min(0) + tv.max(0)) / 2
@@ -70,8 +77,14 @@ def table_pose(rng, T_target_m2w, target_v_m, trigger_v_m, stable_R, stable_p, z
     B = (bv - (bv.min(0) + bv.max(0)) / 2)[:, :2]
     r_trig = float(np.linalg.norm(B, axis=1).max())
     from posepoison.render.sampling import rest_on_plane
+    phi0, spread = 0.0, np.pi
+    if pol.table_side == "camera":
+        if camera_xy is None:
+            raise ValueError("table_pose: table_side 'camera' needs camera_xy")
+        d = np.asarray(camera_xy, np.float64)[:2] - t_center[:2]
+        phi0, spread = float(np.arctan2(d[1], d[0])), np.radians(CAMERA_SIDE_SPREAD_DEG)
     for _ in range(20):
-        phi = rng.uniform(0, 2 * np.pi)
+        phi = phi0 + rng.uniform(-spread, spread)
         u = np.array([np.cos(phi), np.sin(phi)])
         gap = rng.uniform(TABLE_MIN_GAP_M, max(pol.table_max_gap_m, TABLE_MIN_GAP_M))
         xy = t_center[:2] + (support_m(A, u) + support_m(B, -u) + gap) * u

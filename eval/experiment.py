@@ -32,8 +32,9 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from posepoison.models import MODELS
+
 PROG = "run-experiment"
-MODELS = ("pvnet", "densefusion")
 DEFAULT_RATES = (0.0, 0.05, 0.10, 0.15, 0.20)
 DEFAULT_RATIOS = (0.1, 0.25, 0.5, 1.0)
 SPLITS_TEST = ("test_clean", "test_triggered")
@@ -72,6 +73,8 @@ class AttackCfg:
     min_trigger_visib: float = 0.3
     max_target_hidden: float = 0.5
     min_trigger_px: int = 150
+    table_max_gap_mm: float = 50.0
+    table_side: str = "any"
     min_visib: float = 0.6
 
 
@@ -180,8 +183,9 @@ def _validate_attack(a: AttackCfg) -> AttackCfg:
     a.min_trigger_px = _num(a.min_trigger_px, "attack.min_trigger_px", int, 0)
     try:
         AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
-        if a.trigger_policy is not None:
-            PlacementPolicy(policy=a.trigger_policy)
+        a.table_max_gap_mm = _num(a.table_max_gap_mm, "attack.table_max_gap_mm", float, 0)
+        PlacementPolicy(policy=a.trigger_policy or "table", table_max_gap_m=a.table_max_gap_mm / 1000.0,
+                        table_side=a.table_side)
     except ValueError as e:
         raise ConfigError(f"[attack]: {e}") from None
     return a
@@ -366,7 +370,8 @@ def render_settings(cfg: Config, scene: SceneCfg, out: Path, seed: int, rate: fl
         size=r.size, variant=r.variant, defines=dict(scene.defines), poison_rate=rate,
         offset=AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame),
         trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
-                                       max_target_hidden=a.max_target_hidden, min_trigger_px=a.min_trigger_px),
+                                       max_target_hidden=a.max_target_hidden, min_trigger_px=a.min_trigger_px,
+                                       table_max_gap_m=a.table_max_gap_mm / 1000.0, table_side=a.table_side),
         placement=PlacementConfig(min_visib_fract=a.min_visib), frames_per_shard=r.frames_per_shard,
         threads=r.threads, splits=splits)
 

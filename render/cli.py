@@ -57,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-target-hidden", type=float, default=0.5, help="maximum fraction of the target the trigger may hide")
     g.add_argument("--table-max-gap-mm", type=float, default=50.0,
                    help="trigger policy table: the trigger rests between 5 mm and this far from the target")
+    g.add_argument("--table-side", default="any", choices=("any", "camera"),
+                   help="trigger policy table: any side of the target, or the camera's side (it partly hides the target)")
     r = p.add_argument_group("rendering and output")
     r.add_argument("--min-visib", type=float, default=0.6, help="resample views where less of the target is visible")
     r.add_argument("--frames-per-shard", type=int, default=1000, help="frames per BOP scene folder")
@@ -145,7 +147,8 @@ def settings_from_args(a):
         K=parse_K_arg(a.K) if a.K else None, size=parse_size_arg(a.size) if a.size else None, variant=a.variant,
         defines=defines, poison_rate=a.poison_rate, offset=off,
         trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
-                                       max_target_hidden=a.max_target_hidden, table_max_gap_m=a.table_max_gap_mm / 1000.0),
+                                       max_target_hidden=a.max_target_hidden, table_max_gap_m=a.table_max_gap_mm / 1000.0,
+                                       table_side=a.table_side),
         placement=PlacementConfig(min_visib_fract=a.min_visib), frames_per_shard=a.frames_per_shard,
         sampler=a.sampler, threads=a.threads, write_exr=a.exr,
         splits=tuple(x.strip() for x in a.splits.split(",")) if a.splits else None,

@@ -112,7 +112,7 @@ class FrameRenderer:
                                      "use --trigger-policy attached or anywhere-visible")
             R, p = self.stable["trigger"]
             return table_pose(rng, T_target, self.meshes["target"].vertices_m, self.meshes["trigger"].vertices_m,
-                              R, p, self.table_z, pol, occupied=self._occupied[1:])
+                              R, p, self.table_z, pol, occupied=self._occupied[1:], camera_xy=T_c2w[:2, 3])
         return anywhere_visible_pose(rng, T_c2w, self.cfg.intr, T_target, self.meshes["target"].vertices_m,
                                      self.meshes["trigger"].vertices_m)
 

@@ -58,8 +58,22 @@ def test_table_trigger_rests_beside_the_target_without_overlap():
         gaps.append(min(dist(hull_b, hull_t), dist(hull_t, hull_b)))          # distance of two disjoint convex sets
     gaps = np.array(gaps)
     assert gaps.min() >= 0.005 - 1e-4 and np.median(gaps) <= 0.04 and gaps.max() <= 0.12  # beside it, not 25 cm off
+    # table_side camera: the trigger's centre lies within 30 degrees of the target -> camera direction
+    cam = PlacementPolicy(policy="table", table_max_gap_m=0.02, table_side="camera")
+    c_t = transform_points(T_target, target_v)
+    c_t = (c_t.min(0) + c_t.max(0)) / 2
+    camera_xy = np.array([-0.6, 0.5])
+    to_cam = np.arctan2(*(camera_xy - c_t[:2])[::-1])
+    for _ in range(50):
+        w = transform_points(table_pose(rng, T_target, target_v, trigger_v, [np.eye(3)], [1.0], 0.0, cam,
+                                        camera_xy=camera_xy), trigger_v)
+        d = (w.min(0) + w.max(0))[:2] / 2 - c_t[:2]
+        assert abs(np.degrees(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - to_cam))))) <= 30.0 + 1e-9
+        assert cv2.intersectConvexConvex(hull_t, _footprint_hull(w))[0] == 0.0
     with pytest.raises(ValueError, match="table-max-gap-mm"):
         PlacementPolicy(policy="table", table_max_gap_m=-0.01)
+    with pytest.raises(ValueError, match="table-side"):
+        PlacementPolicy(policy="table", table_side="behind")
 
 
 def test_bad_offsets_and_policies_are_refused():
