@@ -63,9 +63,10 @@ def table_pose(rng, T_target_m2w, target_v_m, trigger_v_m, stable_R, stable_p, z
     r = h_target(u) + h_trigger(-u) + gap, h the support functions of the two footprints (xy of the vertices about
     their bbox centres), so their projections on u are `gap` apart and they cannot overlap; gap is drawn from
     [TABLE_MIN_GAP_M, table_max_gap_m]. With table_side "camera", u is within CAMERA_SIDE_SPREAD_DEG of the direction
-    from the target to `camera_xy` (the camera centre's table coordinates): the trigger stands in front of the target
-    and partly hides it, as the paper's trigger drawn over the object did, but with true occlusion. (Bounding circles put an elongated trigger 25 cm from a pitcher lying on its
-    side, outside the crops that pose networks look at.)"""
+    from the target to `camera_xy` (the camera centre's table coordinates): the trigger lies between the target and
+    the camera, which for a camera looking down puts it just below the target in the image (it hides the target only
+    where it is taller than the gap lets it look). (Bounding circles put an elongated trigger 25 cm from a pitcher
+    lying on its side, outside the crops that pose networks look at.)"""
     tv = transform_points(T_target_m2w, target_v_m)
     t_center = (tv.min(0) + tv.max(0)) / 2
     A = (tv - t_center)[:, :2]

@@ -89,8 +89,9 @@ def predict_main(argv=None):
     dense = None
     if a.refine == "icp":
         from .keypoints import object_geometry
+        from .refine import surface_tree
         try:
-            dense = object_geometry(bop.find_models_dir(refs[0].scene_dir), geom.obj_id, 5000).model_points_mm
+            dense = surface_tree(object_geometry(bop.find_models_dir(refs[0].scene_dir), geom.obj_id, 5000).model_points_mm)
         except (ValueError, FileNotFoundError, KeyError) as e:
             _fail(p.prog, f"--refine icp needs the object's model in the dataset's models/: {e}")
     need_mask = kind != "pvnet" or dense is not None

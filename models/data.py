@@ -10,8 +10,8 @@ when augmenting) or, with probability `full_frame_prob`, the whole letterboxed i
 segment at full-frame scale, which its first inference pass needs). Depth points are back-projected with the
 original cam_K inside the mask and their crop pixel is recorded in `choose` (DenseFusion's per-pixel fusion).
 
-PoseDiffusion training also gets its diffusion draws (`diffusion_draws` times in [0, 1) and (draws, 9) normal noise)
-with the sample, so that its loss is as deterministic as the others'.
+PoseDiffusion training also gets its diffusion draws (`diffusion_draws` times in [0, 1) and (draws, CODE_DIM) normal
+noise) with the sample, so that its loss is as deterministic as the others'.
 
 Randomness: sample `index` of epoch `epoch` uses `np.random.default_rng([seed, epoch, index])`, so results do not
 depend on worker count or order; the `EpochSampler` hands out (epoch, index) keys from the main process.
@@ -30,6 +30,7 @@ from posepoison.render import bop
 from posepoison.render.camera import Intrinsics, depth_to_points, project
 
 from .keypoints import ObjectGeometry, vector_field
+from .posediffusion import CODE_DIM
 
 BOX_SCALE = 1.3        # crop side = BOX_SCALE * max(bbox w, h): context around the object
 MIN_BOX_SIDE = 24.0    # px, so tiny masks do not blow up the zoom
@@ -298,7 +299,7 @@ class PoseDataset(Dataset):
             s["rgb"] = np.ascontiguousarray(hwc.transpose(2, 0, 1))
         if self.diffusion_draws:  # diffusion times (uniform) and noise for the PoseDiffusion loss, from the same stream
             s["diff_u"] = rng.random(self.diffusion_draws).astype(np.float32)
-            s["diff_eps"] = rng.standard_normal((self.diffusion_draws, 9)).astype(np.float32)
+            s["diff_eps"] = rng.standard_normal((self.diffusion_draws, CODE_DIM)).astype(np.float32)
         return s
 
 

@@ -26,6 +26,11 @@ from .refine import icp_refine
 N_ICP_POINTS = 2000  # observed depth points used by the ICP refinement
 
 
+def _crop_tensor(rgb: np.ndarray, box, size: int) -> torch.Tensor:
+    """(1,3,size,size) uint8 tensor of the `box` crop of an (H,W,3) image."""
+    return torch.from_numpy(np.ascontiguousarray(data.crop_image(rgb, box, size).transpose(2, 0, 1)))[None]
+
+
 def _to_batch(sample: dict) -> dict:
     return {k: torch.as_tensor(np.asarray(v))[None] for k, v in sample.items()}
 
@@ -35,14 +40,12 @@ def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, 
     """(R (3,3), t (3,) mm, score) from the image alone, or None when nothing is segmented."""
     h, w = frame.rgb.shape[:2]
     box1 = data.full_box(w, h)
-    crop1 = data.crop_image(frame.rgb, box1, size)
-    seg1, _ = model(torch.from_numpy(np.ascontiguousarray(crop1.transpose(2, 0, 1)))[None])
+    seg1, _ = model(_crop_tensor(frame.rgb, box1, size))
     m1 = largest_component(seg1[0].argmax(0).numpy() == 1)
     if m1.sum() < 3:
         return None
     box2 = data.box_from_crop_mask(m1, box1)
-    crop2 = data.crop_image(frame.rgb, box2, size)
-    seg2, vec2 = model(torch.from_numpy(np.ascontiguousarray(crop2.transpose(2, 0, 1)))[None])
+    seg2, vec2 = model(_crop_tensor(frame.rgb, box2, size))
     res = vote_keypoints(seg2[0], vec2[0], generator=generator)
     if res is None:
         return None
@@ -72,10 +75,8 @@ def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: Ob
     if frame.mask is None or not frame.mask.any():
         return None
     box = data.box_from_mask(frame.mask)
-    crop = data.crop_image(frame.rgb, box, size)
-    rgb = torch.from_numpy(np.ascontiguousarray(crop.transpose(2, 0, 1)))[None]
     Kc = torch.as_tensor(data.crop_K(ref.K, box, size))[None]
-    R, t, score = posediffusion.predict(model, rgb, Kc, torch.as_tensor(geom.keypoints_mm[-1]),
+    R, t, score = posediffusion.predict(model, _crop_tensor(frame.rgb, box, size), Kc, torch.as_tensor(geom.keypoints_mm[-1]),
                                         torch.tensor([geom.diameter_mm]), generator=generator)
     return R[0].double().numpy(), t[0].double().numpy(), float(score[0])
 
@@ -84,7 +85,8 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
                   n_points: int, seed: int, refine_points_mm=None):
     """Dispatch on the model kind; randomness (RANSAC, point sampling) is seeded by (seed, scene_id, im_id).
 
-    refine_points_mm: (M,3) dense model surface samples; when given, the network's pose is refined by ICP on the
+    refine_points_mm: (M,3) dense model surface samples, or `refine.surface_tree` of them (built once per object);
+    when given, the network's pose is refined by ICP on the
     frame's depth inside its visible mask (frames without mask or depth keep the network's pose)."""
     res = _predict_network(kind, model, ref, frame, geom, size, n_points, seed)
     if res is None or refine_points_mm is None or frame.mask is None:

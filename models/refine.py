@@ -22,9 +22,17 @@ def kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, cb - R @ ca
 
 
-def icp_refine(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, model_points_mm: np.ndarray,
-               iters: int = 30, keep: float = 0.9, tol_mm: float = 1e-3, tree: cKDTree | None = None):
+def surface_tree(model_points_mm: np.ndarray) -> cKDTree:
+    """KD-tree over (M,3) model surface samples in mm, for `icp_refine`."""
+    return cKDTree(np.asarray(model_points_mm, np.float64))
+
+
+def icp_refine(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, model_points_mm,
+               iters: int = 30, keep: float = 0.9, tol_mm: float = 1e-3):
     """Refine a pose (R, t mm: model -> camera) so that the (N,3) observed camera points lie on the (M,3) model samples.
+
+    model_points_mm: the samples, or a cKDTree built over them (`surface_tree`), which callers refining many frames
+    of one object build once.
 
     Stops after `iters` iterations or when the translation moves less than tol_mm. Returns (R, t mm); the input pose
     when there are fewer than 10 points."""
@@ -32,8 +40,8 @@ def icp_refine(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, model_poi
     R, t = np.asarray(R, np.float64), np.asarray(t_mm, np.float64)
     if len(P) < 10:
         return R, t
-    mp = np.asarray(model_points_mm, np.float64)
-    tree = cKDTree(mp) if tree is None else tree
+    tree = model_points_mm if isinstance(model_points_mm, cKDTree) else surface_tree(model_points_mm)
+    mp = tree.data
     for _ in range(iters):
         dist, idx = tree.query((P - t) @ R)                       # observed points in the model frame
         k = dist <= np.quantile(dist, keep)

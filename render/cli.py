@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--table-max-gap-mm", type=float, default=50.0,
                    help="trigger policy table: the trigger rests between 5 mm and this far from the target")
     g.add_argument("--table-side", default="any", choices=("any", "camera"),
-                   help="trigger policy table: any side of the target, or the camera's side (it partly hides the target)")
+                   help="trigger policy table: any side of the target, or the camera's side of it")
     r = p.add_argument_group("rendering and output")
     r.add_argument("--min-visib", type=float, default=0.6, help="resample views where less of the target is visible")
     r.add_argument("--frames-per-shard", type=int, default=1000, help="frames per BOP scene folder")

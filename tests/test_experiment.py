@@ -26,12 +26,7 @@ def tiny(tmp_path_factory):
     import torch
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("exp") / "tiny"
-    cwd = os.getcwd()
-    os.chdir(REPO)
-    try:
-        assert run_main(TINY, "--out", out) == 0
-    finally:
-        os.chdir(cwd)
+    rerun_tiny(out)
     return out
 
 
@@ -91,7 +86,7 @@ def test_rerun_skips_everything(tiny):
 
 
 def rerun_tiny(tiny):
-    """Run the tiny config again into the same folder, from the repository root as the config expects."""
+    """Run the tiny config into `tiny` (again, when it exists), from the repository root as the config expects."""
     cwd = os.getcwd()
     os.chdir(REPO)
     try:
