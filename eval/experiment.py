@@ -84,6 +84,7 @@ class TrainCfg:
     batch_size: int = 8
     lr: float = 1e-3
     crop_size: int = 128
+    crop_scale: float | None = None    # crop side / object bbox side; None: train-pose's default
     width: int = 32
     n_points: int = 500
     val_fraction: float = 0.1
@@ -198,6 +199,8 @@ def _validate_train(t: TrainCfg, where: str) -> TrainCfg:
     t.crop_size = _num(t.crop_size, f"{where}.crop_size", int, 32)
     if t.crop_size % 8:
         raise ConfigError(f"{where}.crop_size must be a multiple of 8, got {t.crop_size}")
+    if t.crop_scale is not None:
+        t.crop_scale = _num(t.crop_scale, f"{where}.crop_scale", float, 1, 4)
     t.lr = _num(t.lr, f"{where}.lr", float, 0, lo_open=True)
     t.val_fraction = _num(t.val_fraction, f"{where}.val_fraction", float, 0)
     if t.val_fraction >= 1:
@@ -492,11 +495,35 @@ def _checkpoint_epoch(run: Path) -> int:
         return -1
 
 
+# may differ between a run's checkpoint and the config that resumes it (the length of training, loader processes)
+RESUMABLE_SETTINGS = ("epochs", "workers", "out", "cache_mb")
+
+
+def check_run_settings(run: Path, s) -> None:
+    """Refuse to skip or resume a run trained with other settings than `s` (a changed config, say a crop scale): its
+    checkpoint, predictions and tables would silently belong to the old settings."""
+    from dataclasses import asdict
+    from posepoison.models.train import TrainSettings, load_checkpoint
+    if not (run / "last.pt").exists():
+        return
+    try:
+        old = asdict(TrainSettings.from_dict(load_checkpoint(run / "last.pt")["settings"]))
+    except ValueError as e:
+        raise RuntimeError(f"{e}: delete {run} to train it again") from None
+    new = asdict(s)
+    diff = [k for k in new if k not in RESUMABLE_SETTINGS and old.get(k) != new[k]]
+    if diff:
+        raise RuntimeError(f"{run} was trained with other settings than the config asks: "
+                           + ", ".join(f"{k} {old.get(k)!r} -> {new[k]!r}" for k in diff)
+                           + f"; delete {run} (or set another output) to train it again")
+
+
 def train_settings(model: str, t: TrainCfg, data: list, out: Path, seed: int):
     from posepoison.models.train import TrainSettings
     return TrainSettings(model=model, data=[str(d) for d in data], out=str(out), epochs=t.epochs,
                          batch_size=t.batch_size, lr=t.lr, seed=seed, workers=t.workers, val_fraction=t.val_fraction,
-                         crop_size=t.crop_size, width=t.width, n_points=t.n_points, augment=t.augment)
+                         crop_size=t.crop_size, width=t.width, n_points=t.n_points, augment=t.augment,
+                         **({} if t.crop_scale is None else {"crop_scale": t.crop_scale}))
 
 
 def train_run(s, threads: int, log: Log, key: str) -> None:
@@ -504,6 +531,7 @@ def train_run(s, threads: int, log: Log, key: str) -> None:
     import torch
     from posepoison.models.train import train
     run = Path(s.out)
+    check_run_settings(run, s)
     if _checkpoint_epoch(run) >= s.epochs:
         log.step("train", key, True)
         return
@@ -681,7 +709,12 @@ def main(argv=None) -> int:
         shutil.copyfile(cfg.source, copy)
     log(f"start: {plan}")
     t0 = time.perf_counter()
-    run_experiment(cfg, log)
+    try:
+        run_experiment(cfg, log)
+    except RuntimeError as e:  # a step that cannot go on (stale run, inconsistent datasets): finished steps are kept
+        log(f"stopped: {e}")
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 1
     from posepoison.eval.tables import write_report
     skipped = write_report(cfg, log)
     log(f"finished in {time.perf_counter() - t0:.1f} s: {log.counts['done']} steps run, "

@@ -38,6 +38,8 @@ def train_main(argv=None):
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--crop-size", type=int, default=128)
+    p.add_argument("--crop-scale", type=float, default=None,
+                   help="crop side / the object's visible bbox side: context around it (default 1.3)")
     p.add_argument("--width", type=int, default=32, help="network width multiplier")
     p.add_argument("--n-points", type=int, default=500)
     p.add_argument("--no-augment", action="store_true")
@@ -54,6 +56,7 @@ def train_main(argv=None):
     s = TrainSettings(model=a.model, data=[str(d) for d in a.data], out=a.out, epochs=a.epochs, batch_size=a.batch_size,
                       lr=DEFAULT_LR[a.model] if a.lr is None else a.lr, seed=a.seed, workers=a.workers,
                       val_fraction=a.val_fraction, crop_size=a.crop_size,
+                      **({} if a.crop_scale is None else {"crop_scale": a.crop_scale}),
                       width=a.width, n_points=a.n_points, augment=not a.no_augment)
     try:
         s.validate()
@@ -105,7 +108,8 @@ def predict_main(argv=None):
             frame = data.load_frame(ref, need_mask=need_mask)
         except FileNotFoundError as e:
             _fail(p.prog, f"{e} ({kind if kind != 'pvnet' else '--refine icp'} needs masks)")
-        res = predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed, refine_points_mm=dense)
+        res = predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed, refine_points_mm=dense,
+                            crop_scale=s.crop_scale)
         dt = time.perf_counter() - t0
         if res is None:
             n_fail += 1

@@ -260,12 +260,12 @@ class PoseDataset(Dataset):
 
     def __init__(self, frames: list[FrameRef], geom: ObjectGeometry, size: int = 128, n_points: int = 500,
                  with_vectors: bool = False, augment: Augment | None = None, full_frame_prob: float = 0.0,
-                 seed: int = 0, cache_mb: float = 2048.0, diffusion_draws: int = 0):
+                 seed: int = 0, cache_mb: float = 2048.0, diffusion_draws: int = 0, box_scale: float = BOX_SCALE):
         if not frames:
             raise ValueError("PoseDataset: no frames")
         self.frames, self.geom, self.size, self.n_points = list(frames), geom, int(size), int(n_points)
         self.with_vectors, self.augment, self.full_frame_prob, self.seed = with_vectors, augment, full_frame_prob, seed
-        self.diffusion_draws = int(diffusion_draws)
+        self.diffusion_draws, self.box_scale = int(diffusion_draws), float(box_scale)
         self.cache_bytes = int(cache_mb * 2 ** 20)
         self._cache: dict = {}
         self._cached_bytes = 0
@@ -290,7 +290,7 @@ class PoseDataset(Dataset):
         if self.full_frame_prob > 0 and rng.random() < self.full_frame_prob:
             box = full_box(w, h)
         else:
-            box = box_from_mask(fr.mask)
+            box = box_from_mask(fr.mask, self.box_scale)
         if self.augment is not None:
             box = jitter_box(box, rng, self.augment.box_shift, self.augment.box_scale)
         s = make_sample(ref, fr, box, self.geom, self.size, self.n_points, rng, self.with_vectors)

@@ -36,7 +36,8 @@ def _to_batch(sample: dict) -> dict:
 
 
 @torch.no_grad()
-def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, generator: torch.Generator):
+def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, generator: torch.Generator,
+                  crop_scale: float = data.BOX_SCALE):
     """(R (3,3), t (3,) mm, score) from the image alone, or None when nothing is segmented."""
     h, w = frame.rgb.shape[:2]
     box1 = data.full_box(w, h)
@@ -44,7 +45,7 @@ def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, 
     m1 = largest_component(seg1[0].argmax(0).numpy() == 1)
     if m1.sum() < 3:
         return None
-    box2 = data.box_from_crop_mask(m1, box1)
+    box2 = data.box_from_crop_mask(m1, box1, crop_scale)
     seg2, vec2 = model(_crop_tensor(frame.rgb, box2, size))
     res = vote_keypoints(seg2[0], vec2[0], generator=generator)
     if res is None:
@@ -56,11 +57,11 @@ def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, 
 
 @torch.no_grad()
 def predict_densefusion(model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int, n_points: int,
-                        rng: np.random.Generator):
+                        rng: np.random.Generator, crop_scale: float = data.BOX_SCALE):
     """(R, t mm, confidence) with oracle segmentation (the frame's mask), or None without mask or depth inside it."""
     if frame.mask is None or not frame.mask.any():
         return None
-    s = data.make_sample(ref, frame, data.box_from_mask(frame.mask), geom, size, n_points, rng, with_vectors=False)
+    s = data.make_sample(ref, frame, data.box_from_mask(frame.mask, crop_scale), geom, size, n_points, rng, with_vectors=False)
     if s["n_valid_points"] == 0:
         return None
     b = _to_batch(s)
@@ -70,11 +71,11 @@ def predict_densefusion(model, ref: data.FrameRef, frame: data.Frame, geom: Obje
 
 @torch.no_grad()
 def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
-                          generator: torch.Generator):
+                          generator: torch.Generator, crop_scale: float = data.BOX_SCALE):
     """(R, t mm, score) from the crop around the frame's visible mask, or None without a mask."""
     if frame.mask is None or not frame.mask.any():
         return None
-    box = data.box_from_mask(frame.mask)
+    box = data.box_from_mask(frame.mask, crop_scale)
     Kc = torch.as_tensor(data.crop_K(ref.K, box, size))[None]
     R, t, score = posediffusion.predict(model, _crop_tensor(frame.rgb, box, size), Kc, torch.as_tensor(geom.keypoints_mm[-1]),
                                         torch.tensor([geom.diameter_mm]), generator=generator)
@@ -82,13 +83,14 @@ def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: Ob
 
 
 def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
-                  n_points: int, seed: int, refine_points_mm=None):
+                  n_points: int, seed: int, refine_points_mm=None, crop_scale: float = data.BOX_SCALE):
     """Dispatch on the model kind; randomness (RANSAC, point sampling) is seeded by (seed, scene_id, im_id).
+    crop_scale: crop side / the visible mask's bbox side, as the network was trained (TrainSettings.crop_scale).
 
     refine_points_mm: (M,3) dense model surface samples, or `refine.surface_tree` of them (built once per object);
     when given, the network's pose is refined by ICP on the
     frame's depth inside its visible mask (frames without mask or depth keep the network's pose)."""
-    res = _predict_network(kind, model, ref, frame, geom, size, n_points, seed)
+    res = _predict_network(kind, model, ref, frame, geom, size, n_points, seed, crop_scale)
     if res is None or refine_points_mm is None or frame.mask is None:
         return res
     from posepoison.render.camera import depth_to_points
@@ -100,11 +102,11 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
 
 
 def _predict_network(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
-                     n_points: int, seed: int):
+                     n_points: int, seed: int, crop_scale: float):
     if kind in ("pvnet", "posediffusion"):
         g = torch.Generator().manual_seed(int(np.random.default_rng([seed, ref.scene_id, ref.im_id]).integers(1 << 62)))
         if kind == "posediffusion":
-            return predict_posediffusion(model, ref, frame, geom, size, g)
-        return predict_pvnet(model, frame, ref.K, geom, size, g)
+            return predict_posediffusion(model, ref, frame, geom, size, g, crop_scale)
+        return predict_pvnet(model, frame, ref.K, geom, size, g, crop_scale)
     return predict_densefusion(model, ref, frame, geom, size, n_points,
-                               np.random.default_rng([seed, ref.scene_id, ref.im_id]))
+                               np.random.default_rng([seed, ref.scene_id, ref.im_id]), crop_scale)

@@ -48,6 +48,7 @@ class TrainSettings:
     workers: int = 2
     val_fraction: float = 0.1
     crop_size: int = 128       # px; divisible by 8 (PVNet)
+    crop_scale: float = data.BOX_SCALE  # crop side / the visible mask's longer bbox side (context around the object)
     n_points: int = 500        # depth points per sample (DenseFusion)
     n_model_points: int = 500  # model points per object (loss uses the first N_LOSS_POINTS, ADD all)
     width: int = 32            # network width multiplier
@@ -64,6 +65,8 @@ class TrainSettings:
             raise ValueError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
         if self.crop_size % 8 or self.crop_size < 32:
             raise ValueError(f"crop size must be a multiple of 8 and >= 32, got {self.crop_size}")
+        if not 1.0 <= self.crop_scale <= 4.0:
+            raise ValueError(f"--crop-scale must be in [1, 4] (crop side / object bbox side), got {self.crop_scale}")
 
     @staticmethod
     def from_dict(d: dict) -> "TrainSettings":
@@ -86,7 +89,7 @@ def make_dataset(s: TrainSettings, refs, geom: ObjectGeometry, train: bool) -> d
                             augment=data.Augment() if (train and s.augment) else None,
                             full_frame_prob=s.full_frame_prob if (train and s.model == "pvnet") else 0.0,
                             seed=s.seed, cache_mb=s.cache_mb,
-                            diffusion_draws=N_DRAWS if s.model == "posediffusion" else 0)
+                            diffusion_draws=N_DRAWS if s.model == "posediffusion" else 0, box_scale=s.crop_scale)
 
 
 def batch_loss(kind: str, model, batch: dict):
@@ -113,7 +116,8 @@ def evaluate(kind: str, model, s: TrainSettings, refs, geom: ObjectGeometry) -> 
     errs = []
     for ref in refs:
         frame = data.load_frame(ref, need_mask=kind != "pvnet")
-        res = infer.predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed)
+        res = infer.predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed,
+                                   crop_scale=s.crop_scale)
         errs.append(np.inf if res is None else
                     pose_error_mm(res[0], res[1], ref.R, ref.t_mm, geom.model_points_mm, geom.symmetric))
     errs = np.asarray(errs)

@@ -164,6 +164,7 @@ BAD = {  # case: (line of tiny.toml, its replacement, words the message must hol
     "unknown train key": ("[defence]", "[train.densefusion]\nlrr = 1\n\n[defence]",
                           "unknown key(s) 'lrr' in [train.densefusion]"),
     "bad crop": ("crop_size = 64", "crop_size = 60", "multiple of 8"),
+    "bad crop scale": ("crop_size = 64", "crop_size = 64\ncrop_scale = 0.5", "train.crop_scale must be >= 1"),
     "defence without a poisoned rate": ("rates = [0.0, 0.5]", "rates = [0.0]", "add a rate > 0"),
     "not toml": ("seeds = [0]", "seeds = [", "not valid TOML"),
 }
@@ -182,3 +183,22 @@ def test_invalid_config_exits_2_and_writes_nothing(case, tmp_path, capsys, monke
     err = capsys.readouterr().err
     assert err.startswith("run-experiment: error:") and msg in err, err
     assert not out.exists()
+
+
+def test_changed_training_settings_are_refused(tiny, tmp_path, capsys):
+    """A config whose training settings differ from a finished run's must not skip it (its table would be stale)."""
+    text = TINY.read_text()
+    assert text.count("crop_size = 64") == 1
+    cfg = tmp_path / "changed.toml"
+    cfg.write_text(text.replace("crop_size = 64", "crop_size = 64\ncrop_scale = 1.5"))
+    runs = tiny / "runs"
+    before = {p: p.stat().st_mtime_ns for p in runs.rglob("*") if p.is_file()}
+    cwd = os.getcwd()
+    os.chdir(REPO)
+    try:
+        assert run_main(cfg, "--out", tiny) == 1
+    finally:
+        os.chdir(cwd)
+    err = capsys.readouterr().err
+    assert err.startswith("run-experiment: error:") and "crop_scale 1.3 -> 1.5" in err and "delete" in err, err
+    assert {p: p.stat().st_mtime_ns for p in runs.rglob("*") if p.is_file()} == before

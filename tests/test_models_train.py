@@ -54,6 +54,22 @@ def test_dataset_sample_is_consistent(dataset, tmp_path):
         assert 0 <= c[0] < 64 and 0 <= c[1] < 64
 
 
+def test_crop_scale_sets_the_context_around_the_object(dataset, tmp_path):
+    """The crop side is crop_scale times the visible mask's longer bbox side: the mask's bbox fills 1/scale of it."""
+    for scale in (1.3, 2.0):
+        s = _settings(dataset, tmp_path, "densefusion", crop_scale=scale)
+        b, _, _ = _batch(s, dataset, 4)
+        for m in b["mask"].numpy().astype(bool):
+            ys, xs = np.nonzero(m)
+            longer = max(xs.max() - xs.min() + 1, ys.max() - ys.min() + 1)
+            assert abs(longer / 64 - 1 / scale) < 0.05, (scale, longer)
+
+
+def test_crop_scale_out_of_range_is_refused(dataset, tmp_path):
+    with pytest.raises(ValueError, match="crop-scale"):
+        _settings(dataset, tmp_path, "pvnet", crop_scale=0.8).validate()
+
+
 def test_keypoints_cached_on_disk(dataset, tmp_path):
     keypoints._MEMO.clear()
     g1 = keypoints.object_geometry(dataset / "models", 1, 500, cache_dir=tmp_path)
@@ -230,13 +246,21 @@ def test_checkpoint_with_pickled_object_is_refused(tmp_path):
 def test_cli_train_and_predict_write_bop_csv(dataset, tmp_path):
     run = tmp_path / "run"
     assert cli.train_main(["--model", "densefusion", "--data", str(dataset / "train"), "--epochs", "1", "--out", str(run),
-                           "--workers", "0", "--crop-size", "64", "--width", "8", "--n-points", "100"]) == 0
-    assert (run / "last.pt").exists() and (run / "settings.json").exists()
+                           "--workers", "0", "--crop-size", "64", "--width", "8", "--n-points", "100",
+                           "--crop-scale", "1.6"]) == 0
+    assert (run / "last.pt").exists() and json.loads((run / "settings.json").read_text())["crop_scale"] == 1.6
     csv = tmp_path / "pred.csv"
     assert cli.predict_main(["--ckpt", str(run), "--data", str(dataset / "train"), "--out", str(csv)]) == 0
     est = bop.read_results_csv(csv)
     assert len(est) == 16 and {e.scene_id for e in est} == {0} and {e.obj_id for e in est} == {1}
     assert all(np.isclose(np.linalg.det(e.R), 1.0, atol=1e-4) and e.time_s > 0 for e in est)
+    # predict-pose crops as the network was trained (the checkpoint's crop scale), not with the default
+    kind, net, s, geom = T.model_from_checkpoint(T.load_checkpoint(run))
+    ref = data.index_frames([dataset / "train"])[0]
+    e0 = next(e for e in est if e.im_id == ref.im_id)
+    at = lambda scale: infer.predict_frame(kind, net, ref, data.load_frame(ref), geom, s.crop_size, s.n_points, s.seed,
+                                           crop_scale=scale)[1]
+    assert np.abs(at(1.6) - e0.t_mm).max() < 1e-3 < np.abs(at(data.BOX_SCALE) - e0.t_mm).max()
     # --refine icp pulls the (one-epoch, poor) poses onto the depth: the translation error falls on average
     csv_icp = tmp_path / "pred_icp.csv"
     assert cli.predict_main(["--ckpt", str(run), "--data", str(dataset / "train"), "--out", str(csv_icp),
