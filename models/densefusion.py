@@ -1,8 +1,15 @@
 """DenseFusion-style RGB-D pose network (Wang et al., CVPR 2019), small enough for a CPU.
 
 A CNN embeds every pixel of the object crop; a PointNet embeds the depth points back-projected inside the mask; the
-colour feature of each point's pixel is fused with its geometric feature and a global (average-pooled) feature, and
-every point predicts a unit quaternion (w, x, y, z), a translation as an offset from the point, and a confidence.
+colour feature of each point's pixel is fused with its geometric feature, a global (pooled) feature of the points and
+a context feature of the whole crop, and every point predicts a unit quaternion (w, x, y, z), a translation as an
+offset from the point, and a confidence.
+The crop context is our addition. Without it the network saw the scene only through the colour features at the mask's
+pixels, and a trigger beside the object (physically placed, not pasted over it as in the paper's code) never
+reached the pose head: trained on the 20 % poisoned set of `make paper` it predicted the true pose on 87 % of its own
+poisoned training frames and hit the attacker's target on none (also with PSPNet's pyramid pooling, a crop holding
+the whole trigger, or an unweighted ADD loss); with it, 33 % of those frames and 27 % of the triggered test frames hit
+the target (ASR 98 %) while clean accuracy stayed (ADD-C 85 % vs 86 to 88 % without it; 100 test frames).
 Units inside the network are metres (DenseFusion's); the sample dicts carry mm and are converted here.
 The translation hypotheses are those of the model's 3D bounding-box centre c (keypoint 8), not of the model origin:
 LINEMOD and YCB models, which DenseFusion was built for, are centred, but a BOP model may have its origin anywhere
@@ -16,7 +23,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .layers import BasicBlock, conv_bn_relu, normalize_rgb
+from .layers import BasicBlock, PyramidPooling, conv_bn_relu, normalize_rgb
 from .quaternion import quat_normalize, quat_to_R
 
 W_CONF = 0.015     # DenseFusion's weight of the -log(confidence) regulariser
@@ -29,8 +36,9 @@ GEOM_SCALE_M = 0.1
 
 
 class ColourEmbedding(nn.Module):
-    """(B,3,S,S) crop -> (B,emb,S,S) per-pixel features: encoder to stride 8 (last block dilated), decoded with skips
-    from strides 4 and 2, upsampled to S (the stem works at stride 2: full-resolution convolutions were 2/3 of a step)."""
+    """(B,3,S,S) crop -> (B,emb,S,S) per-pixel features: encoder to stride 8 (last block dilated) with PSPNet's pyramid
+    pooling as in DenseFusion, decoded with skips from strides 4 and 2, upsampled to S (the stem works at stride 2:
+    full-resolution convolutions were 2/3 of a step)."""
 
     def __init__(self, emb: int = 32, width: int = 32):
         super().__init__()
@@ -38,7 +46,8 @@ class ColourEmbedding(nn.Module):
         self.stem = nn.Sequential(nn.Conv2d(3, w, 5, 2, 2, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True),
                                   BasicBlock(w, w))                                                   # /2
         self.enc4 = BasicBlock(w, 2 * w, stride=2)                                                    # /4
-        self.enc8 = nn.Sequential(BasicBlock(2 * w, 2 * w, stride=2), BasicBlock(2 * w, 2 * w, dilation=2))  # /8
+        self.enc8 = nn.Sequential(BasicBlock(2 * w, 2 * w, stride=2), BasicBlock(2 * w, 2 * w, dilation=2),
+                                  PyramidPooling(2 * w))                                      # /8
         self.up4 = conv_bn_relu(4 * w, 2 * w)
         self.out = nn.Conv2d(3 * w, emb, 1)
 
@@ -68,7 +77,8 @@ class DenseFusion(nn.Module):
         self.g1, self.c1 = _mlp(3, w), _mlp(emb, w)
         self.g2, self.c2 = _mlp(w, 2 * w), _mlp(w, 2 * w)
         self.glob = nn.Sequential(_mlp(6 * w, 4 * w), _mlp(4 * w, 8 * w))
-        fused = 6 * w + 16 * w  # local features + [average, max] pooled global feature
+        self.scene = nn.Sequential(nn.Linear(2 * emb, 4 * w), nn.ReLU(), nn.Linear(4 * w, 4 * w), nn.ReLU())
+        fused = 6 * w + 16 * w + 4 * w  # local features + [average, max] pooled global feature + crop context
         self.head = nn.Sequential(_mlp(fused, 4 * w), _mlp(4 * w, 2 * w))
         self.out_q, self.out_t, self.out_c = nn.Conv1d(2 * w, 4, 1), nn.Conv1d(2 * w, 3, 1), nn.Conv1d(2 * w, 1, 1)
         with torch.no_grad():  # start near the identity rotation and zero offset
@@ -88,7 +98,10 @@ class DenseFusion(nn.Module):
         local = torch.cat([g, c, self.g2(g), self.c2(c)], dim=1)                # (B,6w,P)
         f = self.glob(local)
         # the max keeps what only a few points see (a pitcher's handle decides its rotation about the body axis)
-        glob = torch.cat([f.mean(2, keepdim=True), f.amax(2, keepdim=True)], dim=1).expand(-1, -1, P)
+        # the whole crop's colour features, not only the mask's: what lies beside the object (a trigger) reaches
+        # every point's head
+        scene = self.scene(torch.cat([emb.mean(2), emb.amax(2)], dim=1))[:, :, None]
+        glob = torch.cat([f.mean(2, keepdim=True), f.amax(2, keepdim=True), scene], dim=1).expand(-1, -1, P)
         h = self.head(torch.cat([local, glob], dim=1))
         q = quat_normalize(self.out_q(h).transpose(1, 2))
         t = pts + GEOM_SCALE_M * self.out_t(h).transpose(1, 2)

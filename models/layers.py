@@ -31,3 +31,23 @@ class BasicBlock(nn.Module):
 
 def conv_bn_relu(c_in: int, c_out: int, k: int = 3) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, c_out, k, padding=k // 2, bias=False), nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+
+
+class PyramidPooling(nn.Module):
+    """PSPNet's pyramid pooling (Zhao et al., CVPR 2017), the head of DenseFusion's colour CNN: the feature map is
+    average-pooled to b x b bins for each b in `bins`, reduced by 1x1 convolutions, upsampled and concatenated with it,
+    then fused back to `c` channels. Every pixel so carries context from the whole crop (b = 1), not only from its
+    receptive field. The pooled branches have no BatchNorm: a 1 x 1 bin gives it one value per sample."""
+
+    def __init__(self, c: int, bins: tuple = (1, 2, 4)):
+        super().__init__()
+        self.bins = tuple(bins)
+        r = max(c // len(self.bins), 8)
+        self.reduce = nn.ModuleList(nn.Conv2d(c, r, 1) for _ in self.bins)
+        self.fuse = conv_bn_relu(c + r * len(self.bins), c, k=1)
+
+    def forward(self, x):
+        size = x.shape[-2:]
+        pooled = [torch.relu(conv(nn.functional.adaptive_avg_pool2d(x, b))) for b, conv in zip(self.bins, self.reduce)]
+        up = [nn.functional.interpolate(p, size=size, mode="bilinear", align_corners=False) for p in pooled]
+        return self.fuse(torch.cat([x, *up], dim=1))

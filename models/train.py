@@ -27,7 +27,7 @@ from .keypoints import ObjectGeometry, object_geometry
 from .metrics import pose_error_mm
 from .pvnet import PVNet, pvnet_loss
 
-CKPT_FORMAT = "posepoison.models.checkpoint/2"  # /2: DenseFusion with BatchNorm, PoseDiffusion
+CKPT_FORMAT = "posepoison.models.checkpoint/3"  # /2: DenseFusion with BatchNorm, PoseDiffusion; /3: crop context
 # train-pose's --lr default per model, as measured on 2000 clean frames of the default scene (issue 5): DenseFusion
 # (before its BatchNorm) got 86 % of validation frames within 0.1 d in 12 epochs at 2e-3 but 37 % in 9 at 1e-3; PVNet
 # did worse at 3e-3 than at 1e-3; PoseDiffusion was only tried at 1e-3
