@@ -85,14 +85,19 @@ def test_rerun_skips_everything(tiny):
     assert len(steps) == 26 and "0 steps run, 26 skipped" in new[-1]
 
 
-def rerun_tiny(tiny):
-    """Run the tiny config into `tiny` (again, when it exists), from the repository root as the config expects."""
+def run_in_repo(cfg, out) -> int:
+    """run-experiment CONFIG --out OUT from the repository root, where the configs' scene paths are relative to."""
     cwd = os.getcwd()
     os.chdir(REPO)
     try:
-        assert run_main(TINY, "--out", tiny) == 0
+        return run_main(cfg, "--out", out)
     finally:
         os.chdir(cwd)
+
+
+def rerun_tiny(tiny):
+    """Run the tiny config into `tiny` (again, when it exists)."""
+    assert run_in_repo(TINY, tiny) == 0
 
 
 def test_resume_redoes_only_what_is_missing(tiny, tmp_path):
@@ -193,12 +198,7 @@ def test_changed_training_settings_are_refused(tiny, tmp_path, capsys):
     cfg.write_text(text.replace("crop_size = 64", "crop_size = 64\ncrop_scale = 1.5"))
     runs = tiny / "runs"
     before = {p: p.stat().st_mtime_ns for p in runs.rglob("*") if p.is_file()}
-    cwd = os.getcwd()
-    os.chdir(REPO)
-    try:
-        assert run_main(cfg, "--out", tiny) == 1
-    finally:
-        os.chdir(cwd)
+    assert run_in_repo(cfg, tiny) == 1
     err = capsys.readouterr().err
     assert err.startswith("run-experiment: error:") and "crop_scale 1.3 -> 1.5" in err and "delete" in err, err
     assert {p: p.stat().st_mtime_ns for p in runs.rglob("*") if p.is_file()} == before
