@@ -557,8 +557,23 @@ def init_finetune(source_run: Path, s) -> None:
     Path(s.out).mkdir(parents=True, exist_ok=True)
     save_checkpoint(Path(s.out) / "last.pt", s, model, opt, 0, 0, geometry_from_dict(ck["geometry"]), [])
     from posepoison.render import bop
+    from posepoison.render.pipeline import file_sha256
     bop.write_json_atomic(Path(s.out) / "init_from.json", {"checkpoint": str(source_run / "last.pt"),
-                                                           "epoch": int(ck["epoch"])})
+                                                           "epoch": int(ck["epoch"]),
+                                                           "sha256": file_sha256(source_run / "last.pt")})
+
+
+def check_finetune_source(run: Path, source_run: Path) -> None:
+    """Refuse to keep a fine-tuned run whose source model has been trained again since (its defence rows would
+    describe the old model)."""
+    from posepoison.render.pipeline import file_sha256
+    rec = run / "init_from.json"
+    if not rec.exists():
+        return
+    old = json.loads(rec.read_text()).get("sha256")
+    if old is not None and old != file_sha256(source_run / "last.pt"):
+        raise RuntimeError(f"{run} was fine-tuned from an earlier {source_run}/last.pt; delete {run} to fine-tune "
+                           "the current model")
 
 
 # ----------------------------------------------------------------------------------------- prediction and evaluation
@@ -667,6 +682,8 @@ def run_defence(cfg: Config, sc: SceneCfg, seed: int, P: dict, log: Log) -> None
                 s = train_settings(m, replace(t, epochs=d.epochs, lr=d.lr), [P["clean"](n) / "train"], run, seed)
                 if _checkpoint_epoch(run) < 0:
                     init_finetune(src, s)
+                else:
+                    check_finetune_source(run, src)
                 train_run(s, t.threads, log, key)
                 predict_and_eval(run, P["test"], t.threads, log, key)
 

@@ -202,3 +202,20 @@ def test_changed_training_settings_are_refused(tiny, tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("run-experiment: error:") and "crop_scale 1.3 -> 1.5" in err and "delete" in err, err
     assert {p: p.stat().st_mtime_ns for p in runs.rglob("*") if p.is_file()} == before
+
+
+def test_finetune_of_a_retrained_model_is_refused(tiny, capsys):
+    """A defence run made from an earlier version of its source model must not be kept as if it were current."""
+    import torch
+    ck_path = tiny / "runs/ycb_banana/seed0/densefusion/rate0.5/last.pt"
+    original = ck_path.read_bytes()
+    ck = torch.load(ck_path, weights_only=True)
+    k = next(k for k, v in ck["model"].items() if v.is_floating_point())
+    ck["model"][k] = ck["model"][k] + 1e-3  # what training it again would do
+    torch.save(ck, ck_path)
+    try:
+        assert run_in_repo(TINY, tiny) == 1
+    finally:
+        ck_path.write_bytes(original)
+    err = capsys.readouterr().err
+    assert "defence/n2 was fine-tuned from an earlier" in err and "delete" in err, err
