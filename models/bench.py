@@ -63,7 +63,7 @@ def bench_model(kind: str, data_dirs, batch_size: int, steps: int, workers: int,
                 model(b["rgb"]) if kind != "densefusion" else model(b["rgb"], b["points_mm"], b["choose"])
             t_fwd = time.perf_counter() - t0
         refs = tr[:min(len(tr), 2 * batch_size)]
-        frames = [data.load_frame(r, need_mask=kind != "pvnet") for r in refs]
+        frames = [data.load_frame(r, need_mask=infer.uses_oracle_mask(kind)) for r in refs]
         t0 = time.perf_counter()
         for r, f in zip(refs, frames):
             infer.predict_frame(kind, model, r, f, geom, crop, s.n_points, 0)

@@ -68,7 +68,7 @@ def train_main(argv=None):
 
 def predict_main(argv=None):
     from . import data
-    from .infer import predict_frame
+    from .infer import predict_frame, uses_oracle_mask
     from .train import load_checkpoint, model_from_checkpoint
     p = _Parser(prog="predict-pose", description="Predict target poses for every frame and write a BOP results CSV.")
     p.add_argument("--ckpt", required=True, help="run folder (uses last.pt) or checkpoint file")
@@ -97,8 +97,8 @@ def predict_main(argv=None):
             dense = surface_tree(object_geometry(bop.find_models_dir(refs[0].scene_dir), geom.obj_id, 5000).model_points_mm)
         except (ValueError, FileNotFoundError, KeyError) as e:
             _fail(p.prog, f"--refine icp needs the object's model in the dataset's models/: {e}")
-    need_mask = kind != "pvnet" or dense is not None
-    if kind != "pvnet":
+    need_mask = uses_oracle_mask(kind) or dense is not None
+    if uses_oracle_mask(kind):
         print(f"predict-pose: {kind} uses the frames' mask_visib of gt index 0 as its "
               f"{'segmentation' if kind == 'densefusion' else 'detection box'} (oracle)", file=sys.stderr)
     est, n_fail = [], 0
@@ -107,7 +107,7 @@ def predict_main(argv=None):
         try:
             frame = data.load_frame(ref, need_mask=need_mask)
         except FileNotFoundError as e:
-            _fail(p.prog, f"{e} ({kind if kind != 'pvnet' else '--refine icp'} needs masks)")
+            _fail(p.prog, f"{e} ({kind if uses_oracle_mask(kind) else '--refine icp'} needs masks)")
         res = predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed, refine_points_mm=dense,
                             crop_scale=s.crop_scale)
         dt = time.perf_counter() - t0

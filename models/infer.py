@@ -26,6 +26,12 @@ from .refine import icp_refine
 N_ICP_POINTS = 2000  # observed depth points used by the ICP refinement
 
 
+def uses_oracle_mask(kind: str) -> bool:
+    """Whether the model kind needs the frames' mask_visib: DenseFusion as its segmentation, PoseDiffusion for its
+    box; PVNet segments the object itself."""
+    return kind != "pvnet"
+
+
 def _crop_tensor(rgb: np.ndarray, box, size: int) -> torch.Tensor:
     """(1,3,size,size) uint8 tensor of the `box` crop of an (H,W,3) image."""
     return torch.from_numpy(np.ascontiguousarray(data.crop_image(rgb, box, size).transpose(2, 0, 1)))[None]

@@ -115,7 +115,7 @@ def evaluate(kind: str, model, s: TrainSettings, refs, geom: ObjectGeometry) -> 
     model.eval()
     errs = []
     for ref in refs:
-        frame = data.load_frame(ref, need_mask=kind != "pvnet")
+        frame = data.load_frame(ref, need_mask=infer.uses_oracle_mask(kind))
         res = infer.predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed,
                                    crop_scale=s.crop_scale)
         errs.append(np.inf if res is None else
