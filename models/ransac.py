@@ -29,6 +29,22 @@ def refit_lines(p, d, w):
     return torch.linalg.solve(A, b)[..., 0]
 
 
+def agreeing(hyp, coords, dirs, cos_thresh: float):
+    """(K,H,N) bool: pixel n's direction dirs[k,n] points to hypothesis hyp[k,h] within cos_thresh.
+
+    hyp (K,H,2), coords (N,2), dirs (K,N,2) unit vectors. Written as cos > c <=> dot > 0 and dot^2 > c^2 |h - p|^2
+    on (K,H,N) float32 planes: the (K,H,N,2) float64 differences it replaces cost 80 % of PVNet's inference time."""
+    h = (hyp - coords.mean(0)).to(torch.float32)          # centred so that float32 keeps sub-pixel precision
+    p = (coords - coords.mean(0)).to(torch.float32)
+    d = dirs.to(torch.float32)
+    hx, hy = h[..., 0, None], h[..., 1, None]               # (K,H,1)
+    px, py = p[:, 0], p[:, 1]                               # (N,)
+    dx, dy = d[:, None, :, 0], d[:, None, :, 1]             # (K,1,N)
+    dot = hx * dx + hy * dy - (px * dx + py * dy)
+    dist2 = (hx - px) ** 2 + (hy - py) ** 2
+    return (dot > 0) & (dot * dot > (cos_thresh * cos_thresh) * dist2)
+
+
 def ransac_vote(coords: torch.Tensor, dirs: torch.Tensor, n_hyp: int = 128, cos_thresh: float = 0.99,
                 generator: torch.Generator | None = None, max_pixels: int = 4000):
     """2D keypoints from a vector field.
@@ -50,13 +66,10 @@ def ransac_vote(coords: torch.Tensor, dirs: torch.Tensor, n_hyp: int = 128, cos_
     j = (i + torch.randint(1, N, (K, n_hyp), generator=generator)) % N   # j != i
     kk = torch.arange(K)[:, None]
     hyp, ok = intersect_lines(coords[i], dirs[kk, i], coords[j], dirs[kk, j])       # (K,H,2)
-    to_h = hyp[:, :, None, :] - coords_c[None, None]                               # (K,H,M,2)
-    cos = (to_h * dirs_c[:, None]).sum(-1) / to_h.norm(dim=-1).clamp_min(1e-9)
-    count = (cos > cos_thresh).sum(-1).masked_fill(~ok, -1)                       # (K,H)
+    count = agreeing(hyp, coords_c, dirs_c, cos_thresh).sum(-1).masked_fill(~ok, -1)  # (K,H)
     best = count.argmax(dim=1)
     h_best = hyp[torch.arange(K), best]                                           # (K,2)
-    to_b = h_best[:, None, :] - coords[None]                                      # (K,N,2)
-    inl = ((to_b * dirs).sum(-1) / to_b.norm(dim=-1).clamp_min(1e-9) > cos_thresh).to(torch.float64)
+    inl = agreeing(h_best[:, None], coords, dirs, cos_thresh)[:, 0].to(torch.float64)  # (K,N)
     kp = refit_lines(coords, dirs, inl)
     bad = inl.sum(1) < 2
     kp = torch.where(bad[:, None], h_best, kp)
