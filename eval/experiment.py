@@ -85,6 +85,8 @@ class TrainCfg:
     lr: float = 1e-3
     crop_size: int = 128
     crop_scale: float | None = None    # crop side / object bbox side; None: train-pose's default
+    precision: str | None = None       # "fp32", "bf16" or "auto"; None: train-pose's default ("auto")
+    refine_iters: int | None = None    # DenseFusion's learnt refiner; None: train-pose's default (2)
     width: int = 32
     n_points: int = 500
     val_fraction: float = 0.1
@@ -201,6 +203,12 @@ def _validate_train(t: TrainCfg, where: str) -> TrainCfg:
         raise ConfigError(f"{where}.crop_size must be a multiple of 8, got {t.crop_size}")
     if t.crop_scale is not None:
         t.crop_scale = _num(t.crop_scale, f"{where}.crop_scale", float, 1, 4)
+    if t.refine_iters is not None:
+        t.refine_iters = _num(t.refine_iters, f"{where}.refine_iters", int, 0, 8)
+    if t.precision is not None:
+        from posepoison.models.train import PRECISIONS
+        if t.precision not in PRECISIONS:
+            raise ConfigError(f"{where}.precision must be one of {', '.join(map(repr, PRECISIONS))}, got {t.precision!r}")
     t.lr = _num(t.lr, f"{where}.lr", float, 0, lo_open=True)
     t.val_fraction = _num(t.val_fraction, f"{where}.val_fraction", float, 0)
     if t.val_fraction >= 1:
@@ -510,7 +518,7 @@ def check_run_settings(run: Path, s) -> None:
         old = asdict(TrainSettings.from_dict(load_checkpoint(run / "last.pt")["settings"]))
     except ValueError as e:
         raise RuntimeError(f"{e}: delete {run} to train it again") from None
-    new = asdict(s)
+    new = asdict(s.resolved())
     diff = [k for k in new if k not in RESUMABLE_SETTINGS and old.get(k) != new[k]]
     if diff:
         raise RuntimeError(f"{run} was trained with other settings than the config asks: "
@@ -523,7 +531,9 @@ def train_settings(model: str, t: TrainCfg, data: list, out: Path, seed: int):
     return TrainSettings(model=model, data=[str(d) for d in data], out=str(out), epochs=t.epochs,
                          batch_size=t.batch_size, lr=t.lr, seed=seed, workers=t.workers, val_fraction=t.val_fraction,
                          crop_size=t.crop_size, width=t.width, n_points=t.n_points, augment=t.augment,
-                         **({} if t.crop_scale is None else {"crop_scale": t.crop_scale}))
+                         **({} if t.crop_scale is None else {"crop_scale": t.crop_scale}),
+                         **({} if t.precision is None else {"precision": t.precision}),
+                         refine_iters=(2 if t.refine_iters is None else t.refine_iters) if model == "densefusion" else 0)
 
 
 def train_run(s, threads: int, log: Log, key: str) -> None:

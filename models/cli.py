@@ -24,7 +24,7 @@ def _fail(prog: str, msg: str):
 
 
 def train_main(argv=None):
-    from .train import DEFAULT_LR, MODELS, TrainSettings, train
+    from .train import DEFAULT_LR, MODELS, PRECISIONS, TrainSettings, train
     p = _Parser(prog="train-pose", description="Train a PVNet- or DenseFusion-style pose network on BOP scene folders.")
     p.add_argument("--model", required=True, choices=MODELS)
     p.add_argument("--data", required=True, nargs="+", help="dataset split folders or scene folders (scene_gt.json)")
@@ -43,6 +43,11 @@ def train_main(argv=None):
     p.add_argument("--width", type=int, default=32, help="network width multiplier")
     p.add_argument("--n-points", type=int, default=500)
     p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--refine-iters", type=int, default=2,
+                   help="densefusion: iterations of the learnt pose refiner, trained with the network (0: none)")
+    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+                   help="training arithmetic: bf16 autocast (about 2x faster where the CPU has native bfloat16), "
+                        "fp32, or auto (bf16 where native); recorded in settings.json")
     p.add_argument("--resume", action="store_true", help="continue RUN/last.pt (settings come from the checkpoint)")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
     a = p.parse_args(argv)
@@ -57,7 +62,8 @@ def train_main(argv=None):
                       lr=DEFAULT_LR[a.model] if a.lr is None else a.lr, seed=a.seed, workers=a.workers,
                       val_fraction=a.val_fraction, crop_size=a.crop_size,
                       **({} if a.crop_scale is None else {"crop_scale": a.crop_scale}),
-                      width=a.width, n_points=a.n_points, augment=not a.no_augment)
+                      width=a.width, n_points=a.n_points, augment=not a.no_augment, precision=a.precision,
+                      refine_iters=a.refine_iters if a.model == "densefusion" else 0)
     try:
         s.validate()
         train(s, resume=a.resume)

@@ -16,6 +16,9 @@ LINEMOD and YCB models, which DenseFusion was built for, are centred, but a BOP 
 (the pitcher stand-in's is on its base, 120 mm from the centre), and then the origin's offset from each depth point
 depends on the rotation, so every rotation error also became a translation error of the same size. The pose of the
 origin is recovered exactly as t = t_c - R c (`per_point_add_m`, `best_pose`).
+The optional iterative refiner (`PoseRefiner`, DenseFusion's PoseRefineNet) moves the depth points into the frame
+of the current estimate, embeds them with their (detached) colour features and predicts a residual pose, applied
+`refine_iters` times after the most confident hypothesis.
 """
 from __future__ import annotations
 
@@ -24,7 +27,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .layers import BasicBlock, PyramidPooling, conv_bn_relu, normalize_rgb
-from .quaternion import quat_normalize, quat_to_R
+from .quaternion import quat_mul, quat_normalize, quat_to_R
 
 W_CONF = 0.015     # DenseFusion's weight of the -log(confidence) regulariser
 N_SYM_POINTS = 64  # model points used by the (quadratic) ADD-S term for symmetric objects
@@ -70,9 +73,11 @@ def _mlp(c_in: int, c_out: int) -> nn.Sequential:
 class DenseFusion(nn.Module):
     """Per-point pose hypotheses from an RGB crop and depth points; see `forward`."""
 
-    def __init__(self, emb: int = 32, width: int = 64):
+    def __init__(self, emb: int = 32, width: int = 64, refine_iters: int = 0):
         super().__init__()
         w = width
+        self.refine_iters = refine_iters
+        self.refiner = PoseRefiner(emb, w) if refine_iters > 0 else None
         self.cnn = ColourEmbedding(emb, max(w // 2, 8))
         self.g1, self.c1 = _mlp(3, w), _mlp(emb, w)
         self.g2, self.c2 = _mlp(w, 2 * w), _mlp(w, 2 * w)
@@ -84,10 +89,11 @@ class DenseFusion(nn.Module):
         with torch.no_grad():  # start near the identity rotation and zero offset
             self.out_q.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
 
-    def forward(self, rgb, points_mm, choose):
+    def forward(self, rgb, points_mm, choose, with_features: bool = False):
         """rgb (B,3,S,S); points_mm (B,P,3) camera-frame depth points; choose (B,P) flat crop-pixel index of each.
 
-        Returns q (B,P,4) unit (w,x,y,z), t_m (B,P,3) translation in metres (point + offset), conf (B,P) in (0,1)."""
+        Returns q (B,P,4) unit (w,x,y,z), t_m (B,P,3) translation in metres (point + offset), conf (B,P) in (0,1);
+        with_features: also the (B,E,P) colour features of the points (the refiner's input)."""
         B, P, _ = points_mm.shape
         pts = points_mm.to(torch.float32) * 1e-3
         emb = self.cnn(rgb).flatten(2)                                          # (B,E,S*S)
@@ -106,7 +112,48 @@ class DenseFusion(nn.Module):
         q = quat_normalize(self.out_q(h).transpose(1, 2))
         t = pts + GEOM_SCALE_M * self.out_t(h).transpose(1, 2)
         conf = torch.sigmoid(self.out_c(h))[:, 0]
-        return q, t, conf
+        return (q, t, conf, ce) if with_features else (q, t, conf)
+
+    def refine(self, points_mm, ce, q, t_m):
+        """Apply the refiner `refine_iters` times to poses (B,4) quaternion, (B,3) centre translation in metres.
+
+        Returns the list of refined (q, t_m) after each iteration (the last is the estimate)."""
+        pts = points_mm.to(torch.float32) * 1e-3
+        out = []
+        for _ in range(self.refine_iters):
+            q, t_m = self.refiner(pts, ce.detach(), q.detach(), t_m.detach())
+            out.append((q, t_m))
+        return out
+
+
+class PoseRefiner(nn.Module):
+    """DenseFusion's iterative refiner: the depth points in the frame of the current estimate (its inverse applied,
+    so that what is left is the estimate's error) and their colour features -> a residual rotation and translation,
+    composed onto the estimate. Its input is detached from the estimator, as in DenseFusion."""
+
+    def __init__(self, emb: int = 32, width: int = 64):
+        super().__init__()
+        w = width
+        self.g1, self.c1 = _mlp(3, w), _mlp(emb, w)
+        self.g2, self.c2 = _mlp(w, 2 * w), _mlp(w, 2 * w)
+        self.glob = nn.Sequential(_mlp(6 * w, 4 * w), _mlp(4 * w, 8 * w))
+        self.head = nn.Sequential(nn.Linear(16 * w, 4 * w), nn.ReLU(), nn.Linear(4 * w, 2 * w), nn.ReLU())
+        self.out_q, self.out_t = nn.Linear(2 * w, 4), nn.Linear(2 * w, 3)
+        with torch.no_grad():  # start at the identity correction
+            self.out_q.weight.zero_(); self.out_q.bias.copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+            self.out_t.weight.zero_(); self.out_t.bias.zero_()
+
+    def forward(self, pts_m, ce, q, t_m):
+        """pts_m (B,P,3) camera points in metres, ce (B,E,P), pose q (B,4), t_m (B,3) -> refined (q (B,4), t_m (B,3))."""
+        R = quat_to_R(q)                                                         # (B,3,3)
+        local_pts = torch.matmul(pts_m - t_m[:, None], R) / GEOM_SCALE_M       # R^T (p - t): object frame, O(1)
+        g = self.g1(local_pts.transpose(1, 2))
+        c = self.c1(ce)
+        f = self.glob(torch.cat([g, c, self.g2(g), self.c2(c)], dim=1))
+        h = self.head(torch.cat([f.mean(2), f.amax(2)], dim=1))
+        dq = quat_normalize(self.out_q(h))
+        dt = GEOM_SCALE_M * self.out_t(h)                                        # object frame, metres
+        return quat_normalize(quat_mul(q, dq)), t_m + (R @ dt[:, :, None])[:, :, 0]
 
 
 def per_point_add_m(q, t_m, model_points_mm, R_gt, t_gt_mm, symmetric, centre_mm=None):
@@ -139,12 +186,43 @@ def densefusion_loss(q, t_m, conf, batch, n_model_points: int = N_LOSS_POINTS):
     return loss, dis.detach().mean()
 
 
+def refine_loss(refined, batch, n_model_points: int = N_LOSS_POINTS):
+    """Sum over the refiner's iterations of the mean ADD(-S) (m) of its pose, and the last iteration's mean ADD (m).
+
+    refined: `DenseFusion.refine`'s list of (q (B,4), t_m (B,3) of the bbox centre)."""
+    mp = batch["model_points_mm"][:, :n_model_points]
+    adds = [per_point_add_m(q[:, None].float(), t[:, None].float(), mp, batch["R"], batch["t_mm"], batch["symmetric"],
+                            batch["keypoints_mm"][:, -1])[:, 0] for q, t in refined]
+    return sum(a.mean() for a in adds), adds[-1].detach().mean()
+
+
+def most_confident(q, t_m, conf):
+    """(q (B,4), t_m (B,3), conf (B,)) of each sample's most confident point hypothesis."""
+    b = torch.arange(q.shape[0])
+    i = conf.argmax(1)
+    return q[b, i], t_m[b, i], conf[b, i]
+
+
+def origin_pose(q, t_m, centre_mm):
+    """(R (B,3,3), t_mm (B,3) of the model origin) from q (B,4) and t_m (B,3) of the model point centre_mm (B,3) or (3,)."""
+    R = quat_to_R(q)
+    c = torch.as_tensor(centre_mm, dtype=R.dtype).expand(q.shape[0], 3)
+    return R, t_m * 1e3 - (R @ c[:, :, None])[:, :, 0]
+
+
 def best_pose(q, t_m, conf, centre_mm):
     """The most confident hypothesis per sample: (R (B,3,3), t_mm (B,3) of the model origin, score (B,)).
 
     centre_mm (B,3) or (3,): the model point whose translation the network predicts (keypoint 8, the bbox centre)."""
-    b = torch.arange(q.shape[0])
-    i = conf.argmax(1)
-    R = quat_to_R(q[b, i])
-    c = torch.as_tensor(centre_mm, dtype=R.dtype).expand(q.shape[0], 3)
-    return R, t_m[b, i] * 1e3 - (R @ c[:, :, None])[:, :, 0], conf[b, i]
+    q1, t1, c1 = most_confident(q, t_m, conf)
+    return (*origin_pose(q1, t1, centre_mm), c1)
+
+
+@torch.no_grad()
+def estimate(model: DenseFusion, rgb, points_mm, choose, centre_mm):
+    """(R (B,3,3), t_mm (B,3), score (B,)): the most confident hypothesis, refined when the model has a refiner."""
+    q, t_m, conf, ce = model(rgb, points_mm, choose, with_features=True)
+    q1, t1, c1 = most_confident(q, t_m, conf)
+    if model.refiner is not None:
+        q1, t1 = model.refine(points_mm, ce, q1, t1)[-1]
+    return (*origin_pose(q1, t1, centre_mm), c1)

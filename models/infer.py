@@ -18,7 +18,7 @@ import torch
 
 from . import data
 from . import posediffusion
-from .densefusion import best_pose
+from .densefusion import estimate
 from .keypoints import ObjectGeometry
 from .pvnet import largest_component, pose_from_keypoints, vote_keypoints
 from .refine import icp_refine
@@ -71,7 +71,7 @@ def predict_densefusion(model, ref: data.FrameRef, frame: data.Frame, geom: Obje
     if s["n_valid_points"] == 0:
         return None
     b = _to_batch(s)
-    R, t, c = best_pose(*model(b["rgb"], b["points_mm"], b["choose"]), b["keypoints_mm"][:, -1])
+    R, t, c = estimate(model, b["rgb"], b["points_mm"], b["choose"], b["keypoints_mm"][:, -1])
     return R[0].double().numpy(), t[0].double().numpy(), float(c[0])
 
 

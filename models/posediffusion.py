@@ -131,7 +131,7 @@ def diffusion_loss(model: PoseDiffusion, batch: dict):
     a = alpha_bar(s)[:, None]
     x_s = a.sqrt() * x0r + (1 - a).sqrt() * eps
     pred = model.denoise(x_s, s, feat.repeat_interleave(D, 0))
-    err = (pred - x0r) ** 2
+    err = (pred.float() - x0r) ** 2
     return err.mean(), {"rot_mse": float(err[:, :6].mean().detach()), "trans_mse": float(err[:, 6:].mean().detach())}
 
 

@@ -13,6 +13,16 @@ def quat_normalize(q: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     return q / q.norm(dim=-1, keepdim=True).clamp_min(eps)
 
 
+def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product a * b of (..., 4) quaternions (w, x, y, z): the rotation quat_to_R(a) @ quat_to_R(b)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                        aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+
+
 def quat_to_R(q: torch.Tensor) -> torch.Tensor:
     """(..., 4) quaternions (w, x, y, z), normalised here, to (..., 3, 3) rotation matrices."""
     w, x, y, z = quat_normalize(q).unbind(-1)

@@ -11,7 +11,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ from torch.utils.data import DataLoader
 from posepoison.render import bop
 
 from . import MODELS, data, infer
-from .densefusion import DenseFusion, densefusion_loss
+from .densefusion import DenseFusion, densefusion_loss, most_confident, refine_loss
 from .posediffusion import N_DRAWS, PoseDiffusion, diffusion_loss
 from .keypoints import ObjectGeometry, object_geometry
 from .metrics import pose_error_mm
@@ -32,6 +32,18 @@ CKPT_FORMAT = "posepoison.models.checkpoint/3"  # /2: DenseFusion with BatchNorm
 # (before its BatchNorm) got 86 % of validation frames within 0.1 d in 12 epochs at 2e-3 but 37 % in 9 at 1e-3; PVNet
 # did worse at 3e-3 than at 1e-3; PoseDiffusion was only tried at 1e-3
 DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3, "posediffusion": 1e-3}
+# "bf16": forward passes under CPU autocast to bfloat16 (losses, optimiser and weights stay fp32) with channels-last
+# convolutions; measured on this machine's AVX512-BF16 cores, PVNet's training step (batch 8, 128 px, 2 threads)
+# takes 0.089 s against 0.173 s in fp32. Without native bf16 the emulation is slower than fp32, hence "auto".
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def resolve_precision(precision: str) -> str:
+    """"auto" -> "bf16" on CPUs with native bfloat16 (AVX512-BF16 or AMX), else "fp32"; others unchanged."""
+    if precision != "auto":
+        return precision
+    native = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    return "bf16" if native else "fp32"
 
 
 @dataclass
@@ -55,6 +67,8 @@ class TrainSettings:
     full_frame_prob: float = 0.25  # PVNet: share of whole-image crops (for its detection pass)
     augment: bool = True
     cache_mb: float = 2048.0
+    refine_iters: int = 2      # DenseFusion: iterations of its learnt refiner (0: none)
+    precision: str = "auto"    # training arithmetic: "fp32", "bf16" (see PRECISIONS), "auto": bf16 where native
 
     def validate(self) -> None:
         if self.model not in MODELS:
@@ -67,21 +81,34 @@ class TrainSettings:
             raise ValueError(f"crop size must be a multiple of 8 and >= 32, got {self.crop_size}")
         if not 1.0 <= self.crop_scale <= 4.0:
             raise ValueError(f"--crop-scale must be in [1, 4] (crop side / object bbox side), got {self.crop_scale}")
+        if not 0 <= self.refine_iters <= 8:
+            raise ValueError(f"--refine-iters must be in [0, 8], got {self.refine_iters}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+
+    def resolved(self) -> "TrainSettings":
+        """These settings with precision "auto" replaced by what this machine trains with (recorded in the run)."""
+        return replace(self, precision=resolve_precision(self.precision))
 
     @staticmethod
     def from_dict(d: dict) -> "TrainSettings":
         names = {f.name for f in fields(TrainSettings)}
-        return TrainSettings(**{k: v for k, v in d.items() if k in names})
+        # runs recorded before these settings existed were trained in fp32, without DenseFusion's refiner
+        return TrainSettings(**{"precision": "fp32", "refine_iters": 0, **{k: v for k, v in d.items() if k in names}})
 
 
 def build_model(s: TrainSettings) -> torch.nn.Module:
-    """The network of `s.model`, initialised from `s.seed`."""
+    """The network of `s.model`, initialised from `s.seed` (channels-last weights for bf16 training)."""
     torch.manual_seed(s.seed)
     if s.model == "pvnet":
-        return PVNet(width=s.width)
-    if s.model == "posediffusion":
-        return PoseDiffusion(width=s.width)
-    return DenseFusion(emb=s.width, width=2 * s.width)
+        model = PVNet(width=s.width)
+    elif s.model == "posediffusion":
+        model = PoseDiffusion(width=s.width)
+    else:
+        model = DenseFusion(emb=s.width, width=2 * s.width, refine_iters=s.refine_iters)
+    if resolve_precision(s.precision) == "bf16":
+        model = model.to(memory_format=torch.channels_last)
+    return model
 
 
 def make_dataset(s: TrainSettings, refs, geom: ObjectGeometry, train: bool) -> data.PoseDataset:
@@ -92,16 +119,29 @@ def make_dataset(s: TrainSettings, refs, geom: ObjectGeometry, train: bool) -> d
                             diffusion_draws=N_DRAWS if s.model == "posediffusion" else 0, box_scale=s.crop_scale)
 
 
-def batch_loss(kind: str, model, batch: dict):
-    """(scalar loss, {name: float}) of one batch."""
+def batch_loss(kind: str, model, batch: dict, precision: str = "fp32"):
+    """(scalar loss, {name: float}) of one batch; precision "bf16" runs the forward pass under bfloat16 autocast
+    and computes the loss from its outputs in fp32."""
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        if kind == "pvnet":
+            seg, vec = model(batch["rgb"])
+        elif kind == "posediffusion":
+            return diffusion_loss(model, batch)  # casts the denoiser's output to fp32 itself
+        else:
+            q, t, c, ce = model(batch["rgb"], batch["points_mm"], batch["choose"], with_features=True)
+            refined = None
+            if model.refiner is not None:  # refines the estimator's (detached) most confident hypothesis
+                q1, t1, _ = most_confident(q, t, c)
+                refined = model.refine(batch["points_mm"], ce, q1, t1)
     if kind == "pvnet":
-        seg, vec = model(batch["rgb"])
-        return pvnet_loss(seg, vec, batch)
-    if kind == "posediffusion":
-        return diffusion_loss(model, batch)
-    q, t, c = model(batch["rgb"], batch["points_mm"], batch["choose"])
-    loss, add_m = densefusion_loss(q, t, c, batch)
-    return loss, {"add_mm": float(add_m) * 1e3}
+        return pvnet_loss(seg.float(), vec.float(), batch)
+    loss, add_m = densefusion_loss(q.float(), t.float(), c.float(), batch)
+    logs = {"add_mm": float(add_m) * 1e3}
+    if refined is not None:
+        loss_r, add_r = refine_loss(refined, batch)
+        loss = loss + loss_r
+        logs["refined_add_mm"] = float(add_r) * 1e3
+    return loss, logs
 
 
 def lr_at(s: TrainSettings, step: int, total: int) -> float:
@@ -141,7 +181,7 @@ def geometry_from_dict(d: dict) -> ObjectGeometry:
 def save_checkpoint(path, s: TrainSettings, model, opt, epoch: int, step: int, geom: ObjectGeometry, history: list) -> None:
     """Tensors and plain values only (see module docstring); written atomically."""
     import io
-    ck = {"format": CKPT_FORMAT, "settings": asdict(s), "epoch": int(epoch), "step": int(step),
+    ck = {"format": CKPT_FORMAT, "settings": asdict(s.resolved()), "epoch": int(epoch), "step": int(step),
           "model": model.state_dict(), "optimizer": opt.state_dict(), "geometry": geometry_to_dict(geom),
           "history": history}
     buf = io.BytesIO()
@@ -215,6 +255,7 @@ class _Progress:
 def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=print) -> list:
     """Train (or resume) a run in s.out; returns the per-epoch history."""
     s.validate()
+    s = s.resolved()
     out = Path(s.out)
     out.mkdir(parents=True, exist_ok=True)
     model = build_model(s)
@@ -226,6 +267,8 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
         if old.model != s.model:
             raise ValueError(f"{out}/last.pt is a {old.model} run, not {s.model}")
         s = TrainSettings.from_dict({**ck["settings"], "epochs": s.epochs, "workers": s.workers, "out": s.out})
+        model = build_model(s)  # the checkpoint's precision decides the weights' memory format
+        opt = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         start_epoch, step, history = int(ck["epoch"]), int(ck["step"]), list(ck["history"])
@@ -250,7 +293,7 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
             t_data += time.perf_counter() - t_last
             for g in opt.param_groups:
                 g["lr"] = lr_at(s, step, total)
-            loss, logs = batch_loss(s.model, model, batch)
+            loss, logs = batch_loss(s.model, model, batch, s.precision)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

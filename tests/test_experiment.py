@@ -170,6 +170,8 @@ BAD = {  # case: (line of tiny.toml, its replacement, words the message must hol
                           "unknown key(s) 'lrr' in [train.densefusion]"),
     "bad crop": ("crop_size = 64", "crop_size = 60", "multiple of 8"),
     "bad crop scale": ("crop_size = 64", "crop_size = 64\ncrop_scale = 0.5", "train.crop_scale must be >= 1"),
+    "bad precision": ("crop_size = 64", 'crop_size = 64\nprecision = "fp16"', "train.precision must be one of"),
+    "bad refine iters": ("crop_size = 64", "crop_size = 64\nrefine_iters = -1", "train.refine_iters must be >= 0"),
     "defence without a poisoned rate": ("rates = [0.0, 0.5]", "rates = [0.0]", "add a rate > 0"),
     "not toml": ("seeds = [0]", "seeds = [", "not valid TOML"),
 }

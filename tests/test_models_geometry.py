@@ -172,3 +172,29 @@ def test_densefusion_centre_parametrisation_recovers_origin_pose():
     assert float(dis.max()) < 1e-6
     R_est, t_est, _ = densefusion.best_pose(q, t_c, torch.rand(1, 4), torch.tensor(c, dtype=torch.float32))
     assert np.allclose(R_est[0].numpy(), R, atol=1e-5) and np.allclose(t_est[0].numpy(), t, atol=1e-2)
+
+
+def test_quat_mul_composes_rotations():
+    g = torch.Generator().manual_seed(3)
+    a = quaternion.quat_normalize(torch.randn(200, 4, dtype=torch.float64, generator=g))
+    b = quaternion.quat_normalize(torch.randn(200, 4, dtype=torch.float64, generator=g))
+    ab = quaternion.quat_mul(a, b)
+    assert torch.allclose(ab.norm(dim=-1), torch.ones(200, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(quaternion.quat_to_R(ab), quaternion.quat_to_R(a) @ quaternion.quat_to_R(b), atol=1e-12)
+    identity = torch.tensor([1.0, 0, 0, 0], dtype=torch.float64).expand(200, 4)
+    assert torch.allclose(quaternion.quat_mul(a, identity), a) and torch.allclose(quaternion.quat_mul(identity, a), a)
+
+
+def test_vote_agreement_matches_the_cosine_definition():
+    """The float32 dot/distance form of RANSAC's inlier test decides as cos(angle(h - p, d)) > c in float64."""
+    g = torch.Generator().manual_seed(0)
+    coords = torch.rand(300, 2, dtype=torch.float64, generator=g) * 128 + 40
+    dirs = torch.nn.functional.normalize(torch.randn(3, 300, 2, dtype=torch.float64, generator=g), dim=-1)
+    hyp = torch.rand(3, 50, 2, dtype=torch.float64, generator=g) * 300 - 50
+    to_h = hyp[:, :, None, :] - coords[None, None]
+    cos = (to_h * dirs[:, None]).sum(-1) / to_h.norm(dim=-1)
+    for c in (0.9, 0.99):
+        # pixels whose direction points straight at the hypothesis (cos within 1e-5 of c) may go either way
+        clear = (cos - c).abs() > 1e-5
+        got = ransac.agreeing(hyp, coords, dirs, c)
+        assert torch.equal(got[clear], (cos > c)[clear]) and got.any() and (~got).any()

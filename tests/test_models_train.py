@@ -96,6 +96,43 @@ def test_forward_shapes_and_dtypes():
     assert codes.shape == (2, 3, 9) and bool(torch.isfinite(codes).all())
 
 
+def test_refiner_starts_as_identity_and_keeps_shapes(dataset, tmp_path):
+    """A new refiner applies the identity correction: estimate() returns the estimator's most confident pose."""
+    s = _settings(dataset, tmp_path, "densefusion", augment=False, refine_iters=2)
+    b, _, _ = _batch(s, dataset, 4)
+    net = T.build_model(s).eval()
+    with torch.no_grad():
+        q, t, c, ce = net(b["rgb"], b["points_mm"], b["choose"], with_features=True)
+        steps = net.refine(b["points_mm"], ce, *densefusion.most_confident(q, t, c)[:2])
+        R0, t0, s0 = densefusion.best_pose(q, t, c, b["keypoints_mm"][:, -1])
+        R1, t1, s1 = densefusion.estimate(net, b["rgb"], b["points_mm"], b["choose"], b["keypoints_mm"][:, -1])
+    assert ce.shape == (4, 8, 100) and len(steps) == 2 and steps[-1][0].shape == (4, 4) and steps[-1][1].shape == (4, 3)
+    assert torch.allclose(R0, R1, atol=1e-5) and torch.allclose(t0, t1, atol=1e-3) and torch.equal(s0, s1)
+
+
+@pytest.mark.parametrize("model", ["pvnet", "densefusion", "posediffusion"])
+def test_bf16_training_loss_matches_fp32(dataset, tmp_path, model):
+    """bf16 autocast changes the forward pass's rounding, not what is computed: same weights, loss within 3 %."""
+    s = _settings(dataset, tmp_path, model, augment=False, precision="fp32")
+    b, _, _ = _batch(s, dataset, 8)
+    net = T.build_model(s)
+    loss32, _ = T.batch_loss(model, net, b, "fp32")
+    net_cl = T.build_model(T.TrainSettings(**{**s.__dict__, "precision": "bf16"}))
+    loss16, _ = T.batch_loss(model, net_cl, b, "bf16")
+    assert loss16.dtype == torch.float32 and abs(loss16.item() / loss32.item() - 1) < 0.03, (loss16.item(), loss32.item())
+
+
+def test_settings_of_older_runs_mean_fp32_without_refiner(dataset, tmp_path):
+    d = {k: v for k, v in _settings(dataset, tmp_path, "densefusion").__dict__.items()
+         if k not in ("precision", "refine_iters")}
+    old = T.TrainSettings.from_dict(d)
+    assert old.precision == "fp32" and old.refine_iters == 0
+    new = _settings(dataset, tmp_path, "densefusion").resolved()
+    assert new.precision in ("fp32", "bf16") and new.refine_iters == 2
+    with pytest.raises(ValueError, match="precision"):
+        _settings(dataset, tmp_path, "pvnet", precision="fp16").validate()
+
+
 def test_dataset_never_reads_scene_attack(dataset, tmp_path, monkeypatch):
     # the fixture's scene_attack.json is garbage; also fail loudly if anything opens it
     real_open, real_read = open, Path.read_text
@@ -124,22 +161,23 @@ def test_densefusion_overfits_16_samples(dataset, tmp_path):
     s = _settings(dataset, tmp_path, "densefusion", augment=False)
     b, _, _ = _batch(s, dataset)
     torch.manual_seed(0)
-    net = densefusion.DenseFusion(emb=16, width=32)
+    net = densefusion.DenseFusion(emb=16, width=32, refine_iters=2)
     opt = torch.optim.Adam(net.parameters(), 2e-3)
     steps = 400
     for i in range(steps):
         for g in opt.param_groups:
             g["lr"] = 2e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * i / steps)))
-        q, t, c = net(b["rgb"], b["points_mm"], b["choose"])
-        loss, _ = densefusion.densefusion_loss(q, t, c, b, n_model_points=100)
+        loss, logs = T.batch_loss("densefusion", net, b, "fp32")  # estimator + refiner losses
         opt.zero_grad()
         loss.backward()
         opt.step()
     net.eval()
     with torch.no_grad():
         R, t_mm, _ = densefusion.best_pose(*net(b["rgb"], b["points_mm"], b["choose"]), b["keypoints_mm"][:, -1])
-    err = _add_over_diameter(R, t_mm, b)
+        R_r, t_r, _ = densefusion.estimate(net, b["rgb"], b["points_mm"], b["choose"], b["keypoints_mm"][:, -1])
+    err, err_r = _add_over_diameter(R, t_mm, b), _add_over_diameter(R_r, t_r, b)
     assert err.mean() < 0.1, err  # the ADD-0.1d criterion, on average over the 16 training frames
+    assert err_r.mean() < 0.1, err_r  # and after the learnt refiner
 
 
 @pytest.mark.slow
@@ -224,6 +262,7 @@ def test_resume_is_bit_identical(dataset, tmp_path, model):
         assert np.array_equal(p1[0], p2[0]) and np.array_equal(p1[1], p2[1])
     settings = json.loads((tmp_path / "a" / "run" / "settings.json").read_text())
     assert settings["seed"] == 0 and settings["model"] == model
+    assert settings["precision"] == T.resolve_precision("auto")  # what the run used, not "auto"
 
 
 class _Evil:
