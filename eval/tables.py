@@ -121,18 +121,24 @@ def to_latex(rows: list, keys: tuple, cols: tuple, caption: str) -> str:
 
 
 def timings_table(out: Path) -> str:
-    """CSV of the measured wall time of every step actually run (skipped steps are left out), summed by kind."""
+    """CSV of the measured wall time of every step actually run (skipped steps are left out), summed by kind.
+
+    timings.jsonl is appended to by every sitting; a step run again (its output deleted, a changed config) counts
+    once, with its latest time, so the table describes the outputs that exist rather than every attempt."""
     p = out / "timings.jsonl"
-    by = {}
+    latest = {}
     if p.exists():
         for line in p.read_text().splitlines():
             d = json.loads(line)
             if not d["skipped"]:
-                k = by.setdefault(d["step"], [0, 0.0, 0, 0])
-                k[0] += 1
-                k[1] += d["wall_s"]
-                k[2] += d.get("rendered", 0)
-                k[3] += d.get("linked", 0)
+                latest[(d["step"], d["key"])] = d
+    by = {}
+    for d in latest.values():
+        k = by.setdefault(d["step"], [0, 0.0, 0, 0])
+        k[0] += 1
+        k[1] += d["wall_s"]
+        k[2] += d.get("rendered", 0)
+        k[3] += d.get("linked", 0)
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(["step", "count", "wall_s_total", "wall_s_mean", "frames_rendered", "frames_linked"])

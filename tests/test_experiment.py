@@ -3,6 +3,7 @@ everything, clean frames shared byte for byte with a full render, the defence's 
 from __future__ import annotations
 
 import csv
+import json
 import os
 import tomllib
 
@@ -221,3 +222,16 @@ def test_finetune_of_a_retrained_model_is_refused(tiny, capsys):
         ck_path.write_bytes(original)
     err = capsys.readouterr().err
     assert "defence/n2 was fine-tuned from an earlier" in err and "delete" in err, err
+
+
+def test_timings_count_a_rerun_step_once(tmp_path):
+    """A step run again in a later sitting replaces its earlier time; skipped steps are left out."""
+    from posepoison.eval.tables import timings_table
+    rows = [{"step": "train", "key": "a", "skipped": False, "wall_s": 100.0},
+            {"step": "train", "key": "b", "skipped": False, "wall_s": 50.0},
+            {"step": "train", "key": "a", "skipped": True, "wall_s": 0.0},
+            {"step": "train", "key": "a", "skipped": False, "wall_s": 70.0},   # retrained after a config change
+            {"step": "render", "key": "a", "skipped": False, "wall_s": 10.0, "rendered": 5, "linked": 2}]
+    (tmp_path / "timings.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    lines = timings_table(tmp_path).splitlines()
+    assert lines[1:] == ["render,1,10.00,10.00,5,2", "train,2,120.00,60.00,0,0"], lines
