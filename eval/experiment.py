@@ -526,14 +526,16 @@ def check_run_settings(run: Path, s) -> None:
                            + f"; delete {run} (or set another output) to train it again")
 
 
+# [train] keys whose None means "train-pose's default"
+OPTIONAL_TRAIN_KEYS = ("crop_scale", "precision", "refine_iters")
+
+
 def train_settings(model: str, t: TrainCfg, data: list, out: Path, seed: int):
     from posepoison.models.train import TrainSettings
     return TrainSettings(model=model, data=[str(d) for d in data], out=str(out), epochs=t.epochs,
                          batch_size=t.batch_size, lr=t.lr, seed=seed, workers=t.workers, val_fraction=t.val_fraction,
                          crop_size=t.crop_size, width=t.width, n_points=t.n_points, augment=t.augment,
-                         **({} if t.crop_scale is None else {"crop_scale": t.crop_scale}),
-                         **({} if t.precision is None else {"precision": t.precision}),
-                         refine_iters=(2 if t.refine_iters is None else t.refine_iters) if model == "densefusion" else 0)
+                         **{k: getattr(t, k) for k in OPTIONAL_TRAIN_KEYS if getattr(t, k) is not None})
 
 
 def train_run(s, threads: int, log: Log, key: str) -> None:

@@ -63,7 +63,7 @@ def train_main(argv=None):
                       val_fraction=a.val_fraction, crop_size=a.crop_size,
                       **({} if a.crop_scale is None else {"crop_scale": a.crop_scale}),
                       width=a.width, n_points=a.n_points, augment=not a.no_augment, precision=a.precision,
-                      refine_iters=a.refine_iters if a.model == "densefusion" else 0)
+                      refine_iters=a.refine_iters)
     try:
         s.validate()
         train(s, resume=a.resume)

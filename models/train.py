@@ -87,8 +87,10 @@ class TrainSettings:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
     def resolved(self) -> "TrainSettings":
-        """These settings with precision "auto" replaced by what this machine trains with (recorded in the run)."""
-        return replace(self, precision=resolve_precision(self.precision))
+        """These settings as the run records them: precision "auto" replaced by what this machine trains with, and
+        refine_iters 0 for the models without a refiner (all but DenseFusion)."""
+        return replace(self, precision=resolve_precision(self.precision),
+                       refine_iters=self.refine_iters if self.model == "densefusion" else 0)
 
     @staticmethod
     def from_dict(d: dict) -> "TrainSettings":
@@ -258,17 +260,16 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
     s = s.resolved()
     out = Path(s.out)
     out.mkdir(parents=True, exist_ok=True)
-    model = build_model(s)
-    opt = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
-    start_epoch, step, history = 0, 0, []
-    if resume and (out / "last.pt").exists():
-        ck = load_checkpoint(out / "last.pt")
+    ck = load_checkpoint(out / "last.pt") if resume and (out / "last.pt").exists() else None
+    if ck is not None:  # the checkpoint's settings (precision, refiner, ...) decide the network
         old = TrainSettings.from_dict(ck["settings"])
         if old.model != s.model:
             raise ValueError(f"{out}/last.pt is a {old.model} run, not {s.model}")
         s = TrainSettings.from_dict({**ck["settings"], "epochs": s.epochs, "workers": s.workers, "out": s.out})
-        model = build_model(s)  # the checkpoint's precision decides the weights' memory format
-        opt = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
+    model = build_model(s)
+    opt = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
+    start_epoch, step, history = 0, 0, []
+    if ck is not None:
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optimizer"])
         start_epoch, step, history = int(ck["epoch"]), int(ck["step"]), list(ck["history"])
