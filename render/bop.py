@@ -326,28 +326,61 @@ class GtPose:
     t_mm: np.ndarray  # (3,)
 
 
-def read_scene_gt(scene_dir) -> dict[int, list[GtPose]]:
-    raw = load_json(Path(scene_dir) / "scene_gt.json")
-    return {int(k): [GtPose(int(e["obj_id"]), np.asarray(e["cam_R_m2c"], dtype=np.float64).reshape(3, 3),
-                            np.asarray(e["cam_t_m2c"], dtype=np.float64).reshape(3)) for e in v]
-            for k, v in raw.items()}
-
-
-def read_scene_camera(scene_dir) -> dict[int, dict]:
-    """im_id -> {'K': (3,3), 'depth_scale': float, optional 'R_w2c', 't_w2c_mm'}."""
-    raw = load_json(Path(scene_dir) / "scene_camera.json")
+def _by_id(path: Path, layout: str, parse=lambda v: v, keyed: str = "image id") -> dict[int, object]:
+    """{int id: parse(entry)} of a BOP JSON file holding an object keyed by integer ids (image ids, or object ids in
+    models_info.json); ValueError naming the file, the entry and the expected `layout` when it has another shape."""
+    raw = load_json(path)
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path} holds a JSON {type(raw).__name__}, not an object keyed by {keyed} "
+                         f"({layout}); repair the file or re-render the scene")
     out = {}
-    for k, e in raw.items():
-        c = {"K": np.asarray(e["cam_K"], dtype=np.float64).reshape(3, 3), "depth_scale": float(e.get("depth_scale", 1.0))}
-        if "cam_R_w2c" in e:
-            c["R_w2c"] = np.asarray(e["cam_R_w2c"], dtype=np.float64).reshape(3, 3)
-            c["t_w2c_mm"] = np.asarray(e["cam_t_w2c"], dtype=np.float64).reshape(3)
-        out[int(k)] = c
+    for k, v in raw.items():
+        try:
+            out[int(k)] = parse(v)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise ValueError(f"{path}: entry {k!r} is malformed ({type(e).__name__}: {e}); expected {layout}; "
+                             "repair the file or re-render the scene") from None
     return out
 
 
+_GT_LAYOUT = '"IM_ID": [{"obj_id": int, "cam_R_m2c": [9 numbers], "cam_t_m2c": [3 numbers, mm]}, ...]'
+_CAMERA_LAYOUT = '"IM_ID": {"cam_K": [9 numbers], "depth_scale": number, optional "cam_R_w2c" [9], "cam_t_w2c" [3]}'
+_GT_INFO_LAYOUT = '"IM_ID": [{"px_count_visib": int, "visib_fract": number, ...}, ...]'
+
+
+def _gt_entry(e: dict) -> GtPose:
+    return GtPose(int(e["obj_id"]), np.asarray(e["cam_R_m2c"], dtype=np.float64).reshape(3, 3),
+                  np.asarray(e["cam_t_m2c"], dtype=np.float64).reshape(3))
+
+
+def _list_of_dicts(v) -> list:
+    if not isinstance(v, list) or not all(isinstance(e, dict) for e in v):
+        raise TypeError(f"a {type(v).__name__} where a list of objects belongs")
+    return v
+
+
+def read_scene_gt(scene_dir) -> dict[int, list[GtPose]]:
+    """im_id -> [GtPose] of scene_gt.json; ValueError naming the file and frame when malformed."""
+    return _by_id(Path(scene_dir) / "scene_gt.json", _GT_LAYOUT,
+                      lambda v: [_gt_entry(e) for e in _list_of_dicts(v)])
+
+
+def _camera_entry(e: dict) -> dict:
+    c = {"K": np.asarray(e["cam_K"], dtype=np.float64).reshape(3, 3), "depth_scale": float(e.get("depth_scale", 1.0))}
+    if "cam_R_w2c" in e:
+        c["R_w2c"] = np.asarray(e["cam_R_w2c"], dtype=np.float64).reshape(3, 3)
+        c["t_w2c_mm"] = np.asarray(e["cam_t_w2c"], dtype=np.float64).reshape(3)
+    return c
+
+
+def read_scene_camera(scene_dir) -> dict[int, dict]:
+    """im_id -> {'K': (3,3), 'depth_scale': float, optional 'R_w2c', 't_w2c_mm'}; ValueError when malformed."""
+    return _by_id(Path(scene_dir) / "scene_camera.json", _CAMERA_LAYOUT, _camera_entry)
+
+
 def read_scene_gt_info(scene_dir) -> dict[int, list[dict]]:
-    return {int(k): v for k, v in load_json(Path(scene_dir) / "scene_gt_info.json").items()}
+    """im_id -> [per-instance dict] of scene_gt_info.json; ValueError when malformed."""
+    return _by_id(Path(scene_dir) / "scene_gt_info.json", _GT_INFO_LAYOUT, _list_of_dicts)
 
 
 def read_scene_attack(scene_dir) -> dict[int, dict]:
@@ -356,7 +389,7 @@ def read_scene_attack(scene_dir) -> dict[int, dict]:
     if not p.exists():
         raise FileNotFoundError(f"{p} does not exist: this split carries no attack metadata "
                                 f"(render it with render-poison --poison-rate, or evaluate clean metrics only)")
-    return {int(k): v for k, v in load_json(p).items()}
+    return _by_id(p, '"IM_ID": {"triggered": bool, "true_cam_R_m2c": [9], ...}')
 
 
 def rgb_path(scene_dir, im_id: int) -> Path:
@@ -395,7 +428,8 @@ def read_mask(scene_dir, im_id: int, gt_idx, visib: bool = True) -> np.ndarray:
 
 
 def read_models_info(models_dir) -> dict[int, dict]:
-    return {int(k): v for k, v in load_json(Path(models_dir) / "models_info.json").items()}
+    """obj_id -> models_info.json entry (diameter mm, min_*/size_*, symmetries); ValueError when malformed."""
+    return _by_id(Path(models_dir) / "models_info.json", '"OBJ_ID": {"diameter": number, ...}', keyed="object id")
 
 
 def read_model(models_dir, obj_id: int):
@@ -476,6 +510,33 @@ def read_results_csv(path) -> list[PoseEstimate]:
         except ValueError as e:
             raise ValueError(f"{path}:{n}: malformed BOP results line ({e}): {line[:80]!r}") from None
     return out
+
+
+def results_csv_name(method: str, split_dir_name: str, dataset: str = "posepoison") -> str:
+    """bop_toolkit's results file name METHOD_DATASET-SPLIT[-TYPE].csv for predictions on the split folder
+    `split_dir_name` (BOP names split folders SPLIT[_TYPE]: test_clean -> posepoison-test-clean); ValueError for
+    names bop_toolkit would parse differently."""
+    split, _, split_type = split_dir_name.partition("_")
+    parts = {"method": method, "dataset": dataset, "split": split, "split type": split_type}
+    bad = [f"{k} {v!r}" for k, v in parts.items() if "_" in v or "-" in v or (not v and k != "split type")]
+    if bad:
+        raise ValueError(f"cannot name BOP results for {', '.join(bad)}: bop_toolkit splits the file name at '_' and "
+                         "'-' (METHOD_DATASET-SPLIT[-TYPE].csv); rename the split folder SPLIT[_TYPE] or pass --out")
+    return f"{method}_{dataset}-{split}" + (f"-{split_type}" if split_type else "") + ".csv"
+
+
+def parse_results_csv_name(path) -> dict | None:
+    """{'method', 'dataset', 'split', 'split_type' (None without), 'split_dir'} as bop_toolkit parses a results file
+    name METHOD_DATASET-SPLIT[-TYPE].csv (scripts/eval_calc_errors.py); None for names outside that rule."""
+    info = Path(path).stem.split("_")
+    if Path(path).suffix != ".csv" or len(info) != 2:
+        return None
+    ds = info[1].split("-")
+    if len(ds) not in (2, 3) or not all(ds) or not info[0]:
+        return None
+    split_type = ds[2] if len(ds) == 3 else None
+    return {"method": info[0], "dataset": ds[0], "split": ds[1], "split_type": split_type,
+            "split_dir": ds[1] + (f"_{split_type}" if split_type else "")}
 
 
 # ----------------------------------------------------------------------------------------- dataset camera.json
