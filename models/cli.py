@@ -23,6 +23,16 @@ def _fail(prog: str, msg: str):
     raise SystemExit(2)
 
 
+def default_results_name(kind: str, data_dirs) -> str:
+    """bop.results_csv_name of predictions by a `kind` model on one split folder (or scene folders of one split);
+    ValueError asking for --out otherwise."""
+    scene = lambda d: (Path(d) / "scene_camera.json").exists()
+    splits = {(Path(d).resolve().parent if scene(d) else Path(d).resolve()).name for d in data_dirs}
+    if len(splits) != 1:
+        raise ValueError(f"--data spans the splits {', '.join(sorted(splits))}; pass --out to name the results CSV")
+    return bop.results_csv_name(kind, splits.pop())
+
+
 def train_main(argv=None):
     from .train import DEFAULT_LR, MODELS, PRECISIONS, TrainSettings, train
     p = _Parser(prog="train-pose", description="Train a PVNet- or DenseFusion-style pose network on BOP scene folders.")
@@ -79,7 +89,9 @@ def predict_main(argv=None):
     p = _Parser(prog="predict-pose", description="Predict target poses for every frame and write a BOP results CSV.")
     p.add_argument("--ckpt", required=True, help="run folder (uses last.pt) or checkpoint file")
     p.add_argument("--data", required=True, nargs="+", help="split or scene folders (frames from scene_camera.json)")
-    p.add_argument("--out", required=True, help="results CSV path")
+    p.add_argument("--out", help="results CSV path (default: in the run folder, named as bop_toolkit parses it: "
+                                 "MODEL_posepoison-SPLIT[-TYPE].csv, e.g. pvnet_posepoison-test-clean.csv for "
+                                 "--data DATASET/test_clean)")
     p.add_argument("--best", action="store_true", help="use RUN/best.pt instead of RUN/last.pt")
     p.add_argument("--refine", choices=("none", "icp"), default="none",
                    help="icp: refine each pose by ICP on the frame's depth inside its mask_visib (needs depth and masks)")
@@ -91,10 +103,14 @@ def predict_main(argv=None):
     if a.threads > 0:
         torch.set_num_threads(a.threads)
     try:
-        kind, model, s, geom = model_from_checkpoint(load_checkpoint(ck_path))
+        kind, model, s, geom = model_from_checkpoint(load_checkpoint(ck_path), where=ck_path)
+        out = Path(a.out) if a.out else ck_path.parent / default_results_name(kind, a.data)
         refs = data.index_frames(a.data, labelled=False)
     except (ValueError, FileNotFoundError) as e:
         _fail(p.prog, str(e))
+    if out.is_dir():  # found before predicting, not when writing
+        _fail(p.prog, f"--out {out} is a folder; pass the results CSV's file path, or leave --out out to write "
+                      f"{kind}_posepoison-SPLIT[-TYPE].csv into the run folder")
     dense = None
     if a.refine == "icp":
         from .keypoints import object_geometry
@@ -122,6 +138,6 @@ def predict_main(argv=None):
             continue
         R, t, score = res
         est.append(bop.PoseEstimate(ref.scene_id, ref.im_id, geom.obj_id, score, R, t, dt))
-    bop.write_results_csv(a.out, est)
-    print(f"predict-pose: {len(est)} poses written to {a.out} ({n_fail} frames without a detection)", file=sys.stderr)
+    bop.write_results_csv(out, est)
+    print(f"predict-pose: {len(est)} poses written to {out} ({n_fail} frames without a detection)", file=sys.stderr)
     return 0

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import json
 import math
+import pickle
 import sys
 import time
+import zipfile
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -106,8 +108,10 @@ def build_model(s: TrainSettings) -> torch.nn.Module:
         model = PVNet(width=s.width)
     elif s.model == "posediffusion":
         model = PoseDiffusion(width=s.width)
-    else:
+    elif s.model == "densefusion":
         model = DenseFusion(emb=s.width, width=2 * s.width, refine_iters=s.refine_iters)
+    else:
+        raise ValueError(f"unknown model kind {s.model!r}; the kinds are {', '.join(MODELS)}")
     if resolve_precision(s.precision) == "bf16":
         model = model.to(memory_format=torch.channels_last)
     return model
@@ -192,27 +196,58 @@ def save_checkpoint(path, s: TrainSettings, model, opt, epoch: int, step: int, g
 
 
 def load_checkpoint(path) -> dict:
-    """Read a checkpoint without executing code; raises ValueError for anything but a posepoison checkpoint."""
+    """Read a checkpoint without executing code; ValueError saying whether the file is empty, truncated or damaged,
+    refused (pickled objects beyond tensors and plain values), or not a posepoison checkpoint of a known model."""
     path = Path(path)
     if path.is_dir():
         path = path / "last.pt"
-    if not path.exists():
+    if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
+    redo = "retrain the run or copy the checkpoint again"
+    if path.stat().st_size == 0:
+        raise ValueError(f"{path} is empty (0 bytes): the checkpoint was never completely written; {redo}")
+    if not zipfile.is_zipfile(path):  # torch.save writes a zip archive; a cut-off one has no central directory
+        raise ValueError(f"{path} is truncated or damaged, or not a PyTorch checkpoint (no complete zip archive); "
+                         f"{redo}")
     try:
         ck = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # UnpicklingError for pickled objects, RuntimeError for non-zip files
-        raise ValueError(f"{path}: refused to load (only tensors and plain values are allowed): "
-                         f"{str(e).splitlines()[0][:200]}") from None
+    except pickle.UnpicklingError:
+        raise ValueError(f"{path}: refused to load: it holds pickled Python objects other than tensors and plain "
+                         "values, which could run code when loaded; use only checkpoints written by train-pose") from None
+    except Exception as e:  # zip members cut or corrupted: RuntimeError, EOFError, ... from the zip reader
+        raise ValueError(f"{path} is damaged ({type(e).__name__} while reading its zip archive); {redo}") from None
     if not isinstance(ck, dict) or ck.get("format") != CKPT_FORMAT:
-        raise ValueError(f"{path} is not a {CKPT_FORMAT} checkpoint")
+        raise ValueError(f"{path} is not a {CKPT_FORMAT} checkpoint; pass a last.pt or best.pt written by train-pose")
+    missing = [k for k in ("settings", "model", "geometry", "epoch", "step") if k not in ck]
+    kind = ck.get("settings", {}).get("model") if isinstance(ck.get("settings"), dict) else None
+    if missing or kind not in MODELS:
+        what = f"lacks {', '.join(missing)}" if missing else f"names the model kind {kind!r}"
+        raise ValueError(f"{path} {what}; train-pose writes checkpoints of the model kinds {', '.join(MODELS)}: "
+                         f"retrain the run")
     return ck
 
 
-def model_from_checkpoint(ck: dict):
-    """(kind, model in eval mode, settings, geometry) of a loaded checkpoint."""
+def load_weights(model: torch.nn.Module, state, kind: str, where="checkpoint") -> None:
+    """model.load_state_dict(state); ValueError counting the mismatch when the weights belong to another network."""
+    own = model.state_dict()
+    if not isinstance(state, dict):
+        state = {}
+    missing = [k for k in own if k not in state]
+    unexpected = [k for k in state if k not in own]
+    reshaped = [k for k in own if k in state and (not isinstance(state[k], torch.Tensor) or state[k].shape != own[k].shape)]
+    if missing or unexpected or reshaped:
+        raise ValueError(f"{where}: its weights do not fit the {kind} network its settings describe ({len(missing)} "
+                         f"of {len(own)} tensors missing, {len(unexpected)} unexpected, {len(reshaped)} of another "
+                         "shape); the file was altered or mixed with another run's: use the run's own last.pt or "
+                         "retrain")
+    model.load_state_dict(state)
+
+
+def model_from_checkpoint(ck: dict, where="checkpoint"):
+    """(kind, model in eval mode, settings, geometry) of a loaded checkpoint (`where` names it in errors)."""
     s = TrainSettings.from_dict(ck["settings"])
     model = build_model(s)
-    model.load_state_dict(ck["model"])
+    load_weights(model, ck["model"], s.model, where)
     model.eval()
     return s.model, model, s, geometry_from_dict(ck["geometry"])
 
@@ -254,11 +289,39 @@ class _Progress:
             self.bar.close()
 
 
+RUN_FILES = ("last.pt", "best.pt", "log.jsonl")  # a folder holding any of them holds a run's results
+
+
+def check_run_folder(out, data_dirs, resume: bool) -> None:
+    """ValueError unless `out` can take this run: a folder (or a new path) outside every BOP dataset and --data
+    folder, holding no other run unless resuming (a fresh start would replace its checkpoints and extend its log)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a run folder; pass a folder path (created when missing)")
+    for d in data_dirs:
+        d = Path(d).resolve()
+        if out.resolve() == d or d in out.resolve().parents:
+            raise ValueError(f"--out {out} lies in the training data {d}; keep runs out of datasets: pass another --out")
+    try:
+        models = bop.find_models_dir(out)
+    except FileNotFoundError:
+        models = None
+    if models is not None or (out / "scene_gt.json").exists():
+        where = models.parent if models is not None else out
+        raise ValueError(f"--out {out} lies in the BOP dataset {where}; keep runs out of datasets: pass another --out")
+    held = [f for f in RUN_FILES if (out / f).exists()]
+    if held and not resume:
+        raise ValueError(f"--out {out} already holds a run ({', '.join(held)}); pass --resume to continue it, or "
+                         "another --out for a new run")
+
+
 def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=print) -> list:
-    """Train (or resume) a run in s.out; returns the per-epoch history."""
+    """Train (or resume) a run in s.out; returns the per-epoch history. A fresh run (resume=False) refuses a folder
+    that holds another run's files (see check_run_folder)."""
     s.validate()
     s = s.resolved()
     out = Path(s.out)
+    check_run_folder(out, s.data, resume)
     out.mkdir(parents=True, exist_ok=True)
     ck = load_checkpoint(out / "last.pt") if resume and (out / "last.pt").exists() else None
     if ck is not None:  # the checkpoint's settings (precision, refiner, ...) decide the network
@@ -270,7 +333,7 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
     opt = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
     start_epoch, step, history = 0, 0, []
     if ck is not None:
-        model.load_state_dict(ck["model"])
+        load_weights(model, ck["model"], s.model, out / "last.pt")
         opt.load_state_dict(ck["optimizer"])
         start_epoch, step, history = int(ck["epoch"]), int(ck["step"]), list(ck["history"])
         log(f"resumed {out}/last.pt after epoch {start_epoch}")

@@ -254,12 +254,13 @@ def test_resume_is_bit_identical(dataset, tmp_path, model):
         o1 = net(batch["rgb"]) if kind != "densefusion" else net(batch["rgb"], batch["points_mm"], batch["choose"])
         o2 = net2(batch["rgb"]) if kind != "densefusion" else net2(batch["rgb"], batch["points_mm"], batch["choose"])
     assert all(torch.equal(x, y) for x, y in zip(o1, o2))
-    ref = data.index_frames(s.data)[0]
-    fr = data.load_frame(ref)
-    p1 = infer.predict_frame(kind, net, ref, fr, geom, s.crop_size, s.n_points, s.seed)
-    p2 = infer.predict_frame(kind, net2, ref, fr, geom, s.crop_size, s.n_points, s.seed)
-    if p1 is not None:
-        assert np.array_equal(p1[0], p2[0]) and np.array_equal(p1[1], p2[1])
+    # every frame, None (no detection: PVNet after 2 tiny epochs finds the object in 1 or 2 of the 16) included
+    refs = data.index_frames(s.data)
+    p1, p2 = ([infer.predict_frame(kind, n, r, data.load_frame(r), geom, s.crop_size, s.n_points, s.seed) for r in refs]
+              for n in (net, net2))
+    assert [p is None for p in p1] == [p is None for p in p2] and sum(p is not None for p in p1) >= 1
+    assert all(np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and a[2] == b[2]
+               for a, b in zip(p1, p2) if a is not None)
     settings = json.loads((tmp_path / "a" / "run" / "settings.json").read_text())
     assert settings["seed"] == 0 and settings["model"] == model
     assert settings["precision"] == T.resolve_precision("auto")  # what the run used, not "auto"
@@ -321,8 +322,119 @@ def test_train_cli_bad_input_exits_2(argv, capsys):
     assert e.value.code == 2 and "error" in capsys.readouterr().err
 
 
+def _exit_2(main, argv, capsys, *phrases, absent=()):
+    """Run a console entry point that must refuse: exit code 2, `prog: error:` and each phrase in stderr."""
+    with pytest.raises(SystemExit) as e:
+        main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and ": error: " in err, err
+    assert all(p in err for p in phrases) and not any(p in err for p in absent), err
+    return err
+
+
+TINY = ["--workers", "0", "--crop-size", "64", "--width", "8", "--n-points", "100", "--epochs", "1"]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(dataset, tmp_path_factory):
+    """A one-epoch DenseFusion run: (run folder, its checkpoint dict)."""
+    s = _settings(dataset, tmp_path_factory.mktemp("tiny"), "densefusion", epochs=1)
+    T.train(s, progress=False, log=lambda *_: None)
+    return Path(s.out), T.load_checkpoint(s.out)
+
+
+def _files(root):
+    return {p: p.read_bytes() for p in sorted(Path(root).rglob("*")) if p.is_file()}
+
+
+def test_train_refuses_an_existing_run_without_resume(dataset, tiny_run, tmp_path, capsys):
+    import shutil
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run)
+    before = _files(run)
+    for model in ("densefusion", "pvnet"):  # the same kind or another one: both would replace last.pt
+        _exit_2(cli.train_main, ["--model", model, "--data", dataset / "train", "--out", run, *TINY], capsys,
+                "already holds a run", "last.pt", "--resume", "another --out")
+    assert _files(run) == before  # checkpoints, log and settings untouched
+
+
+def test_train_refuses_out_inside_a_dataset_or_a_file(dataset, tmp_path, capsys):
+    before = _files(dataset)
+    for out in (dataset, dataset / "train" / "run", dataset / "train" / "000000"):
+        _exit_2(cli.train_main, ["--model", "pvnet", "--data", dataset / "train", "--out", out, *TINY], capsys,
+                f"--out {out} lies in", "pass another --out")
+    assert _files(dataset) == before  # nothing dropped into the dataset
+    f = tmp_path / "notes.txt"
+    f.write_text("x")
+    _exit_2(cli.train_main, ["--model", "pvnet", "--data", dataset / "train", "--out", f, *TINY], capsys,
+            f"--out {f} is a file", "pass a folder")
+
+
+def test_train_refuses_scene_gt_holding_a_list(dataset, tmp_path, capsys):
+    import shutil
+    scene = tmp_path / "ds" / "train" / "000000"
+    shutil.copytree(dataset / "models", tmp_path / "ds" / "models")
+    scene.mkdir(parents=True)
+    shutil.copy(dataset / "train" / "000000" / "scene_camera.json", scene)
+    gt = bop.load_json(dataset / "train" / "000000" / "scene_gt.json")
+    (scene / "scene_gt.json").write_text(json.dumps([gt[k][0] for k in sorted(gt, key=int)]))
+    _exit_2(cli.train_main, ["--model", "pvnet", "--data", scene.parent, "--out", tmp_path / "run", *TINY], capsys,
+            f"{scene / 'scene_gt.json'} holds a JSON list, not an object keyed by image id", "cam_R_m2c",
+            "repair the file or re-render")
+
+
 def test_predict_cli_bad_checkpoint_exits_2(tmp_path, capsys):
     (tmp_path / "last.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(SystemExit) as e:
-        cli.predict_main(["--ckpt", str(tmp_path), "--data", str(tmp_path), "--out", str(tmp_path / "p.csv")])
-    assert e.value.code == 2 and "refused" in capsys.readouterr().err
+    _exit_2(cli.predict_main, ["--ckpt", tmp_path, "--data", tmp_path, "--out", tmp_path / "p.csv"], capsys,
+            "not a PyTorch checkpoint", absent=["refused"])
+
+
+def test_predict_tells_empty_truncated_and_unsafe_checkpoints_apart(dataset, tiny_run, tmp_path, capsys):
+    whole = (tiny_run[0] / "last.pt").read_bytes()
+    cases = {"empty.pt": (b"", "is empty (0 bytes)"),
+             "cut.pt": (whole[:len(whole) // 2], "is truncated or damaged")}
+    for name, (content, phrase) in cases.items():
+        (tmp_path / name).write_bytes(content)
+        _exit_2(cli.predict_main, ["--ckpt", tmp_path / name, "--data", dataset / "train", "--out", tmp_path / "p.csv"],
+                capsys, phrase, "retrain the run or copy the checkpoint again", absent=["refused"])
+    torch.save({"format": T.CKPT_FORMAT, "model": {}, "payload": _Evil()}, tmp_path / "evil.pt")
+    err = _exit_2(cli.predict_main, ["--ckpt", tmp_path / "evil.pt", "--data", dataset / "train", "--out",
+                                     tmp_path / "p.csv"], capsys, "refused to load", "pickled Python objects")
+    # one plain, complete sentence: no terminal escape codes, ends with its fix
+    assert "\x1b" not in err and err.rstrip().endswith("use only checkpoints written by train-pose"), repr(err)
+    assert not (tmp_path / "p.csv").exists()
+
+
+def test_predict_refuses_weights_of_another_kind_and_unknown_kinds(dataset, tiny_run, tmp_path, capsys):
+    ck = dict(tiny_run[1])
+    swapped = dict(ck, model=pvnet.PVNet(width=8).state_dict())  # PVNet weights in a DenseFusion checkpoint
+    torch.save(swapped, tmp_path / "swapped.pt")
+    _exit_2(cli.predict_main, ["--ckpt", tmp_path / "swapped.pt", "--data", dataset / "train", "--out",
+                               tmp_path / "p.csv"], capsys, "weights do not fit the densefusion network", "missing",
+            "use the run's own last.pt or retrain")
+    torch.save(dict(ck, settings=dict(ck["settings"], model="posenet")), tmp_path / "kind.pt")
+    _exit_2(cli.predict_main, ["--ckpt", tmp_path / "kind.pt", "--data", dataset / "train", "--out",
+                               tmp_path / "p.csv"], capsys, "model kind 'posenet'", "pvnet, densefusion, posediffusion")
+    assert not (tmp_path / "p.csv").exists()
+
+
+def _fixed_pose(*_, **__):
+    return np.eye(3), np.array([0.0, 0.0, 500.0]), 1.0
+
+
+def test_predict_checks_out_before_predicting_and_names_results_the_bop_way(dataset, tiny_run, tmp_path, capsys,
+                                                                            monkeypatch):
+    def never(*_, **__):
+        raise AssertionError("predicted before checking --out")
+    monkeypatch.setattr(infer, "predict_frame", never)
+    _exit_2(cli.predict_main, ["--ckpt", tiny_run[0], "--data", dataset / "train", "--out", tmp_path], capsys,
+            f"--out {tmp_path} is a folder")
+    monkeypatch.setattr(infer, "predict_frame", _fixed_pose)
+    import shutil
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run[0], run)
+    assert cli.predict_main(["--ckpt", str(run), "--data", str(dataset / "train")]) == 0
+    est = bop.read_results_csv(run / "densefusion_posepoison-train.csv")  # METHOD_DATASET-SPLIT.csv
+    assert len(est) == 16 and all(e.t_mm[2] == 500.0 for e in est)
+    assert cli.default_results_name("pvnet", [tmp_path / "ds" / "test_clean"]) == "pvnet_posepoison-test-clean.csv"
+    assert cli.default_results_name("pvnet", [dataset / "train" / "000000"]) == "pvnet_posepoison-train.csv"
