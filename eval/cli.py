@@ -207,6 +207,19 @@ def load_predictions(csv_path) -> list:
     return est
 
 
+def check_result_name(csv_path, split: Split) -> None:
+    """A CSV named the BOP way (METHOD_DATASET-SPLIT[-TYPE].csv, bop.parse_results_csv_name) must name the split
+    folder it is scored on; any other name (e.g. pred_test_clean.csv) is taken as it is."""
+    named = bop.parse_results_csv_name(csv_path)
+    if named is None:
+        return
+    folders = sorted({sd.parent.name for sd in bop.find_scene_dirs(split.path)})  # the split folders of --data
+    if named["split_dir"] not in folders:
+        raise InputError(f"{Path(csv_path).name} names the split {named['split_dir']} (bop_toolkit's "
+                         f"METHOD_DATASET-SPLIT[-TYPE].csv), but --data {split.path} holds {', '.join(folders)}; "
+                         f"pass --data DATASET/{named['split_dir']}, or rename the CSV")
+
+
 def _best_per_key(est: list) -> dict:
     """(scene, im, obj) -> predictions sorted by descending score."""
     groups = defaultdict(list)
@@ -251,6 +264,7 @@ def _resolve(args, split: Split):
 def evaluate(args) -> dict:
     split = load_split(args.data, args.width)
     metrics, reference, use_attack = _resolve(args, split)
+    check_result_name(args.pred, split)
     preds = _best_per_key(load_predictions(args.pred))
     _check_coverage(split, preds)
     try:

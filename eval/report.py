@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -52,6 +53,9 @@ def locate_split(data):
 def run_and_report(parser, prog: str, compute, summarize, json_path) -> int:
     """Shared tail of the eval commands: compute, print the summary, write strict JSON; bad input exits 2."""
     try:
+        if json_path and Path(json_path).is_dir():  # refused before computing, not when writing
+            raise InputError(f"--json {json_path} is a folder; pass a file path for the JSON, e.g. "
+                             f"{Path(json_path) / 'scores.json'}")
         result = compute()
     except InputError as e:
         parser.exit(2, f"{prog}: error: {e}\n")

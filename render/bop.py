@@ -518,7 +518,9 @@ def results_csv_name(method: str, split_dir_name: str, dataset: str = "posepoiso
     names bop_toolkit would parse differently."""
     split, _, split_type = split_dir_name.partition("_")
     parts = {"method": method, "dataset": dataset, "split": split, "split type": split_type}
-    bad = [f"{k} {v!r}" for k, v in parts.items() if "_" in v or "-" in v or (not v and k != "split type")]
+    # a method may hold '-' (bop_toolkit's own sample results do: hodan-iros15_lm-test.csv), nothing may hold '_'
+    bad = [f"{k} {v!r}" for k, v in parts.items()
+           if "_" in v or ("-" in v and k != "method") or (not v and k != "split type")]
     if bad:
         raise ValueError(f"cannot name BOP results for {', '.join(bad)}: bop_toolkit splits the file name at '_' and "
                          "'-' (METHOD_DATASET-SPLIT[-TYPE].csv); rename the split folder SPLIT[_TYPE] or pass --out")

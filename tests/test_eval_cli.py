@@ -1,16 +1,19 @@
 """eval-pose on tiny BOP splits built in tmp_path, its input errors, and on the real LINEMOD frames when present."""
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import linemod_cat
+from linemod_cat import LINEMOD_CAT
 from posepoison.eval.cli import main
+from posepoison.render import bop
 from posepoison.render.bop import (PoseEstimate, camera_entry, models_info_entry, pose_entry, read_model, read_scene_gt,
                                    write_json_atomic, write_model_ply, write_results_csv)
 from posepoison.render.pose import rot_x, rot_y
 
-SHARED = Path(__file__).resolve().parents[1] / ".." / "shared"
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 HALF = np.array([50.0, 40.0, 30.0])
 OBJ = 1
@@ -251,21 +254,87 @@ def test_help_lists_the_metrics(capsys):
         assert word in out
 
 
+# ----------------------------------------------------------------------------------------- BOP result file names
+def bop_toolkit_parse(name):
+    """bop_toolkit's own parse of a results file name (scripts/eval_calc_errors.py), restated for the hand cases."""
+    info = os.path.splitext(os.path.basename(name))[0].split("_")
+    ds = info[1].split("-")
+    return info[0], ds[0], ds[1], ds[2] if len(ds) > 2 else None
+
+
+@pytest.mark.parametrize("method, split_dir, name, parsed", [
+    ("pvnet", "test_clean", "pvnet_posepoison-test-clean.csv", ("pvnet", "posepoison", "test", "clean")),
+    ("densefusion", "test_triggered", "densefusion_posepoison-test-triggered.csv",
+     ("densefusion", "posepoison", "test", "triggered")),
+    ("posediffusion", "train", "posediffusion_posepoison-train.csv", ("posediffusion", "posepoison", "train", None)),
+    ("hodan-iros15", "test", "hodan-iros15_posepoison-test.csv", ("hodan-iros15", "posepoison", "test", None)),
+])
+def test_result_names_parse_as_bop_toolkit_parses_them(method, split_dir, name, parsed):
+    assert bop.results_csv_name(method, split_dir) == name
+    assert bop_toolkit_parse(name) == parsed
+    p = bop.parse_results_csv_name(Path("runs") / name)
+    assert (p["method"], p["dataset"], p["split"], p["split_type"]) == parsed and p["split_dir"] == split_dir
+
+
+def test_names_bop_toolkit_cannot_parse():
+    with pytest.raises(IndexError):   # the old pred_test_clean.csv: bop_toolkit finds no DATASET-SPLIT part
+        bop_toolkit_parse("pred_test_clean.csv")
+    assert bop_toolkit_parse("cosypose_tless-test-primesense.csv") == ("cosypose", "tless", "test", "primesense")
+    assert bop.parse_results_csv_name("cosypose_tless-test-primesense.csv")["split_dir"] == "test_primesense"
+    for name in ("pred_test_clean.csv", "p.csv", "pvnet_posepoison.csv", "pvnet_posepoison-test-clean.json"):
+        assert bop.parse_results_csv_name(name) is None, name
+    for method, split_dir in (("pv_net", "test_clean"), ("pvnet", "test_clean_v2"), ("pvnet", "test-clean")):
+        with pytest.raises(ValueError, match="bop_toolkit splits the file name"):
+            bop.results_csv_name(method, split_dir)
+
+
+def test_eval_accepts_bop_names_and_other_names_and_refuses_a_bop_name_of_another_split(ds, tmp_path, capsys):
+    poses = {i: true_pose(i) for i in range(N_FRAMES)}
+    for name in ("pvnet_posepoison-test-clean.csv", "pred_test_clean.csv"):
+        assert run(tmp_path, write_preds(tmp_path / name, poses), ds / "test_clean")["ADD"] == 1.0
+    assert run(tmp_path, tmp_path / "pvnet_posepoison-test-clean.csv", ds / "test_clean" / "000000")["ADD"] == 1.0
+    wrong = write_preds(tmp_path / "pvnet_posepoison-test-triggered.csv", poses)
+    expect_error(tmp_path, capsys, ["--pred", str(wrong), "--data", str(ds / "test_clean")],
+                 "names the split test_triggered", "holds test_clean", "pass --data DATASET/test_triggered")
+
+
+# ----------------------------------------------------------------------------------------- more bad input
+def test_scene_gt_holding_a_list_exits_2(ds, tmp_path, capsys):
+    gt = ds / "test_clean" / "000000" / "scene_gt.json"
+    raw = json.loads(gt.read_text())
+    gt.write_text(json.dumps([raw[k] for k in sorted(raw, key=int)]))
+    good = write_preds(tmp_path / "p.csv", {i: true_pose(i) for i in range(N_FRAMES)})
+    expect_error(tmp_path, capsys, ["--pred", str(good), "--data", str(ds / "test_clean")],
+                 f"{gt} holds a JSON list, not an object keyed by image id", "repair the file or re-render")
+
+
+def test_json_a_folder_exits_2_before_evaluating(ds, tmp_path, capsys, monkeypatch):
+    import posepoison.eval.cli as E
+    monkeypatch.setattr(E, "evaluate", lambda args: pytest.fail("evaluated before checking --json"))
+    good = write_preds(tmp_path / "p.csv", {i: true_pose(i) for i in range(N_FRAMES)})
+    (tmp_path / "out").mkdir()
+    with pytest.raises(SystemExit) as e:
+        main(["--pred", str(good), "--data", str(ds / "test_clean"), "--json", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"eval-pose: error: --json {tmp_path / 'out'} is a folder" in err, err
+    assert not any((tmp_path / "out").iterdir())
+
+
 # ----------------------------------------------------------------------------------------- real data
 @pytest.mark.shared
+@pytest.mark.skipif(not LINEMOD_CAT.is_dir(), reason=f"{LINEMOD_CAT} absent")
 def test_real_linemod_cat_frames(tmp_path):
-    data = SHARED / "datasets" / "lm_cat_real"
-    if not (data / "test" / "000006" / "scene_gt.json").exists():
-        pytest.skip("../shared/datasets/lm_cat_real is absent")
-    gt = read_scene_gt(data / "test" / "000006")
+    """8 real frames spread over ../shared/datasets/linemod_cat, predicted at their labels and 20 mm off them."""
+    data = linemod_cat.subset(tmp_path / "lm", linemod_cat.frame_ids(8), images=False)
+    gt = read_scene_gt(data / "test" / linemod_cat.SCENE)
     exact = [PoseEstimate(6, i, g.obj_id, 1.0, g.R, g.t_mm) for i, gs in gt.items() for g in gs]
     write_results_csv(tmp_path / "gt.csv", exact)
     r = run(tmp_path, tmp_path / "gt.csv", data / "test")
-    assert r["n_frames"] == 11 and r["n_missing"] == 0
+    assert r["n_frames"] == 8 and r["n_missing"] == 0
     assert r["ADD"] == r["PEA"] == r["2DPE"] == 1.0
     assert r["models"]["6"]["diameter_mm"] == pytest.approx(154.5455, abs=1e-3)
     assert r["thresholds"]["image_width_px"] == [640]
-    # 20 mm along x: ADD = 20 mm > 15.45 mm, inside 5 cm 5 deg, and about 11 px at 1 m
+    # 20 mm along x: ADD = 20 mm > 15.45 mm, inside 5 cm 5 deg, and 11 to 17 px at these frames' 0.67 to 1.06 m
     shifted = [PoseEstimate(e.scene_id, e.im_id, e.obj_id, 1.0, e.R, e.t_mm + [20.0, 0, 0]) for e in exact]
     write_results_csv(tmp_path / "shift.csv", shifted)
     r = run(tmp_path, tmp_path / "shift.csv", data / "test")
