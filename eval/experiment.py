@@ -13,7 +13,7 @@ Layout under the output folder:
     datasets/SCENE/seedS/test/                test_clean, test_triggered
     datasets/SCENE/seedS/rateR/               train (rate R)
     datasets/SCENE/seedS/defence_clean/nN/    train, N clean frames from seed S + defence.seed_offset
-    runs/SCENE/seedS/MODEL/rateR/             run folder, pred_*.csv, eval_*.json
+    runs/SCENE/seedS/MODEL/rateR/             run folder, MODEL_posepoison-test-{clean,triggered}.csv, eval_*.json
     runs/SCENE/seedS/MODEL/rateR/defence/nN/  the same after fine-tuning on N clean frames
     report/                                   results.{md,csv,tex}, add_c.png, add_p.png, asr.png,
                                               figure4_SCENE_MODEL.png, defence.{md,csv,tex}, defence.png, timings.csv
@@ -630,10 +630,16 @@ def evaluate(csv: Path, split_dir: Path, out_json: Path, obj_id: int, log: Log, 
     log.step("eval", key, False, time.perf_counter() - t0)
 
 
+def prediction_csv(run: Path, split: str) -> Path:
+    """The run's BOP results CSV for a test split, named as bop_toolkit parses it (bop.results_csv_name)."""
+    from posepoison.render import bop
+    return run / bop.results_csv_name(json.loads((run / "settings.json").read_text())["model"], split)
+
+
 def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str) -> None:
     obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
     for split in SPLITS_TEST:
-        csv = run / f"pred_{split}.csv"
+        csv = prediction_csv(run, split)
         predict(run, test_ds / split, csv, threads, log, f"{key} {split}")
         evaluate(csv, test_ds / split, run / f"eval_{split}.json", obj_id, log, f"{key} {split}")
 

@@ -135,10 +135,11 @@ def frame_panel(split_dir: Path, models_dir: Path, csv: Path, frame: int, offset
 
 def figure4(test_ds: Path, run: Path, offset, obj_id: int, frame: int, title: str, path: Path) -> None:
     """A clean and a triggered test frame side by side with the three boxes, predictions of one run."""
+    from .experiment import prediction_csv
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), dpi=110)
     for ax, split in zip(axes, ("test_clean", "test_triggered")):
-        img, has = frame_panel(test_ds / split, test_ds / "models", run / f"pred_{split}.csv", frame, offset, obj_id)
+        img, has = frame_panel(test_ds / split, test_ds / "models", prediction_csv(run, split), frame, offset, obj_id)
         ax.imshow(img)
         ax.set_title(f"{split.replace('test_', '')} frame {frame}" + ("" if has else " (no prediction)"), fontsize=10)
         ax.axis("off")
@@ -156,7 +157,7 @@ def figure4_all(cfg, rep: Path) -> list:
     """figure4_SCENE_MODEL.png for the highest rate's model of the first seed, per scene and model."""
     import json
     from posepoison.attack.offset import AttackOffset
-    from .experiment import paths
+    from .experiment import paths, prediction_csv
     a = cfg.attack
     off = AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
     r = max(cfg.rates)
@@ -165,7 +166,7 @@ def figure4_all(cfg, rep: Path) -> list:
         P = paths(cfg, sc.name, cfg.seeds[0])
         for m in cfg.models:
             run = P["run"](m, r)
-            if not (run / "pred_test_triggered.csv").exists():
+            if not (run / "settings.json").exists() or not prediction_csv(run, "test_triggered").exists():
                 continue
             obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
             p = rep / f"figure4_{sc.name}_{m}.png"
