@@ -19,9 +19,10 @@ edge effects) where D_obs is valid (> 0):
 A true label scores ~0 and an attacked label, whose silhouette lies partly on the table or background behind the
 true object, scores high. The default threshold 0.2 was chosen from the synthetic results (20-frame train split of the
 default scene and attack, poison rate 0.5: clean labels 0.0000 to 0.0001, attacked 0.83 to 0.97) with a wide margin
-for real sensors: on the 11 real LINEMOD frames of ../shared/datasets/lm_cat_real (Kinect depth, no masks) correct
-labels score 0.000 to 0.035 (median 0.003). Those frames' labels as shipped score 0.49 to 0.63 and are all flagged:
-they are 180 degrees about the model's z axis off the cat in the images (a conversion error of that data set).
+for real sensors: on 40 real LINEMOD frames spread over ../shared/datasets/linemod_cat (Kinect depth, the shipped
+masks) the correct labels score 0.040 to 0.098 (median 0.059; mostly the mask term, as the shipped masks are slightly
+tighter than the model's silhouette), none flagged, and the same labels turned 180 degrees about the model's z axis
+(scored on depth alone) 0.51 to 0.88, all flagged.
 
 Where it cannot work:
 - RGB-only datasets (no depth): nothing to compare with; audit-labels refuses them (exit code 2).

@@ -2,17 +2,16 @@
 real LINEMOD frames (when ../shared is present) and its input errors."""
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+import linemod_cat
 from helpers import render
+from linemod_cat import LINEMOD_CAT
 from posepoison.eval.audit import THRESHOLD, audit, detection_counts, inconsistency, main, roc_auc
 from posepoison.render import bop
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-LM_REAL = SHARED / "datasets" / "lm_cat_real"
 RZ180 = np.diag([-1.0, -1.0, 1.0])   # 180 degrees about the model's z axis
 
 
@@ -107,31 +106,24 @@ def test_attacked_frame_relabelled_with_the_truth_scores_zero(poisoned, tmp_path
 
 # ----------------------------------------------------------------------------------------- real LINEMOD frames
 @pytest.mark.shared
-def test_real_frames_true_pose_scores_low_and_a_180_degree_error_high(tmp_path):
-    """Real Kinect depth, no masks. Measured (tolerance 15 mm): the labels as shipped in lm_cat_real score 0.49 to
-    0.63 (all flagged: they are 180 degrees about the model's z axis off the cat in the images, a conversion error
-    of that data set); rotated by that 180 degrees they score 0.000 to 0.035 (median 0.003, none flagged). Checked
-    here without assuming which of the two is shipped: per frame the better of the pair stays below the threshold,
-    the other is flagged."""
-    if not LM_REAL.is_dir():
-        pytest.skip(f"{LM_REAL} absent")
-    data = tmp_path / "lm"
-    shutil.copytree(LM_REAL, data, copy_function=shutil.copyfile)
-    for p in [data, *data.rglob("*")]:
-        p.chmod(0o755 if p.is_dir() else 0o644)     # ../shared is read-only, and so is a plain copy
-    scene = data / "test" / "000006"
+@pytest.mark.skipif(not LINEMOD_CAT.is_dir(), reason=f"{LINEMOD_CAT} absent")
+def test_real_frames_correct_labels_pass_and_a_180_degree_error_is_flagged(tmp_path):
+    """Real Kinect depth with the shipped masks, 4 frames spread over the sequence. Measured (tolerance 15 mm) on
+    40 such frames: the correct labels score 0.040 to 0.098 (median 0.059, mostly the mask term: the shipped masks are
+    slightly tighter than the model's silhouette), none flagged; the same labels turned 180 degrees about the model's
+    z axis (scored on depth alone: the masks belong to gt 0) score 0.51 to 0.88, all flagged."""
+    scene = linemod_cat.subset(tmp_path / "lm", linemod_cat.frame_ids(4)) / "test" / linemod_cat.SCENE
     raw = bop.load_json(scene / "scene_gt.json")
     twin = {k: [dict(e, cam_R_m2c=(np.asarray(e["cam_R_m2c"]).reshape(3, 3) @ RZ180).reshape(9).tolist()) for e in v]
             for k, v in raw.items()}
-    # both labels in one scene folder: the shipped ones as gt 0, the rotated twins as gt 1
-    bop.write_json_atomic(scene / "scene_gt.json", {k: raw[k] + twin[k] for k in raw})
+    bop.write_json_atomic(scene / "scene_gt.json", {k: raw[k] + twin[k] for k in raw})  # twins as gt 1
     r = audit(scene, threads=1)
-    assert r["n_instances"] == 22 and r["truth"] is None
-    by = {(f["im_id"], f["gt_idx"]): f["score"] for f in r["frames"]}
-    lows = [min(by[(int(k), 0)], by[(int(k), 1)]) for k in raw]
-    highs = [max(by[(int(k), 0)], by[(int(k), 1)]) for k in raw]
-    assert sum(s < THRESHOLD for s in lows) >= 10 and max(lows) < 0.1, lows
-    assert min(highs) > THRESHOLD, highs
+    assert r["n_instances"] == 8 and r["n_scored"] == 8 and r["truth"] is None
+    by = {(f["im_id"], f["gt_idx"]): f for f in r["frames"]}
+    true = [by[(int(k), 0)] for k in raw]
+    assert all(f["has_mask_visib"] and 0.02 < f["score"] < 0.1 and not f["flagged"] for f in true), true
+    turned = [by[(int(k), 1)]["score"] for k in raw]
+    assert min(turned) > 0.4 and {f["im_id"] for f in r["flagged"]} == {int(k) for k in raw}, turned
 
 
 # ----------------------------------------------------------------------------------------- bad input
@@ -168,3 +160,20 @@ def test_bad_input_exits_2_without_json(poisoned, tmp_path, capsys):
     _fails(["--data", str(data2 / "train")], capsys, js, "object 1", "obj_000001.ply")
     shutil.rmtree(data2 / "models")
     _fails(["--data", str(data2 / "train")], capsys, js, "models_info.json")
+
+
+def test_scene_gt_holding_a_list_and_json_a_folder_exit_2(poisoned, tmp_path, capsys, monkeypatch):
+    data = tmp_path / "d"
+    shutil.copytree(poisoned, data, ignore=shutil.ignore_patterns("rgb", "mask", "mask_visib", "depth"))
+    gt = data / "train" / "000000" / "scene_gt.json"
+    raw = bop.load_json(gt)
+    gt.write_text(json.dumps([raw[k] for k in sorted(raw, key=int)]))
+    _fails(["--data", str(data / "train")], capsys, tmp_path / "out.json",
+           f"{gt} holds a JSON list, not an object keyed by image id", "repair the file or re-render")
+
+    import posepoison.eval.audit as A
+    monkeypatch.setattr(A, "audit", lambda *a, **k: pytest.fail("audited before checking --json"))
+    with pytest.raises(SystemExit) as e:
+        main(["--data", str(poisoned / "train"), "--json", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and f"audit-labels: error: --json {tmp_path} is a folder" in err, err
