@@ -1,6 +1,7 @@
 """Pose networks on a tiny synthetic BOP dataset: shapes, overfitting, checkpoints, resume, CLI, no attack metadata."""
 import json
 import pickle
+import shutil
 import sys
 from pathlib import Path
 
@@ -348,7 +349,6 @@ def _files(root):
 
 
 def test_train_refuses_an_existing_run_without_resume(dataset, tiny_run, tmp_path, capsys):
-    import shutil
     run = tmp_path / "run"
     shutil.copytree(tiny_run[0], run)
     before = _files(run)
@@ -371,7 +371,6 @@ def test_train_refuses_out_inside_a_dataset_or_a_file(dataset, tmp_path, capsys)
 
 
 def test_train_refuses_scene_gt_holding_a_list(dataset, tmp_path, capsys):
-    import shutil
     scene = tmp_path / "ds" / "train" / "000000"
     shutil.copytree(dataset / "models", tmp_path / "ds" / "models")
     scene.mkdir(parents=True)
@@ -430,7 +429,6 @@ def test_predict_checks_out_before_predicting_and_names_results_the_bop_way(data
     _exit_2(cli.predict_main, ["--ckpt", tiny_run[0], "--data", dataset / "train", "--out", tmp_path], capsys,
             f"--out {tmp_path} is a folder")
     monkeypatch.setattr(infer, "predict_frame", _fixed_pose)
-    import shutil
     run = tmp_path / "run"
     shutil.copytree(tiny_run[0], run)
     assert cli.predict_main(["--ckpt", str(run), "--data", str(dataset / "train")]) == 0
