@@ -69,7 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Example: eval-pose --pred preds.csv --data DATASET/test_triggered --json scores.json")
     p.add_argument("--pred", required=True, metavar="CSV",
                    help="BOP results CSV (scene_id,im_id,obj_id,score,R,t,time; t in mm). Several rows for one "
-                        "(scene, image, object): the highest score is used.")
+                        "(scene, image, object): the highest score is used. A name in bop_toolkit's form "
+                        "METHOD_DATASET-SPLIT[-TYPE].csv (as predict-pose writes by default) must name the --data "
+                        "split (test-clean for test_clean); other names are taken as they are.")
     p.add_argument("--data", required=True, metavar="SPLIT_DIR",
                    help="split folder holding BOP scene folders (e.g. DATASET/test_clean or DATASET/test_triggered), "
                         "or one scene folder; the models are found in the nearest models/ above it")

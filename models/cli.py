@@ -39,7 +39,8 @@ def train_main(argv=None):
     p.add_argument("--model", required=True, choices=MODELS)
     p.add_argument("--data", required=True, nargs="+", help="dataset split folders or scene folders (scene_gt.json)")
     p.add_argument("--epochs", type=int, required=True)
-    p.add_argument("--out", required=True, help="run folder: settings.json, last.pt, best.pt, log.jsonl")
+    p.add_argument("--out", required=True, help="run folder: settings.json, last.pt, best.pt, log.jsonl (one that holds "
+                                                "a run is refused without --resume, and so is one inside a dataset)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate of the cosine schedule (default per model: "
