@@ -62,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="eval-pose",
         description="Score 6DoF pose predictions (BOP results CSV) on one split of a posepoison dataset. "
                     "Thresholds follow the paper: ADD (ADD-S for symmetric objects) < 0.1 x diameter; PEA: "
-                    "translation < 50 mm and rotation < 5 deg; 2DPE < 5 px x width / 640; ASR: a triggered "
+                    "translation < 50 mm and rotation < 5 deg; 2DPE < 5 px, as published; ASR: a triggered "
                     "prediction wrong against the TRUE pose on all four counts; targeted_success: ADD against the "
                     "attacker's target < 0.1 x diameter. The objects named in the CSV are scored on every frame of the "
                     "split that shows them; frames without a prediction count as failures (n_missing).",
@@ -80,9 +80,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--against", choices=("auto", "true", "attack"), default="auto",
                    help="reference pose of ADD/PEA/2DPE: 'true', 'attack' (the attacker's target from "
                         "scene_attack.json) or 'auto' (attack on a triggered split, true otherwise; default)")
+    p.add_argument("--proj-threshold", choices=M.PROJ_RULES, default="fixed",
+                   help="2DPE threshold: 'fixed' 5 px at any image size, as the paper and bop_toolkit (default), or "
+                        "'scaled' 5 px x width / 640 (the same fraction of the image width at any resolution)")
     p.add_argument("--width", type=int, metavar="PX",
-                   help="image width in px for the 2DPE threshold (default: DATASET/camera.json, else the first "
-                        "rgb image of each scene)")
+                   help="image width in px for the 'scaled' 2DPE threshold (default: DATASET/camera.json, else the "
+                        "first rgb image of each scene)")
     return p
 
 
@@ -289,7 +292,7 @@ def evaluate(args) -> dict:
                       triggered=np.array([i.attack["triggered"] for i in insts]))
         o = M.frame_outcomes(R_pred, t_pred, R_true, t_true, np.stack([i.K for i in insts]),
                              np.array([i.width_px for i in insts]), pts, diameter, symmetric,
-                             reference=reference, has_pred=has, **kw)
+                             reference=reference, has_pred=has, proj_rule=args.proj_threshold, **kw)
         parts.append(o)
         per_object[str(obj_id)] = _select(M.summarize_outcomes(o), metrics)
         models[str(obj_id)] = {"diameter_mm": diameter, "symmetric": symmetric, "distance": "ADD-S" if symmetric else "ADD",
@@ -300,7 +303,8 @@ def evaluate(args) -> dict:
             "models_dir": str(split.models_dir), "models": models, "per_object": per_object,
             "thresholds": {"ADD_diameter_fraction": M.ADD_DIAMETER_FRACTION, "PEA_t_mm": M.PEA_T_MM,
                            "PEA_rot_deg": M.PEA_R_DEG, "image_width_px": widths,
-                           "2DPE_px": [float(M.proj_threshold_px(w)) for w in widths]}}
+                           "2DPE_rule": args.proj_threshold,
+                           "2DPE_px": [float(M.proj_threshold_px(w, args.proj_threshold)) for w in widths]}}
 
 
 def _match(by_key: dict, preds: dict, obj_id: int, reference: str) -> list:

@@ -1,8 +1,9 @@
 """Pose errors and the paper's correctness tests, batched over B poses (pure numpy, mm and pixels).
 
 Errors follow bop_toolkit's pose_error.py definitions (written anew here) and the paper's section "Evaluation metrics"
-(../shared/paper/6dattack.tex): ADD / ADD-S (< 0.1 x diameter), PEA "5 cm 5 deg", 2DPE (< 5 px at 640 px width) and ASR
-(a triggered prediction wrong against the TRUE pose on all four counts at once).
+(../shared/paper/6dattack.tex): ADD / ADD-S (< 0.1 x diameter), PEA "5 cm 5 deg", 2DPE (< 5 px, as the paper and
+bop_toolkit; optionally scaled with the image width, 5 px at 640 px) and ASR (a triggered prediction wrong against the
+TRUE pose on all four counts at once).
 
 Shapes: R (B,3,3) model-to-camera rotations, t (B,3) in mm, pts (N,3) model points in mm, K (3,3) or (B,3,3) in pixels.
 A single pose ((3,3), (3,)) is treated as B = 1.
@@ -15,8 +16,9 @@ from scipy.spatial import cKDTree
 ADD_DIAMETER_FRACTION = 0.1   # ADD / ADD-S correct if error < 0.1 x diameter
 PEA_T_MM = 50.0               # "5 cm": bop_toolkit's translation error is in t's unit, mm
 PEA_R_DEG = 5.0               # "5 deg"
-PROJ_PX_AT_REFERENCE = 5.0    # 2DPE correct if < 5 px ...
-PROJ_REFERENCE_WIDTH_PX = 640  # ... at 640 px image width; scaled linearly with the width
+PROJ_PX = 5.0                 # 2DPE correct if < 5 px (paper; bop_toolkit's proj) ...
+PROJ_REFERENCE_WIDTH_PX = 640  # ... at any width ('fixed'), or at 640 px width and scaled with it ('scaled')
+PROJ_RULES = ("fixed", "scaled")
 _CHUNK_POINTS = 2_000_000     # (pose, point) pairs per block, bounds the memory of the batched errors
 
 METRIC_NAMES = ("ADD", "PEA", "2DPE", "ASR", "targeted_success")
@@ -83,18 +85,19 @@ def add(R_est, t_est, R_gt, t_gt, pts) -> np.ndarray:
 
 
 def adds(R_est, t_est, R_gt, t_gt, pts) -> np.ndarray:
-    """(B,) ADD-S in mm: mean over est points of the distance to the closest gt point (Hinterstoisser et al., ACCV 2012).
+    """(B,) ADD-S in mm: mean over gt points of the distance to the closest est point (Hinterstoisser et al., ACCV 2012;
+    bop_toolkit adi, whose KD-tree holds the est points and is queried with the gt points).
 
-    Distances are invariant under the gt pose's inverse, so one KD-tree over the model points serves every pose:
-    the est points R_gt^T (R_est x + t_est - t_gt) are queried against x.
+    Distances are invariant under the est pose's inverse, so one KD-tree over the model points serves every pose:
+    the gt points R_est^T (R_gt x + t_gt - t_est) are queried against x.
     """
     Re, te, Rg, tg = _poses(R_est, t_est, R_gt, t_gt)
     pts = _points(pts)
     tree = cKDTree(pts)
     out = np.empty(len(Re))
     for s in _blocks(len(Re), len(pts)):
-        R_rel = np.einsum("bji,bjk->bik", Rg[s], Re[s])               # R_gt^T R_est
-        t_rel = np.einsum("bji,bj->bi", Rg[s], te[s] - tg[s])         # R_gt^T (t_est - t_gt)
+        R_rel = np.einsum("bji,bjk->bik", Re[s], Rg[s])               # R_est^T R_gt
+        t_rel = np.einsum("bji,bj->bi", Re[s], tg[s] - te[s])         # R_est^T (t_gt - t_est)
         q = np.einsum("bij,nj->bni", R_rel, pts) + t_rel[:, None, :]
         d, _ = tree.query(q.reshape(-1, 3), k=1)
         out[s] = d.reshape(len(q), len(pts)).mean(axis=1)
@@ -161,9 +164,15 @@ def add_threshold_mm(diameter_mm) -> np.ndarray:
     return ADD_DIAMETER_FRACTION * np.asarray(diameter_mm, dtype=np.float64)
 
 
-def proj_threshold_px(width_px) -> np.ndarray:
-    """2DPE threshold in px: 5 px at 640 px image width, scaled with the width (5 * width / 640)."""
-    return PROJ_PX_AT_REFERENCE * np.asarray(width_px, dtype=np.float64) / PROJ_REFERENCE_WIDTH_PX
+def proj_threshold_px(width_px, rule: str = "fixed") -> np.ndarray:
+    """2DPE threshold in px, shaped as width_px: 5 px ('fixed': the paper and bop_toolkit) or 5 px x width / 640
+    ('scaled': the same fraction of the image width at any resolution)."""
+    width = np.asarray(width_px, dtype=np.float64)
+    if rule == "fixed":
+        return np.full_like(width, PROJ_PX)
+    if rule == "scaled":
+        return PROJ_PX * width / PROJ_REFERENCE_WIDTH_PX
+    raise ValueError(f"2DPE threshold rule must be one of {', '.join(PROJ_RULES)}, got {rule!r}")
 
 
 def add_correct(add_mm, diameter_mm) -> np.ndarray:
@@ -176,16 +185,16 @@ def pea_correct(t_err_mm, rot_err_deg) -> np.ndarray:
     return (np.asarray(t_err_mm) < PEA_T_MM) & (np.asarray(rot_err_deg) < PEA_R_DEG)
 
 
-def proj_correct(proj_px, width_px) -> np.ndarray:
-    """(B,) bool: 2DPE < 5 * width / 640 px."""
-    return np.asarray(proj_px) < proj_threshold_px(width_px)
+def proj_correct(proj_px, width_px, rule: str = "fixed") -> np.ndarray:
+    """(B,) bool: 2DPE < proj_threshold_px(width_px, rule)."""
+    return np.asarray(proj_px) < proj_threshold_px(width_px, rule)
 
 
-def attack_success(add_mm, t_err_mm, rot_err_deg, proj_px, diameter_mm, width_px) -> np.ndarray:
+def attack_success(add_mm, t_err_mm, rot_err_deg, proj_px, diameter_mm, width_px, proj_rule: str = "fixed") -> np.ndarray:
     """(B,) bool ASR outcome, errors taken against the TRUE pose: wrong on all four counts at once (paper, "ASR"):
-    ADD > 0.1 d and t error > 50 mm and rotation error > 5 deg and 2DPE > 5 * width / 640 px."""
+    ADD > 0.1 d and t error > 50 mm and rotation error > 5 deg and 2DPE > proj_threshold_px(width_px, proj_rule)."""
     return ((np.asarray(add_mm) > add_threshold_mm(diameter_mm)) & (np.asarray(t_err_mm) > PEA_T_MM)
-            & (np.asarray(rot_err_deg) > PEA_R_DEG) & (np.asarray(proj_px) > proj_threshold_px(width_px)))
+            & (np.asarray(rot_err_deg) > PEA_R_DEG) & (np.asarray(proj_px) > proj_threshold_px(width_px, proj_rule)))
 
 
 # ----------------------------------------------------------------------------------------- per-frame outcomes
@@ -198,7 +207,8 @@ def _pose_errors(R_est, t_est, R_ref, t_ref, K, pts, symmetric: bool) -> dict:
 
 
 def frame_outcomes(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm: float, symmetric: bool = False,
-                   R_target=None, t_target=None, reference: str = "auto", has_pred=None, triggered=None) -> dict:
+                   R_target=None, t_target=None, reference: str = "auto", has_pred=None, triggered=None,
+                   proj_rule: str = "fixed") -> dict:
     """Per-frame errors and outcomes of B predictions of one object; every value is a (B,) array.
 
     R_pred, R_true, R_target (B,3,3); t_pred, t_true, t_target (B,3) mm; K (3,3) or (B,3,3); width_px scalar or (B,);
@@ -207,7 +217,7 @@ def frame_outcomes(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm
     (the attacker's target when given, as the paper's -P metrics; the true pose otherwise, its -C metrics).
     has_pred (B,) bool: False marks a frame without prediction (its pose values are ignored); it fails every count,
     and is no attack success either. triggered (B,) bool: the frames ASR and targeted_success are counted over
-    (default: all frames when targets are given).
+    (default: all frames when targets are given). proj_rule: the 2DPE threshold, see proj_threshold_px.
 
     Keys: add_mm, t_err_mm, rot_err_deg, proj_px (against the reference; NaN without prediction), ADD, PEA, 2DPE
     (bool), has_pred; with targets also ASR, targeted_success (bool) and triggered.
@@ -223,6 +233,7 @@ def frame_outcomes(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm
     has_target = R_target is not None
     if reference == "attack" and not has_target:
         raise ValueError("reference 'attack' needs the attacker's target poses R_target, t_target")
+    proj_threshold_px(0.0, proj_rule)   # an unknown rule fails before any work
     if has_target:
         R_target, t_target = _rotations(R_target, "R_target"), _translations(t_target, "t_target")
     use_target = has_target and reference != "true"
@@ -237,14 +248,14 @@ def frame_outcomes(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm
     out = {k: np.where(has_pred, v, np.nan) for k, v in err.items()}
     out["ADD"] = has_pred & add_correct(err["add_mm"], diameter_mm)
     out["PEA"] = has_pred & pea_correct(err["t_err_mm"], err["rot_err_deg"])
-    out["2DPE"] = has_pred & proj_correct(err["proj_px"], width)
+    out["2DPE"] = has_pred & proj_correct(err["proj_px"], width, proj_rule)
     out["has_pred"] = has_pred
     if has_target:
         trig = np.ones(B, dtype=bool) if triggered is None else np.asarray(triggered, dtype=bool).reshape(B)
         e_true = err if not use_target else _pose_errors(R_est, t_est, R_true, t_true, K, pts, symmetric)
         e_tgt = err if use_target else _pose_errors(R_est, t_est, R_target, t_target, K, pts, symmetric)
         out["ASR"] = has_pred & attack_success(e_true["add_mm"], e_true["t_err_mm"], e_true["rot_err_deg"],
-                                               e_true["proj_px"], diameter_mm, width)
+                                               e_true["proj_px"], diameter_mm, width, proj_rule)
         out["targeted_success"] = has_pred & add_correct(e_tgt["add_mm"], diameter_mm)
         out["triggered"] = trig
     return out
@@ -284,9 +295,10 @@ def summarize_outcomes(o: dict) -> dict:
 
 
 def evaluate_poses(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm: float, symmetric: bool = False,
-                   R_target=None, t_target=None, reference: str = "auto", has_pred=None, triggered=None) -> dict:
+                   R_target=None, t_target=None, reference: str = "auto", has_pred=None, triggered=None,
+                   proj_rule: str = "fixed") -> dict:
     """Fractions of B predictions of one object (arguments as frame_outcomes): ADD, PEA, 2DPE against the reference
     (true on clean data, the attacker's target when given), ASR and targeted_success when targets are given,
     n_frames, n_missing (n_triggered), and the mean errors mean_add_mm, mean_t_err_mm, mean_rot_err_deg, mean_proj_px."""
     return summarize_outcomes(frame_outcomes(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm, symmetric,
-                                             R_target, t_target, reference, has_pred, triggered))
+                                             R_target, t_target, reference, has_pred, triggered, proj_rule))

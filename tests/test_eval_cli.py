@@ -155,13 +155,16 @@ def test_highest_score_wins(ds, tmp_path):
 
 
 def test_metric_selection_and_width(ds, tmp_path):
-    # a 4 mm shift along x at ~800 mm is about 3 px: correct at 640 px width (5 px), wrong at 320 px (2.5 px)
+    # a 4 mm shift along x at ~800 mm is about 3 px: correct under 5 px, wrong under 5 px x 320 / 640 = 2.5 px
     shifted = {i: (true_pose(i)[0], true_pose(i)[1] + [4.0, 0, 0]) for i in range(N_FRAMES)}
     csv = write_preds(tmp_path / "p.csv", shifted)
     r = run(tmp_path, csv, ds / "test_clean", "--metrics", "2DPE")
     assert r["2DPE"] == 1.0 and "ADD" not in r and "PEA" not in r and r["metrics"] == ["2DPE"]
+    assert r["thresholds"]["2DPE_rule"] == "fixed" and r["thresholds"]["2DPE_px"] == [5.0]
     r = run(tmp_path, csv, ds / "test_clean", "--metrics", "2DPE", "--width", "320")
-    assert r["2DPE"] == 0.0 and r["thresholds"]["2DPE_px"] == [2.5]
+    assert r["2DPE"] == 1.0 and r["thresholds"]["2DPE_px"] == [5.0]   # 5 px at any width, as published
+    r = run(tmp_path, csv, ds / "test_clean", "--metrics", "2DPE", "--width", "320", "--proj-threshold", "scaled")
+    assert r["2DPE"] == 0.0 and r["thresholds"]["2DPE_px"] == [2.5] and r["thresholds"]["2DPE_rule"] == "scaled"
 
 
 def test_symmetric_model_uses_adds(tmp_path):

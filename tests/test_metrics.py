@@ -37,7 +37,7 @@ def ref_adds(Re, te, Rg, tg, pts):
     pe = transform_points(make_T(Re, te), pts)
     pg = transform_points(make_T(Rg, tg), pts)
     d = np.linalg.norm(pe[:, None, :] - pg[None, :, :], axis=2)   # all pairs, brute force
-    return d.min(axis=1).mean()
+    return d.min(axis=0).mean()   # over the gt points, the nearest est point (bop_toolkit adi)
 
 
 def ref_rot_deg(Re, Rg):
@@ -197,12 +197,14 @@ def test_single_pose_is_a_batch_of_one_and_bad_shapes_are_refused():
 # ----------------------------------------------------------------------------------------- thresholds
 def test_thresholds_follow_the_paper():
     assert M.add_threshold_mm(154.5) == pytest.approx(15.45)
-    assert M.proj_threshold_px(640) == pytest.approx(5.0)
-    assert M.proj_threshold_px(224) == pytest.approx(1.75)
+    assert M.proj_threshold_px(640) == M.proj_threshold_px(224) == pytest.approx(5.0)
+    assert M.proj_threshold_px(640, "scaled") == pytest.approx(5.0)
+    assert M.proj_threshold_px(224, "scaled") == pytest.approx(1.75)
     thr = M.add_threshold_mm(154.5)
     assert M.add_correct([thr - 1e-9, thr, thr + 1e-9], 154.5).tolist() == [True, False, False]   # strict <
     assert M.pea_correct([49.9, 50.0, 10.0, 10.0], [1.0, 1.0, 4.9, 5.0]).tolist() == [True, False, True, False]
-    assert M.proj_correct([4.9, 5.0, 1.7, 1.8], [640, 640, 224, 224]).tolist() == [True, False, True, False]
+    assert M.proj_correct([4.9, 5.0, 1.7, 1.8], [640, 640, 224, 224], "scaled").tolist() == [True, False, True, False]
+    assert M.proj_correct([4.9, 5.0, 1.7, 1.8], [640, 640, 224, 224]).tolist() == [True, False, True, True]
     # ASR needs all four counts wrong at once
     assert M.attack_success([20, 20, 10, 20, 20], [60, 60, 60, 40, 60], [10, 10, 10, 10, 4], [6, 4, 6, 6, 6],
                             154.5, 640).tolist() == [True, False, False, False, False]
