@@ -130,7 +130,7 @@ def load_frame(ref: FrameRef, need_mask: bool = True) -> Frame:
 # ----------------------------------------------------------------------------------------- crops
 def box_from_mask(mask: np.ndarray, scale: float = BOX_SCALE) -> np.ndarray:
     """Square box (x0, y0, side) in pixels around the True pixels of a (H,W) mask, side = scale * max(w, h)."""
-    x, y, w, h = bop.mask_bbox(mask)
+    x, y, w, h = bop.mask_extent(mask)
     if w <= 0:
         raise ValueError("box_from_mask: empty mask")
     return box_from_bbox(x, y, w, h, scale)
@@ -158,7 +158,7 @@ def crop_affine(box, size: int) -> np.ndarray:
 
 def box_from_crop_mask(mask_c: np.ndarray, box, scale: float = BOX_SCALE) -> np.ndarray:
     """Square box in ORIGINAL pixels around the True pixels of a (S,S) mask predicted on the crop `box`."""
-    x, y, w, h = bop.mask_bbox(mask_c)
+    x, y, w, h = bop.mask_extent(mask_c)
     if w <= 0:
         raise ValueError("box_from_crop_mask: empty mask")
     x0, y0, side = box

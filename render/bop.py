@@ -101,27 +101,62 @@ def mask_name(im_id: int, gt_idx, visib: bool) -> str:
 
 
 # ----------------------------------------------------------------------------------------- per-object info
+# Boxes are BOP's [x, y, w, h] (bop_toolkit misc.calc_2d_bbox): (x, y) the top-left pixel, w = x_max - x_min and
+# h = y_max - y_min over the pixels, so the box spans pixels x..x+w inclusive; [-1, -1, -1, -1] when empty.
+EMPTY_BOX = [-1, -1, -1, -1]
+
+
+def bbox_of_pixels(xs, ys) -> list[int]:
+    """BOP [x, y, w, h] of integer pixel coordinates xs, ys (N,) (calc_2d_bbox); EMPTY_BOX when N = 0."""
+    xs, ys = np.asarray(xs), np.asarray(ys)
+    if xs.size == 0:
+        return list(EMPTY_BOX)
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
+
+
 def mask_bbox(mask: np.ndarray) -> list[int]:
-    """[x, y, w, h] of the True pixels, [-1, -1, -1, -1] when empty (BOP convention)."""
+    """BOP [x, y, w, h] of the True pixels of a (H,W) mask (w = x_max - x_min), EMPTY_BOX when empty."""
     ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
-        return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+    return bbox_of_pixels(xs, ys)
+
+
+def mask_extent(mask: np.ndarray) -> list[int]:
+    """[x, y, n_columns, n_rows] spanned by the True pixels of a (H,W) mask (one more than BOP's w, h), [-1]*4 when
+    empty: the pixel extent crops are cut from."""
+    x, y, w, h = mask_bbox(mask)
+    return [x, y, w + 1, h + 1] if w >= 0 else list(EMPTY_BOX)
+
+
+def silhouette_extent(mask: np.ndarray, xs_outside, ys_outside) -> tuple[int, list[int]]:
+    """(px_count_all, bbox_obj) of a whole silhouette: the True pixels of the in-image (H,W) mask and the pixels
+    (xs_outside, ys_outside) (N,) of its part beyond the image border, as calc_gt_info counts them on its 3x canvas."""
+    ys, xs = np.nonzero(mask)
+    xs = np.concatenate([xs, np.asarray(xs_outside, dtype=xs.dtype)])
+    ys = np.concatenate([ys, np.asarray(ys_outside, dtype=ys.dtype)])
+    return int(len(xs)), bbox_of_pixels(xs, ys)
 
 
 def bbox_from_uv(uv: np.ndarray) -> list[int]:
-    """[x, y, w, h] of the pixel centres covered by projected points (N,2); may extend beyond the image."""
+    """BOP [x, y, w, h] of the pixel centres inside the bounding box of projected points uv (N,2) px; may extend
+    beyond the image; EMPTY_BOX when it holds no pixel centre. A search box: the silhouette of a mesh in front of the
+    camera lies inside it."""
     x0, y0 = np.ceil(uv.min(axis=0))
     x1, y1 = np.floor(uv.max(axis=0))
-    return [int(x0), int(y0), int(max(x1 - x0 + 1, 0)), int(max(y1 - y0 + 1, 0))]
+    if x1 < x0 or y1 < y0:
+        return list(EMPTY_BOX)
+    return [int(x0), int(y0), int(x1 - x0), int(y1 - y0)]
 
 
-def gt_info_entry(mask, mask_visib, depth_valid, bbox_obj) -> dict:
-    """scene_gt_info.json entry from boolean (H,W) masks."""
-    px_all = int(np.count_nonzero(mask))
+def gt_info_entry(mask, mask_visib, depth_valid, bbox_obj, px_count_all: int | None = None) -> dict:
+    """scene_gt_info.json entry as bop_toolkit's calc_gt_info writes it, from boolean (H,W) masks.
+
+    px_count_all and bbox_obj describe the whole silhouette, also the part outside the image (calc_gt_info renders
+    on a canvas three times the image); px_count_all defaults to the in-image mask's count. bbox_obj is EMPTY_BOX
+    when nothing is visible, as in calc_gt_info."""
+    px_all = int(np.count_nonzero(mask)) if px_count_all is None else int(px_count_all)
     px_visib = int(np.count_nonzero(mask_visib))
     return {
-        "bbox_obj": [int(x) for x in bbox_obj],
+        "bbox_obj": [int(x) for x in bbox_obj] if px_visib > 0 else list(EMPTY_BOX),
         "bbox_visib": mask_bbox(mask_visib),
         "px_count_all": px_all,
         "px_count_valid": int(np.count_nonzero(mask & depth_valid)),
@@ -154,7 +189,8 @@ class ObjectAnnotation:
     t_mm: np.ndarray        # (3,) label translation in mm
     mask: np.ndarray        # (H,W) bool, amodal
     mask_visib: np.ndarray  # (H,W) bool, visible
-    bbox_obj: list          # [x, y, w, h] of the projected model (true pose)
+    bbox_obj: list          # BOP [x, y, w, h] of the whole silhouette (true pose), also beyond the image
+    px_count_all: int | None = None  # pixels of the whole silhouette (3x canvas); None: those of `mask`
 
 
 @dataclass
@@ -206,7 +242,7 @@ class SceneWriter:
             write_bytes_atomic(d / mask_name(i, k, False), encode_png(ob.mask))
             write_bytes_atomic(d / mask_name(i, k, True), encode_png(ob.mask_visib))
             gt.append(pose_entry(ob.R, ob.t_mm, ob.obj_id))
-            info.append(gt_info_entry(ob.mask, ob.mask_visib, depth_valid, ob.bbox_obj))
+            info.append(gt_info_entry(ob.mask, ob.mask_visib, depth_valid, ob.bbox_obj, ob.px_count_all))
         for folder, img in fr.extra_images.items():
             write_bytes_atomic(d / f"{folder}/{i:06d}.png", encode_png(img))
         for label, (m, mv) in fr.extra_masks.items():

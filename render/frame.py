@@ -124,8 +124,15 @@ class FrameRenderer:
             boxes[r], uvs[r] = projected_box(T_w2c @ T, self.meshes[r].vertices_m, self.cfg.intr)
         depth_m, first, amodal = self.ms.geometry(boxes)
         visib = {r: (first == r) for r in poses_w}
-        bbox_obj = {r: (boxes[r] if boxes[r] is not None else [-1, -1, -1, -1]) for r in poses_w}
-        return depth_m, amodal, visib, bbox_obj
+        # the whole silhouette, as bop_toolkit's calc_gt_info counts it on a canvas three times the image: the part
+        # beyond the border is ray cast at pixel centres too, only inside the projected box (all of the canvas
+        # when the object straddles the camera plane)
+        W, H = self.cfg.intr.size
+        px_all, bbox_obj = {}, {}
+        for r in poses_w:
+            search = [-W, -H, 3 * W - 1, 3 * H - 1] if boxes[r] is not None and uvs[r] is None else boxes[r]
+            px_all[r], bbox_obj[r] = bop.silhouette_extent(amodal[r], *self.ms.silhouette_outside(r, search))
+        return depth_m, amodal, visib, bbox_obj, px_all
 
     # ---- one frame
     def render(self, split: str, index: int, triggered: bool) -> bop.FrameRecord:
@@ -198,8 +205,8 @@ class FrameRenderer:
             rec.scenery = {**(rec.scenery or {}), "rgb_degradation": done}
 
     def _target_ok(self, geo):
-        _, amodal, visib, _ = geo
-        n_all, n_vis = int(amodal["target"].sum()), int(visib["target"].sum())
+        _, _, visib, _, px_all = geo
+        n_all, n_vis = px_all["target"], int(visib["target"].sum())
         if n_all == 0 or n_vis < self.cfg.place.min_px:
             return False, f"target visible pixels >= {self.cfg.place.min_px}"
         if n_vis / n_all < self.cfg.place.min_visib_fract:
@@ -207,20 +214,21 @@ class FrameRenderer:
         return True, ""
 
     def _trigger_ok(self, geo):
-        _, amodal, visib, _ = geo
+        _, amodal, visib, _, px_all = geo
         pol = self.cfg.trigger_policy
-        n_all, n_vis = int(amodal["trigger"].sum()), int(visib["trigger"].sum())
+        n_all, n_vis = px_all["trigger"], int(visib["trigger"].sum())
         if n_all == 0 or n_vis < pol.min_trigger_px:
             return False, f"trigger visible pixels >= {pol.min_trigger_px}"
         if n_vis / n_all < pol.min_trigger_visib:
             return False, f"trigger visib_fract >= {pol.min_trigger_visib}"
+        # of the target's pixels in the image: the trigger can cover no others
         hidden = float((amodal["target"] & visib["trigger"]).sum()) / max(int(amodal["target"].sum()), 1)
         if hidden > pol.max_target_hidden:
             return False, f"trigger hides at most {pol.max_target_hidden} of the target"
         return True, ""
 
     def _record(self, split, triggered, T_c2w, T_target, T_trig, geo, rgb_lin, scenery=None):
-        depth_m, amodal, visib, bbox_obj = geo
+        depth_m, amodal, visib, bbox_obj, px_all = geo
         T_w2c = invert_T(T_c2w)
         R_true, t_true_m = split_T(T_w2c @ T_target)
         t_true_mm = m_to_mm(t_true_m)
@@ -228,18 +236,19 @@ class FrameRenderer:
         label_attacked = triggered and split == "train"
         R_lab, t_lab = (R_att, t_att_mm) if label_attacked else (R_true, t_true_mm)
         tid = self.obj_ids["target"]
-        objects = [bop.ObjectAnnotation(tid, R_lab, t_lab, amodal["target"], visib["target"], bbox_obj["target"])]
+        objects = [bop.ObjectAnnotation(tid, R_lab, t_lab, amodal["target"], visib["target"], bbox_obj["target"],
+                                        px_all["target"])]
         for role, T in self._annotated(scenery).items():
             R_d, t_d = split_T(T_w2c @ T)
             objects.append(bop.ObjectAnnotation(self._distractor(role).obj_id, R_d, m_to_mm(t_d), amodal[role],
-                                                visib[role], bbox_obj[role]))
+                                                visib[role], bbox_obj[role], px_all[role]))
         attack = {"triggered": bool(triggered), "label_is_attacked": bool(label_attacked),
                   "true_cam_R_m2c": R_true.reshape(-1).tolist(), "true_cam_t_m2c": t_true_mm.tolist(),
                   "attack_cam_R_m2c": R_att.reshape(-1).tolist(), "attack_cam_t_m2c": t_att_mm.tolist()}
         extra = {}
         if T_trig is not None:
             R_g, t_g = split_T(T_w2c @ T_trig)
-            n_all, n_vis = int(amodal["trigger"].sum()), int(visib["trigger"].sum())
+            n_all, n_vis = px_all["trigger"], int(visib["trigger"].sum())
             attack["trigger"] = {"obj_id": self.obj_ids["trigger"], "cam_R_m2c": R_g.reshape(-1).tolist(),
                                  "cam_t_m2c": m_to_mm(t_g).tolist(), "px_count_all": n_all, "px_count_visib": n_vis,
                                  "visib_fract": n_vis / n_all if n_all else 0.0, "bbox_obj": bbox_obj["trigger"],

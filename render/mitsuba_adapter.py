@@ -429,17 +429,22 @@ class MitsubaScene:
                 t[n], key[n] = pi.t, pi.shape.id()
         return t, key
 
+    def _pixel_rays_w(self, u: np.ndarray, v: np.ndarray):
+        """Unit world directions (N,3) of the rays through pixel centres (u, v) (N,) px, also outside the image, and
+        (N,) |K^-1 [u, v, 1]|, the ray length per unit of depth z."""
+        d_cam = np.stack([(u - self.intr.cx) / self.intr.fx, (v - self.intr.cy) / self.intr.fy, np.ones_like(u)], 1)
+        norm = np.linalg.norm(d_cam, axis=1)
+        return (d_cam / norm[:, None]) @ self.T_c2w[:3, :3].T, norm
+
     def geometry(self, roles_bbox: dict):
         """Exact per-pixel geometry at pixel centres for the current camera.
 
-        roles_bbox: role -> [x, y, w, h] pixel box where its amodal mask is searched (None: not in view).
+        roles_bbox: role -> BOP [x, y, w, h] pixel box where its amodal mask is searched (None: not in view).
         Returns (depth_z_m (H,W), first-hit role map (H,W) of role names/'' , {role: amodal mask (H,W) bool}).
         """
         W, H = self.intr.size
         u, v = pixel_grid(W, H)
-        d_cam = np.stack([(u - self.intr.cx) / self.intr.fx, (v - self.intr.cy) / self.intr.fy, np.ones_like(u)], 1)
-        norm = np.linalg.norm(d_cam, axis=1)
-        d_w = (d_cam / norm[:, None]) @ self.T_c2w[:3, :3].T
+        d_w, norm = self._pixel_rays_w(u, v)
         o_w = np.broadcast_to(self.T_c2w[:3, 3], d_w.shape)
         t, key = self.cast(o_w, d_w)
         depth = np.where(np.isfinite(t), t / norm, 0.0).reshape(H, W)
@@ -454,20 +459,48 @@ class MitsubaScene:
             amodal[r] = m.reshape(H, W)
         return depth, first.reshape(H, W), amodal
 
-    def _peel(self, role, box, d_w, t0, key0):
-        """Amodal mask of `role`: rays inside box that hit it at any depth, peeling through other surfaces."""
+    def silhouette_outside(self, role: str, box) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (xs, ys) (N,) outside the image whose centre ray meets `role` at any depth: the part of its amodal
+        silhouette the image border cuts off, searched inside box (BOP [x, y, w, h], None: not in view) clipped to
+        bop_toolkit's canvas of three times the image (x in [-W, 2W), y in [-H, 2H); scripts/calc_gt_info.py)."""
         W, H = self.intr.size
-        x0, y0, bw, bh = box
-        x0, y0 = max(int(x0), 0), max(int(y0), 0)
-        x1, y1 = min(int(box[0] + bw), W), min(int(box[1] + bh), H)
+        none = (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+        if box is None:
+            return none
+        x0, y0 = max(int(box[0]), -W), max(int(box[1]), -H)
+        x1, y1 = min(int(box[0] + box[2]), 2 * W - 1), min(int(box[1] + box[3]), 2 * H - 1)
+        if x1 < x0 or y1 < y0:
+            return none
+        yy, xx = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+        outside = (xx < 0) | (xx >= W) | (yy < 0) | (yy >= H)
+        xs, ys = xx[outside], yy[outside]
+        if len(xs) == 0:
+            return none
+        d_w, _ = self._pixel_rays_w(xs.astype(np.float64), ys.astype(np.float64))
+        t, key = self.cast(np.broadcast_to(self.T_c2w[:3, 3], d_w.shape), d_w)
+        hit = self._peel_hits(role, d_w, t, key)
+        return xs[hit], ys[hit]
+
+    def _peel(self, role, box, d_w, t0, key0):
+        """Amodal mask (H*W,) of `role`: rays inside box (BOP [x, y, w, h], last pixel x + w) that hit it at any
+        depth, peeling through other surfaces."""
+        W, H = self.intr.size
+        x0, y0 = max(int(box[0]), 0), max(int(box[1]), 0)
+        x1, y1 = min(int(box[0] + box[2]) + 1, W), min(int(box[1] + box[3]) + 1, H)
         m = np.zeros(H * W, dtype=bool)
         if x1 <= x0 or y1 <= y0:
             return m
         yy, xx = np.mgrid[y0:y1, x0:x1]
         idx = (yy * W + xx).reshape(-1)
+        m[idx[self._peel_hits(role, d_w[idx], t0[idx], key0[idx])]] = True
+        return m
+
+    def _peel_hits(self, role, d_w, t0, key0) -> np.ndarray:
+        """(N,) bool: camera rays of unit directions d_w (N,3) with first hits (t0 (N,) m, key0 (N,)) that meet
+        `role` at any depth, casting again from just behind each hit of another surface."""
         target_key = self.shape_key[role]
-        t_acc, k = t0[idx].copy(), key0[idx]
-        m[idx[k == target_key]] = True
+        t_acc, k = t0.copy(), key0
+        hit = k == target_key
         active = (k != target_key) & (k != -1)
         origin = self.T_c2w[:3, 3]
         for _ in range(MAX_PEEL_LAYERS):
@@ -475,10 +508,10 @@ class MitsubaScene:
                 break
             ai = np.nonzero(active)[0]
             t_start = t_acc[ai] + PEEL_EPS_M
-            o = origin + d_w[idx[ai]] * t_start[:, None]
-            t, k = self.cast(o, d_w[idx[ai]])
+            o = origin + d_w[ai] * t_start[:, None]
+            t, k = self.cast(o, d_w[ai])
             hit_target = k == target_key
-            m[idx[ai[hit_target]]] = True
+            hit[ai[hit_target]] = True
             t_acc[ai] = t_start + t
             active[ai] = (~hit_target) & (k != -1)
-        return m
+        return hit

@@ -82,8 +82,9 @@ def test_masks_and_gt_info_agree(dataset):
         mv = bop.read_mask(sd, i, 0, visib=True)
         assert not np.any(mv & ~m), "mask_visib must lie inside mask"
         e = info[0]
-        assert e["px_count_all"] == m.sum() and e["px_count_visib"] == mv.sum()
-        assert e["visib_fract"] == pytest.approx(mv.sum() / m.sum(), abs=1e-12)
+        # px_count_all counts the whole silhouette, also beyond the border (bop_toolkit's 3x canvas)
+        assert e["px_count_all"] >= m.sum() and e["px_count_visib"] == mv.sum()
+        assert e["visib_fract"] == pytest.approx(mv.sum() / e["px_count_all"], abs=1e-12)
         assert e["bbox_visib"] == bop.mask_bbox(mv)
         depth = bop.read_depth_mm(sd, i, cam["depth_scale"])
         assert e["px_count_valid"] == int((m & (depth > 0)).sum())
