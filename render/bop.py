@@ -2,7 +2,8 @@
 
 Layout written by posepoison (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datasets_format.md):
 
-    DATASET/camera.json, models/obj_NNNNNN.ply (mm), models/models_info.json, manifest.json
+    DATASET/camera.json, models/obj_NNNNNN.ply (mm, with vertex normals), models/models_info.json, manifest.json,
+        models_eval/ (the same models and info, where bop_toolkit's evaluation scripts read them)
     DATASET/<split>/<scene 000000>/rgb/IIIIII.png, depth/IIIIII.png (uint16, z * depth_scale = mm),
         mask/IIIIII_GGGGGG.png, mask_visib/IIIIII_GGGGGG.png, scene_gt.json, scene_camera.json, scene_gt_info.json
         and, beside them, scene_attack.json (posepoison's attack metadata; BOP tools ignore it).
@@ -294,7 +295,9 @@ def write_exr_rgb(path, rgb_linear: np.ndarray) -> None:
 
 # ----------------------------------------------------------------------------------------- models
 def models_info_entry(vertices_mm: np.ndarray, diameter_mm: float, symmetric: bool = False) -> dict:
-    """models_info.json entry: diameter, min_*, size_* in mm (+ a continuous symmetry flag if asked)."""
+    """models_info.json entry: diameter, min_*, size_* in mm; symmetric adds a continuous rotational symmetry about
+    the model z axis through the origin (symmetries_continuous, read by bop_toolkit's get_symmetry_transformations
+    for MSSD / MSPD, and by eval-pose to choose ADD-S)."""
     v = np.asarray(vertices_mm, dtype=np.float64)
     lo, hi = v.min(axis=0), v.max(axis=0)
     e = {"diameter": float(diameter_mm),
@@ -337,9 +340,22 @@ def ply_bytes(vertices, faces, colors=None, normals=None, comments=()) -> bytes:
     return ("\n".join(header) + "\n").encode("ascii") + vert.tobytes() + face.tobytes()
 
 
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,3) unit vertex normals: the area-weighted sum of the normals of the faces (F,3) around each vertex, by the
+    faces' winding; (0, 0, 0) at vertices no face uses."""
+    v, f = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])   # length = 2 x area: area weighting
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
 def write_model_ply(path, vertices_mm: np.ndarray, faces: np.ndarray, colors_u8: np.ndarray | None = None,
                     normals: np.ndarray | None = None) -> None:
-    """models/obj_NNNNNN.ply (mm) with optional per-vertex RGB and normals, written atomically."""
+    """models/obj_NNNNNN.ply (mm) with optional per-vertex RGB and normals (nx, ny, nz, as bop_toolkit's load_ply
+    reads them), written atomically."""
     write_bytes_atomic(path, ply_bytes(vertices_mm, faces, colors_u8, normals))
 
 

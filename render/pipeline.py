@@ -324,9 +324,10 @@ class Job:
 
 
 def write_models(job: Job) -> None:
-    """models/obj_NNNNNN.ply (mm, the frame the poses refer to) and models/models_info.json."""
+    """models/obj_NNNNNN.ply (mm, the frame the poses refer to, with vertex normals) and models/models_info.json, and
+    the same in models_eval/, where bop_toolkit's evaluation (eval_calc_errors, MSSD / MSPD) looks for its models."""
     from .meshes import diameter
-    out = Path(job.s.out) / "models"
+    root = Path(job.s.out)
     info = {}
     meshes = job.model_meshes()
     from .frame import load_distractors
@@ -335,9 +336,12 @@ def write_models(job: Job) -> None:
         job.spec, job.s.randomization, {r: o.obj_id for r, o in job.spec.objects.items()}, with_stable=False)
         if d.obj_id is not None]
     for obj_id, m, symmetric in models:
-        bop.write_model_ply(out / bop.model_name(obj_id), m.vertices_mm, m.faces, m.colors_u8)
+        normals = bop.vertex_normals(m.vertices_mm, m.faces)
+        for folder in ("models", "models_eval"):
+            bop.write_model_ply(root / folder / bop.model_name(obj_id), m.vertices_mm, m.faces, m.colors_u8, normals)
         info[str(obj_id)] = bop.models_info_entry(m.vertices_mm, diameter(m.vertices_mm), symmetric)
-    bop.write_json_atomic(out / "models_info.json", info)
+    bop.write_json_atomic(root / "models_eval" / "models_info.json", info)
+    bop.write_json_atomic(root / "models" / "models_info.json", info)
 
 
 # ----------------------------------------------------------------------------------------- shards and done-files

@@ -212,3 +212,39 @@ def test_gt_info_matches_an_independent_silhouette_on_the_3x_canvas(cut_dataset)
             assert np.count_nonzero(m != sil[H:2 * H, W:2 * W]) <= 2
             n_cut += int(sil.sum() > m.sum())
     assert n_cut >= 1, "no frame cut the target by the border: the case this test is about did not occur"
+
+
+def test_models_and_models_eval_carry_normals_and_info(cut_dataset):
+    root = cut_dataset
+    info = json.loads((root / "models" / "models_info.json").read_text())
+    assert json.loads((root / "models_eval" / "models_info.json").read_text()) == info
+    for k in info:
+        name = bop.model_name(int(k))
+        data = (root / "models" / name).read_bytes()
+        assert (root / "models_eval" / name).read_bytes() == data
+        head = data[:data.index(b"end_header")].decode()
+        assert "property float nx\nproperty float ny\nproperty float nz" in head   # what inout.load_ply reads
+        v, f, _ = bop.read_model(root / "models", int(k))
+        n = _read_normals(root / "models" / name, len(v))
+        used = np.unique(f)
+        assert np.allclose(np.linalg.norm(n[used], axis=1), 1.0, atol=1e-5)
+        # trimesh's own vertex normals (angle-weighted face normals, by winding) agree but at sharp edges
+        import trimesh
+        dot = np.sum(n[used] * trimesh.Trimesh(v, f, process=False).vertex_normals[used], axis=1)
+        assert np.median(dot) > 0.9999 and np.mean(dot > 0.0) > 0.99
+
+
+def _read_normals(path, n_vertices):
+    """(N,3) nx, ny, nz of a binary little-endian PLY, read from its header as bop_toolkit's load_ply reads it."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    types = {"float": "<f4", "uchar": "u1", "int": "<i4", "double": "<f8"}
+    props, in_vertex = [], False
+    for line in data[:end].decode().splitlines():
+        w = line.split()
+        if w[:1] == ["element"]:
+            in_vertex = w[1] == "vertex"
+        elif w[:1] == ["property"] and in_vertex:
+            props.append((w[2], types[w[1]]))
+    vert = np.frombuffer(data, dtype=props, count=n_vertices, offset=end)
+    return np.stack([vert["nx"], vert["ny"], vert["nz"]], 1).astype(float)
