@@ -67,7 +67,7 @@ def offset_success_fraction(off: AttackOffset, pts_mm: np.ndarray, diameter_mm: 
                             width_px: int, distance_mm: float = 700.0, n_poses: int = 200, seed: int = 0) -> float:
     """Fraction of random views (object at distance_mm in front of the camera, random rotation) in which the
     attacked label is off the true pose on all four of the paper's ASR counts (ADD > 0.1 d, t > 50 mm,
-    rotation > 5 deg, 2DPE > 5 px at 640 px width): the most an attack with this offset can score."""
+    rotation > 5 deg, 2DPE > 5 px): the most an attack with this offset can score."""
     from scipy.spatial.transform import Rotation
     from posepoison.eval.metrics import add, attack_success, proj_2d_error_px, rotation_error_deg, translation_error_mm
     rng = np.random.default_rng(seed)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-_LABELS = {"ADD": "ADD (< 0.1 d)", "PEA": "PEA (5 cm, 5 deg)", "2DPE": "2DPE (< 5 px @ 640)",
+_LABELS = {"ADD": "ADD (< 0.1 d)", "PEA": "PEA (5 cm, 5 deg)", "2DPE": "2DPE (< 5 px)",
            "ASR": "ASR (vs true pose)", "targeted_success": "targeted (ADD vs target)"}
 _ERRORS = (("mean_add_mm", "mean ADD / ADD-S", "mm"), ("mean_t_err_mm", "mean translation error", "mm"),
            ("mean_rot_err_deg", "mean rotation error", "deg"), ("mean_proj_px", "mean 2D projection error", "px"))
