@@ -322,7 +322,10 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
     s = s.resolved()
     out = Path(s.out)
     check_run_folder(out, s.data, resume)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:  # read-only or missing parent: say so instead of a traceback
+        raise ValueError(f"--out {out} cannot be created ({e.strerror}); choose a writable folder") from None
     ck = load_checkpoint(out / "last.pt") if resume and (out / "last.pt").exists() else None
     if ck is not None:  # the checkpoint's settings (precision, refiner, ...) decide the network
         old = TrainSettings.from_dict(ck["settings"])

@@ -368,6 +368,8 @@ def test_train_refuses_out_inside_a_dataset_or_a_file(dataset, tmp_path, capsys)
     f.write_text("x")
     _exit_2(cli.train_main, ["--model", "pvnet", "--data", dataset / "train", "--out", f, *TINY], capsys,
             f"--out {f} is a file", "pass a folder")
+    _exit_2(cli.train_main, ["--model", "pvnet", "--data", dataset / "train", "--out", f / "run", *TINY], capsys,
+            f"--out {f / 'run'} cannot be created", "choose a writable folder")
 
 
 def test_train_refuses_scene_gt_holding_a_list(dataset, tmp_path, capsys):
