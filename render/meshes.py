@@ -3,6 +3,7 @@ stable resting poses, and conversion of glTF/STL files into PLY for Mitsuba."""
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,13 +22,70 @@ class ModelMesh:
         return self.vertices_m * 1000.0
 
 
+class MeshError(ValueError):
+    """A mesh file that cannot be used; the message names the file, what is wrong and the fix."""
+
+
+_REEXPORT = "re-export the mesh or copy it again"
+
+
+def read_trimesh(path, **kw):
+    """trimesh.load(path, process=False) with every failure raised as MeshError naming the file (trimesh's own
+    messages, such as 'Not a ply file!', name neither the file nor the fix)."""
+    path = Path(path)
+    if path.is_dir():
+        raise MeshError(f"mesh {path} is a directory; give the mesh file itself (OBJ, PLY, glTF/GLB or STL)")
+    if not path.is_file():
+        raise MeshError(f"mesh file {path} does not exist; fix the path")
+    if path.stat().st_size == 0:
+        raise MeshError(f"mesh file {path} is empty (0 bytes); {_REEXPORT}")
+    fmt = path.suffix.lstrip(".").upper() or "mesh"
+    header = _ply_header(path) if fmt == "PLY" else None
+    if fmt == "PLY" and header is None:
+        raise MeshError(f"mesh file {path} is not a PLY file or its header is cut off (no 'ply' ... 'end_header'); "
+                        f"{_REEXPORT}")
+    try:
+        loaded = trimesh.load(str(path), process=False, **kw)
+    except Exception as e:  # any parser failure is a damaged file here; keep trimesh's words as the detail
+        raise MeshError(f"mesh file {path} could not be read as {fmt} ({type(e).__name__}: {e}): it is damaged, "
+                        f"truncated or not a valid {fmt} file; {_REEXPORT}") from None
+    if header is not None:
+        _check_ply_counts(path, loaded, header)
+    return loaded
+
+
+def _ply_header(path) -> str | None:
+    """The text of a PLY header ('ply' to 'end_header'), None if the file does not hold one."""
+    with open(path, "rb") as f:
+        head = f.read(65536)
+    if not head.startswith(b"ply") or b"end_header" not in head:
+        return None
+    return head.split(b"end_header", 1)[0].decode("ascii", errors="replace")
+
+
+def _check_ply_counts(path, loaded, header: str) -> None:
+    """A PLY cut inside its data (ASCII ones load without complaint) holds fewer elements than its header declares."""
+    declared = dict((m.group(1), int(m.group(2))) for m in re.finditer(r"element\s+(\w+)\s+(\d+)", header))
+    parts = loaded.dump() if isinstance(loaded, trimesh.Scene) else [loaded]
+    n_v = sum(len(getattr(p, "vertices", ())) for p in parts)
+    n_f = sum(len(getattr(p, "faces", ())) for p in parts)
+    # polygons are split into triangles, so more faces than declared is fine; fewer means the data stops early
+    for what, n, want in (("vertices", n_v, declared.get("vertex", 0)), ("faces", n_f, declared.get("face", 0))):
+        if n < want:
+            raise MeshError(f"mesh file {path} is truncated: its header declares {want} {what}, the file holds {n}; "
+                            f"{_REEXPORT}")
+
+
 def load_model_mesh(path, unit_scale: float) -> ModelMesh:
-    """Mesh file (OBJ/PLY/glTF/STL) scaled by `unit_scale` into metres, in the file's own frame."""
-    loaded = trimesh.load(str(path), process=False)
+    """Mesh file (OBJ/PLY/glTF/STL) scaled by `unit_scale` into metres, in the file's own frame.
+
+    Raises MeshError naming the file when it is missing, a directory, damaged, truncated or holds no triangles."""
+    loaded = read_trimesh(path)
     parts = loaded.dump() if isinstance(loaded, trimesh.Scene) else [loaded]
     parts = [p for p in parts if isinstance(p, trimesh.Trimesh) and len(p.faces)]
     if not parts:
-        raise ValueError(f"{path} holds no triangle mesh")
+        raise MeshError(f"mesh file {path} holds no triangles (damaged, truncated, not a mesh of its suffix's "
+                        f"format, or a point cloud); re-export the mesh with its faces or copy it again")
     verts, faces, cols, off = [], [], [], 0
     for p in parts:
         verts.append(np.asarray(p.vertices, dtype=np.float64))
@@ -35,7 +93,13 @@ def load_model_mesh(path, unit_scale: float) -> ModelMesh:
         cols.append(_vertex_colors(p, path))
         off += len(p.vertices)
     colors = None if any(c is None for c in cols) else np.concatenate(cols)
-    return ModelMesh(np.concatenate(verts) * float(unit_scale), np.concatenate(faces), colors)
+    verts, faces = np.concatenate(verts), np.concatenate(faces)
+    if not np.isfinite(verts).all():
+        raise MeshError(f"mesh file {path} has non-finite vertex coordinates (NaN or inf); {_REEXPORT}")
+    if faces.min() < 0 or faces.max() >= len(verts):
+        raise MeshError(f"mesh file {path} has faces that refer to vertex {int(faces.max())}, but it holds only "
+                        f"{len(verts)} vertices; {_REEXPORT}")
+    return ModelMesh(verts * float(unit_scale), faces, colors)
 
 
 def _vertex_colors(mesh: trimesh.Trimesh, path) -> np.ndarray | None:
@@ -74,14 +138,20 @@ def sample_texture(image_path, uv: np.ndarray) -> np.ndarray:
     return img[y, x, ::-1].copy()
 
 
-def diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two vertices (BOP's diameter): exact, over the convex hull's vertices."""
+def hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    """The (K,3) vertices of the convex hull of (N,3) points (all of them for flat or degenerate sets): every
+    support value, bounding box and projected box of the points is theirs."""
     from scipy.spatial import ConvexHull
     v = np.asarray(vertices, dtype=np.float64)
     try:
-        hull = v[ConvexHull(v).vertices]
+        return v[ConvexHull(v).vertices]
     except Exception:  # flat or degenerate point sets: all vertices
-        hull = v
+        return v
+
+
+def diameter(vertices: np.ndarray) -> float:
+    """Largest distance between two vertices (BOP's diameter): exact, over the convex hull's vertices."""
+    hull = hull_vertices(vertices)
     best = 0.0
     for i in range(0, len(hull), 1024):  # blocks bound the memory of the pairwise distances
         d2 = ((hull[i:i + 1024, None, :] - hull[None, :, :]) ** 2).sum(-1)
@@ -158,7 +228,7 @@ def linear_color_ply(path, cache_dir) -> Path:
     h = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
     out = Path(cache_dir) / f"{path.stem}-{h}-linear.ply"
     if not out.exists():
-        m = trimesh.load(str(path), process=False, force="mesh")
+        m = read_trimesh(path, force="mesh")
         head = path.read_bytes()[:4096].split(b"end_header")[0]
         normals = np.asarray(m.vertex_normals) if b"property float nx" in head else None
         cols = srgb_to_linear(np.asarray(m.visual.vertex_colors)[:, :3]).astype(np.float32)
