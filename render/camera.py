@@ -25,6 +25,19 @@ class Intrinsics:
         if int(self.width) <= 0 or int(self.height) <= 0:
             raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
 
+    def check_in_image(self, source: str) -> "Intrinsics":
+        """self if the principal point lies inside the image ([-0.5, W-0.5] x [-0.5, H-0.5], pixel centres at
+        integers); else ValueError naming `source`, where the values came from (e.g. "--K/--size").
+
+        Not part of __post_init__: crop intrinsics (models/data.py) legitimately have it outside the crop."""
+        W, H = self.size
+        if -0.5 <= self.cx <= W - 0.5 and -0.5 <= self.cy <= H - 0.5:
+            return self
+        raise ValueError(f"{source}: the principal point (cx, cy) = ({self.cx:g}, {self.cy:g}) lies outside the "
+                         f"{W}x{H} image, so the camera cannot look at the target; give -0.5 <= cx <= {W - 0.5:g} and "
+                         f"-0.5 <= cy <= {H - 0.5:g} (about W/2 and H/2 for a centred camera) or an image size "
+                         f"that holds it")
+
     @property
     def K(self) -> np.ndarray:
         """(3,3) camera matrix."""
@@ -57,17 +70,20 @@ class Intrinsics:
         return Intrinsics(fx, fx, (width - 1) / 2.0, (height - 1) / 2.0, int(width), int(height))
 
 
-def parse_K_arg(text: str) -> tuple[float, float, float, float]:
-    """Parse '--K fx,fy,cx,cy'; raises ValueError naming the problem."""
+_K_EXAMPLE = "give the focal lengths and principal point in pixels, e.g. 572.41,573.57,325.26,242.05"
+
+
+def parse_K_arg(text: str, what: str = "--K") -> tuple[float, float, float, float]:
+    """Parse 'fx,fy,cx,cy' (`what` names where it came from: --K, the scene's cam_K); raises ValueError."""
     parts = [p.strip() for p in str(text).split(",")]
     if len(parts) != 4:
-        raise ValueError(f"--K expects four comma-separated numbers fx,fy,cx,cy, got {text!r}")
+        raise ValueError(f"{what} expects four comma-separated numbers fx,fy,cx,cy, got {text!r}; {_K_EXAMPLE}")
     try:
         vals = tuple(float(p) for p in parts)
     except ValueError:
-        raise ValueError(f"--K expects numbers fx,fy,cx,cy, got {text!r}") from None
+        raise ValueError(f"{what} expects numbers fx,fy,cx,cy, got {text!r}; {_K_EXAMPLE}") from None
     if not all(np.isfinite(vals)) or vals[0] <= 0 or vals[1] <= 0:
-        raise ValueError(f"--K needs finite values with fx > 0 and fy > 0, got {text!r}")
+        raise ValueError(f"{what} needs finite values with fx > 0 and fy > 0, got {text!r}; {_K_EXAMPLE}")
     return vals
 
 

@@ -4,10 +4,39 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
 EXIT_BAD_INPUT = 2
+# a value that starts with a minus sign: "-80,0,0", "-1:3", "-0.5"
+_SIGNED_VALUE = re.compile(r"-\.?\d[0-9eE.+\-,: ]*")
+
+
+def join_signed_values(parser: argparse.ArgumentParser, argv: list) -> list:
+    """argv with `--opt -80,0,0` written as `--opt=-80,0,0` for options that take a value: argparse reads a token
+    starting with '-' as another option unless it is a single plain number, so comma lists needed `--opt=`."""
+    takes_value = {o for act in parser._actions if act.nargs is None for o in act.option_strings}
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--":
+            return out + argv[i:]
+        if a in takes_value and i + 1 < len(argv) and _SIGNED_VALUE.fullmatch(argv[i + 1]):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
+class SignedValueParser(argparse.ArgumentParser):
+    """An ArgumentParser that reads `--K -100,500,32,24` like `--K=-100,500,32,24` (see join_signed_values)."""
+
+    def parse_known_args(self, args=None, namespace=None):
+        args = list(sys.argv[1:] if args is None else args)
+        return super().parse_known_args(join_signed_values(self, args), namespace)
 
 
 def _floats3(text: str, what: str) -> tuple:
@@ -21,7 +50,7 @@ def _floats3(text: str, what: str) -> tuple:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = SignedValueParser(
         prog="render-poison",
         description="Path-trace a Mitsuba scene with a target (and a trigger) into a BOP dataset with exact depth, "
                     "masks and poses; optionally poison a fraction of the training frames. "
@@ -197,6 +226,8 @@ def main(argv=None) -> int:
     from posepoison.render.scene_spec import SceneError
     try:
         job = Job(settings_from_args(a))
+        if a.K:
+            job.intr.check_in_image("--K/--size")
         man = run_batch(job, batch_options_from_args(a), progress=not a.quiet)
         out = Path(a.out)
         if not man["complete"]:
