@@ -73,10 +73,16 @@ def load_scene_spec(path, overrides: dict | None = None) -> SceneSpec:
     path = Path(path)
     if not path.exists():
         raise SceneError(f"scene file {path} does not exist")
+    if path.is_dir():
+        inside = sorted(q.name for q in path.glob("*.xml"))
+        hint = f", e.g. {path / inside[0]}" if inside else ""
+        raise SceneError(f"scene {path} is a directory, not a scene file; pass the scene XML file itself{hint}")
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as e:
         raise SceneError(f"scene file {path} is not well-formed XML ({e}); fix the XML syntax") from None
+    except OSError as e:
+        raise SceneError(f"scene file {path} could not be read ({e.strerror}); check that it is a readable file") from None
     if root.tag != "scene":
         raise SceneError(f"{path}: the root element is <{root.tag}>, expected <scene>")
     defaults = {d.get("name"): d.get("value") for d in root.findall("default")}
@@ -187,6 +193,8 @@ def _object_spec(role: str, el: ET.Element, path: Path, defaults: dict) -> Objec
     mesh = mesh.resolve()
     if not mesh.exists():
         raise SceneError(f"{what}: mesh file {mesh} does not exist; fix the filename or pass -D with the right path")
+    if mesh.is_dir():
+        raise SceneError(f"{what}: mesh {mesh} is a directory; point the filename (or -D) at the mesh file inside it")
     if mesh.suffix.lower() not in (".obj", ".ply") + CONVERTIBLE:
         raise SceneError(f"{what}: unsupported mesh format {mesh.suffix}; use PLY or OBJ (glTF/STL are converted)")
     s, R, t = decompose_similarity(parse_transform(el.find("transform[@name='to_world']"), path), what)
@@ -208,11 +216,11 @@ def _intrinsics(root: ET.Element, defaults: dict, path: Path) -> Intrinsics | No
                 elif i.get("name") == "height":
                     H = int(i.get("value"))
     if defaults.get("cam_K"):
+        what = f"{path.name}: <default name=\"cam_K\"> (or -D cam_K=...)"
         try:
-            fx, fy, cx, cy = parse_K_arg(defaults["cam_K"])
+            return Intrinsics(*parse_K_arg(defaults["cam_K"], what), W, H).check_in_image(what)
         except ValueError as e:
-            raise SceneError(f"{path}: <default name=\"cam_K\">: {e}") from None
-        return Intrinsics(fx, fy, cx, cy, W, H)
+            raise SceneError(str(e)) from None
     if sensor is None:
         return None
     if sensor.get("type") != "perspective":
@@ -233,4 +241,7 @@ def _intrinsics(root: ET.Element, defaults: dict, path: Path) -> Intrinsics | No
     # Mitsuba's principal point offsets are fractions of the image size (see render/mitsuba_adapter.py)
     cx = (W - 1) / 2 - float(vals.get("principal_point_offset_x", 0.0)) * W
     cy = (H - 1) / 2 - float(vals.get("principal_point_offset_y", 0.0)) * H
-    return Intrinsics(fx, fy, cx, cy, W, H)
+    try:
+        return Intrinsics(fx, fy, cx, cy, W, H).check_in_image(f"{path.name}: the sensor's principal_point_offset")
+    except ValueError as e:
+        raise SceneError(str(e)) from None
