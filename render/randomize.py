@@ -6,6 +6,7 @@ turning randomisation on changes the scenery and nothing else.
 """
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, asdict
 from pathlib import Path
 
@@ -59,13 +60,28 @@ class RandomizationConfig:
             raise FileNotFoundError(f"environment map {self.envmap} does not exist (or use 'sky' / 'studio')")
 
 
+def files_below(folder) -> list[Path]:
+    """Every file under folder, following symbolic links to folders (Path.rglob does not); a folder reached twice
+    (a cyclic link, two links to one folder) is walked once."""
+    seen, out = set(), []
+    for root, dirs, files in os.walk(folder, followlinks=True):
+        real = os.path.realpath(root)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs.sort()
+        out += [Path(root) / f for f in files]
+    return out
+
+
 def find_meshes(folder, exclude=()) -> list[Path]:
     """Mesh files under folder (sorted, recursively), minus the files in `exclude` (the target's and trigger's)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"distractor folder {folder} does not exist")
     skip = {Path(e).resolve() for e in exclude}
-    out = [p for p in sorted(folder.rglob("*")) if p.suffix.lower() in MESH_SUFFIXES and p.resolve() not in skip]
+    out = [p for p in sorted(files_below(folder)) if p.suffix.lower() in MESH_SUFFIXES and p.resolve() not in skip]
     if not out:
         raise ValueError(f"distractor folder {folder} holds no meshes ({', '.join(MESH_SUFFIXES)}) besides the target/trigger")
     return out
