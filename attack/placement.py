@@ -114,3 +114,81 @@ def anywhere_visible_pose(rng, T_c2w, intr: Intrinsics, T_target_m2w, target_v_m
     R = Rotation.random(random_state=np.random.RandomState(rng.integers(2**31))).as_matrix()
     gc = (trigger_v_m.min(0) + trigger_v_m.max(0)) / 2
     return make_T(R, p_w - R @ gc)
+
+
+# ---------------------------------------------------------------------------------- can the trigger be seen at all
+# Bounds that hold for every pose a policy can produce, so an impossible trigger (one in the wrong unit, say) fails
+# before any ray is cast instead of after every retry.
+
+def bounding_radius_m(vertices_m: np.ndarray) -> float:
+    """Largest distance (m) of an (N,3) point set from its bounding-box centre."""
+    v = np.asarray(vertices_m, dtype=np.float64)
+    return float(np.linalg.norm(v - (v.min(0) + v.max(0)) / 2, axis=1).max())
+
+
+def nearest_trigger_depth_m(pol: PlacementPolicy, eye_to_target_min_m: float, target_v_m, trigger_v_m,
+                            intr: Intrinsics) -> float:
+    """Lower bound on the depth z (m, along the optical axis) of any trigger point that lands inside the image,
+    given that the camera is at least `eye_to_target_min_m` from the target's bbox centre; 0 when none holds.
+
+    Under any rotation a point set's world bbox has half-extents <= rho (its bounding radius) and a centre within
+    sqrt(3) rho of its model bbox centre, so the policies' offsets bound how far a trigger point is from the
+    target's centre; a point at distance d that projects inside the image has z >= d / sqrt(1 + a^2 + b^2), a and b
+    the image's half-extents over the focal lengths (`image_tan_extent`)."""
+    rho_a, rho_b = bounding_radius_m(target_v_m), bounding_radius_m(trigger_v_m)
+    a, b = image_tan_extent(intr)
+    if pol.policy == "anywhere-visible":  # anywhere_visible_pose: centre depth from [max(0.25, z_t / 2), z_t + r_t]
+        z_t = eye_to_target_min_m
+        return max(0.0, min(max(0.25, 0.5 * z_t), z_t) - rho_b)
+    if pol.policy == "table":
+        # table_pose: bbox centres h_A + h_B + gap apart in xy (each h within sqrt(2) rho), both resting on the
+        # table (heights within rho); trigger points within sqrt(3) rho_b of its bbox centre
+        gap = max(pol.table_max_gap_m, TABLE_MIN_GAP_M)
+        reach = float(np.hypot(np.sqrt(2) * (rho_a + rho_b) + gap, max(rho_a, rho_b))) + np.sqrt(3) * rho_b
+    else:
+        tv = np.asarray(target_v_m, dtype=np.float64)
+        gv = np.asarray(trigger_v_m, dtype=np.float64)
+        T_att = attached_pose(np.eye(4), pol)
+        g_c = transform_points(T_att, ((gv.min(0) + gv.max(0)) / 2)[None])[0]
+        reach = np.sqrt(3) * rho_a + float(np.linalg.norm(g_c - (tv.min(0) + tv.max(0)) / 2)) + rho_b
+    return max(0.0, (eye_to_target_min_m - reach) / np.sqrt(1.0 + a * a + b * b))
+
+
+def image_tan_extent(intr: Intrinsics) -> tuple[float, float]:
+    """(a, b): the largest |x/z| and |y/z| of a camera-frame point that projects inside the image."""
+    a = max(intr.cx + 0.5, intr.width - 0.5 - intr.cx) / intr.fx
+    b = max(intr.cy + 0.5, intr.height - 0.5 - intr.cy) / intr.fy
+    return float(a), float(b)
+
+
+def max_visible_px(radius_m: float, z_min_m: float, intr: Intrinsics) -> int:
+    """Upper bound on the pixel centres an object within `radius_m` of a point covers when all of it that is in
+    view has depth >= z_min_m: two such points differ in x/z by at most 2 r (1 + a) / z_min (a from
+    image_tan_extent), so the silhouette fits in a box of that many pixels times fx (and likewise in y)."""
+    if z_min_m <= 0:
+        return intr.width * intr.height
+    a, b = image_tan_extent(intr)
+    w = np.floor(intr.fx * 2 * radius_m * (1 + a) / z_min_m) + 1
+    h = np.floor(intr.fy * 2 * radius_m * (1 + b) / z_min_m) + 1
+    return int(min(w, intr.width) * min(h, intr.height))
+
+
+def pixels_in_view(uv: np.ndarray, width: int, height: int) -> int:
+    """Pixel centres of the image inside the box spanned by projected points (N,2): at most what the object covers."""
+    lo = np.ceil(np.maximum(uv.min(axis=0), 0.0))
+    hi = np.floor(np.minimum(uv.max(axis=0), [width - 1.0, height - 1.0]))
+    n = np.maximum(hi - lo + 1, 0)
+    return int(n[0] * n[1])
+
+
+def trigger_too_small(pol: PlacementPolicy, view, intr: Intrinsics, target_v_m, trigger_v_m) -> str | None:
+    """Why no pose the policy and the view ranges (a render.sampling.ViewConfig) allow lets the trigger cover
+    pol.min_trigger_px pixels, or None when some may (the bounds above are loose, never wrong)."""
+    eye_min = view.distance_m[0] - np.sqrt(3) * view.lookat_jitter_m  # sample_camera jitters the look point
+    z_min = nearest_trigger_depth_m(pol, eye_min, target_v_m, trigger_v_m, intr)
+    most = max_visible_px(bounding_radius_m(trigger_v_m), z_min, intr)
+    if z_min <= 0 or most >= pol.min_trigger_px:
+        return None
+    return (f"the trigger is too small to be seen: {2 * bounding_radius_m(trigger_v_m) * 1000:.3g} mm across, it "
+            f"covers at most {most} pixel(s) of the {intr.width}x{intr.height} image from the nearest camera the view "
+            f"allows ({z_min:.2f} m deep), and a triggered frame needs {pol.min_trigger_px} visible pixels")

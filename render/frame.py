@@ -11,11 +11,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from posepoison.attack.offset import AttackOffset, attacked_pose
-from posepoison.attack.placement import PlacementPolicy, anywhere_visible_pose, attached_pose, table_pose
+from posepoison.attack.placement import (PlacementPolicy, anywhere_visible_pose, attached_pose, pixels_in_view,
+                                        table_pose, trigger_too_small)
 
 from . import bop
 from .camera import Intrinsics, project
-from .meshes import ModelMesh, stable_rotations
+from .meshes import ModelMesh, hull_vertices, stable_rotations
 from .pose import invert_T, split_T, transform_points
 from .sampling import (LightConfig, PlacementConfig, ViewConfig, frame_rng, render_seed, sample_camera,
                        sample_free_pose, sample_lights, sample_resting_pose)
@@ -28,6 +29,27 @@ if TYPE_CHECKING:
 
 class PlacementError(RuntimeError):
     """No sample met a visibility constraint within the bound on tries; the message names the constraint."""
+
+
+# the fix for each placement constraint, by the start of the failure text _target_ok/_trigger_ok/render count under
+PLACEMENT_FIXES = {
+    "target visible pixels": "the target looks too small or leaves the view: check its unit scale (the <scale> in "
+                             "the to_world of shape id=\"target\", -D target_scale=... in the shipped scenes) or "
+                             "render larger images (--size, --K)",
+    "target visib_fract": "lower --min-visib",
+    "trigger visible pixels": "check the trigger's unit scale (the <scale> in the to_world of shape "
+                              "id=\"trigger\", -D trigger_scale=... in the shipped scenes; 0.001 for a mesh in mm), "
+                              "render larger images (--size, --K), or choose a --trigger-policy that keeps it in view",
+    "trigger visib_fract": "lower --min-trigger-visib, or raise --table-max-gap-mm (policy table)",
+    "trigger hides": "raise --max-target-hidden",
+    "free spot on the table": "raise --table-max-gap-mm or lower --distractors",
+}
+
+
+def placement_fix(failure: str) -> str:
+    """The fix for a failed placement constraint, named by the options that control it."""
+    return next((fix for start, fix in PLACEMENT_FIXES.items() if failure.startswith(start)),
+                "relax the constraint or the view/placement ranges")
 
 
 @dataclass
@@ -87,6 +109,8 @@ class FrameRenderer:
             self.table_z = float(hi[2])
             self.table_center_xy = (lo[:2] + hi[:2]) / 2
         self.has_trigger = "trigger" in meshes
+        self._trigger_checked = False  # _check_trigger_can_be_seen ran and passed
+        self._trigger_hull_v = None    # for _trigger_in_view_px
 
     # ---- sampling
     def _sample_target(self, rng) -> np.ndarray:
@@ -116,6 +140,29 @@ class FrameRenderer:
         return anywhere_visible_pose(rng, T_c2w, self.cfg.intr, T_target, self.meshes["target"].vertices_m,
                                      self.meshes["trigger"].vertices_m)
 
+    def _check_trigger_can_be_seen(self) -> None:
+        """PlacementError at once when no allowed pose lets the trigger cover min_trigger_px pixels (a trigger in
+        the wrong unit would otherwise fail only after every retry); settled (--physics) objects may roll anywhere."""
+        if self._trigger_checked or (self.cfg.rand is not None and self.cfg.rand.physics):
+            return
+        why = trigger_too_small(self.cfg.trigger_policy, self.cfg.view, self.cfg.intr,
+                                self.meshes["target"].vertices_m, self.meshes["trigger"].vertices_m)
+        if why is not None:
+            raise PlacementError(f"{why}; {PLACEMENT_FIXES['trigger visible pixels']}")
+        self._trigger_checked = True
+
+    def _trigger_in_view_px(self, T_c2w, T_trig) -> int:
+        """Pixel centres inside the trigger's projected box (an upper bound on its visible pixels), found without
+        casting rays; the whole image when it straddles the camera plane."""
+        if self._trigger_hull_v is None:
+            self._trigger_hull_v = hull_vertices(self.meshes["trigger"].vertices_m)
+        box, uv = projected_box(invert_T(T_c2w) @ T_trig, self._trigger_hull_v, self.cfg.intr)
+        if box is None:
+            return 0
+        if uv is None:
+            return self.cfg.intr.width * self.cfg.intr.height
+        return pixels_in_view(uv, self.cfg.intr.width, self.cfg.intr.height)
+
     # ---- geometry of the current scene state
     def _measure(self, T_c2w, poses_w: dict):
         T_w2c = invert_T(T_c2w)
@@ -137,6 +184,8 @@ class FrameRenderer:
         rng_t = frame_rng(cfg.seed, split, index, "trigger")
         rng_r = frame_rng(cfg.seed, split, index, "scenery")
         pol = cfg.trigger_policy
+        if triggered:
+            self._check_trigger_can_be_seen()
         failures = {}
         for attempt in range(cfg.place.max_tries):
             T_target = self._sample_target(rng_s)
@@ -167,6 +216,10 @@ class FrameRenderer:
                     failures["free spot on the table for the trigger"] = failures.get(
                         "free spot on the table for the trigger", 0) + 1
                     continue
+                if self._trigger_in_view_px(T_c2w, T_trig) < pol.min_trigger_px:  # would fail: skip the ray casts
+                    why = f"trigger visible pixels >= {pol.min_trigger_px}"
+                    failures[why] = failures.get(why, 0) + 1
+                    continue
                 self.ms.set_object_pose("trigger", T_trig)
                 self.ms.update()
                 geo = self._measure(T_c2w, {"target": T_target, "trigger": T_trig, **self._annotated(scenery)})
@@ -180,8 +233,7 @@ class FrameRenderer:
         else:
             worst = max(failures, key=failures.get) if failures else "unknown"
             raise PlacementError(f"{split} frame {index}: no placement met the constraints in {cfg.place.max_tries} "
-                                 f"tries; most often failed: {worst} (counts {failures}); relax the constraint "
-                                 f"or the view/placement ranges")
+                                 f"tries; most often failed: {worst} (counts {failures}); {placement_fix(worst)}")
         rgb_lin = self.ms.render_rgb(render_seed(cfg.seed, split, index))
         rec = self._record(split, triggered, T_c2w, T_target, T_trig if triggered else None, geo, rgb_lin, scenery)
         self._sensor(rec, frame_rng(cfg.seed, split, index, "sensor"))
