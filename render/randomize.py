@@ -6,14 +6,13 @@ turning randomisation on changes the scenery and nothing else.
 """
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, asdict
 from pathlib import Path
 
 import numpy as np
 
 from .pose import make_T, rot_x, rot_z
-from .textures import KINDS, list_images, load_texture, procedural_texture
+from .textures import KINDS, files_below, list_images, load_texture, procedural_texture
 
 MESH_SUFFIXES = (".obj", ".ply", ".gltf", ".glb", ".stl")
 RANDOMISED_SCENERY_PREFIXES = ("table", "wall", "background", "floor")
@@ -58,21 +57,6 @@ class RandomizationConfig:
             _require()
         if self.envmap not in (None, "sky", "studio") and not Path(self.envmap).exists():
             raise FileNotFoundError(f"environment map {self.envmap} does not exist (or use 'sky' / 'studio')")
-
-
-def files_below(folder) -> list[Path]:
-    """Every file under folder, following symbolic links to folders (Path.rglob does not); a folder reached twice
-    (a cyclic link, two links to one folder) is walked once."""
-    seen, out = set(), []
-    for root, dirs, files in os.walk(folder, followlinks=True):
-        real = os.path.realpath(root)
-        if real in seen:
-            dirs[:] = []
-            continue
-        seen.add(real)
-        dirs.sort()
-        out += [Path(root) / f for f in files]
-    return out
 
 
 def find_meshes(folder, exclude=()) -> list[Path]:

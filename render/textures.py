@@ -4,6 +4,7 @@ Every function takes an explicit Generator and a size, and returns (S,S,3) float
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -92,12 +93,27 @@ def procedural_texture(rng, kind: str, size: int = 256) -> np.ndarray:
     return np.clip(_MAKERS[kind](rng, size), 0, 1).astype(np.float32)
 
 
+def files_below(folder) -> list[Path]:
+    """Every file under folder, following symbolic links to folders (Path.rglob does not); a folder reached twice
+    (a cyclic link, two links to one folder) is walked once."""
+    seen, out = set(), []
+    for root, dirs, files in os.walk(folder, followlinks=True):
+        real = os.path.realpath(root)
+        if real in seen:
+            dirs[:] = []
+            continue
+        seen.add(real)
+        dirs.sort()
+        out += [Path(root) / f for f in files]
+    return out
+
+
 def list_images(folder) -> list[Path]:
     """Image files (PNG/JPEG/EXR/...) under a folder, sorted; raises naming the folder if there are none."""
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"texture folder {folder} does not exist")
-    files = sorted(p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES)
+    files = sorted(p for p in files_below(folder) if p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         raise ValueError(f"texture folder {folder} holds no images ({', '.join(IMAGE_SUFFIXES)})")
     return files

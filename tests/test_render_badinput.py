@@ -207,6 +207,20 @@ def test_distractor_folder_of_links_to_mesh_folders_is_followed(tmp_path):
     assert found == [pool / "a_banana" / "banana.obj", pool / "b_mouse" / "mouse.ply"]
 
 
+
+def test_texture_folder_of_links_to_image_folders_is_followed(tmp_path):
+    from posepoison.render.textures import list_images
+    real = tmp_path / "real" / "wood"
+    real.mkdir(parents=True)
+    for name in ("a.png", "b.jpg", "notes.txt"):
+        (real / name).write_bytes(b"x")
+    pool = tmp_path / "pool"
+    pool.mkdir()
+    os.symlink(real, pool / "wood")
+    os.symlink(pool, real / "loop")  # a cycle: walked once
+    assert list_images(pool) == [pool / "wood" / "a.png", pool / "wood" / "b.jpg"]
+
+
 # ---------------------------------------------------------------- STL and glTF give the PLY's geometry
 def _render(tmp_path, name, target, trigger):
     """One triggered frame of the cat scene without its table (no stable-pose analysis: seconds), with these meshes;
