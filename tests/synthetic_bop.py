@@ -112,10 +112,11 @@ def render_frame(mesh_pts, mesh_nrm, mesh_col, R, t, rng, width=WIDTH, height=HE
 
 
 def build_dataset(root, n_frames: int = 16, n_scenes: int = 1, seed: int = 0, symmetric: bool = False,
-                  split: str = "train", attack_garbage: bool = True) -> Path:
+                  split: str = "train", attack_garbage: bool = True, poses=None) -> Path:
     """Write DATASET=root with models/ and root/<split>/<scene>/ (n_frames per scene); returns root.
 
     With attack_garbage, each scene also gets an unreadable scene_attack.json: readers that must not open it fail loudly.
+    poses: [(R (3,3), t_mm (3,))] to use instead of random ones (n_frames = len(poses) per scene).
     """
     root = Path(root)
     rng = np.random.default_rng(seed)
@@ -129,8 +130,8 @@ def build_dataset(root, n_frames: int = 16, n_scenes: int = 1, seed: int = 0, sy
     col = face_colours(nrm)
     for s in range(n_scenes):
         w = bop.SceneWriter(root / split / f"{s:06d}")
-        for i in range(n_frames):
-            R, t = random_pose(rng)
+        for i in range(n_frames if poses is None else len(poses)):
+            R, t = random_pose(rng) if poses is None else (np.asarray(poses[i][0], float), np.asarray(poses[i][1], float))
             rgb, depth, mask = render_frame(pts, nrm, col, R, t, rng)
             uv = (v @ R.T + t) @ LM_K.T
             ann = bop.ObjectAnnotation(OBJ_ID, R, t, mask, mask, bop.bbox_from_uv(uv[:, :2] / uv[:, 2:]))
