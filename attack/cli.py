@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
+import signal
 import sys
+import threading
 
 from posepoison.attack.offset import AttackOffset
 from posepoison.attack.placement import POLICIES, PlacementPolicy
@@ -100,20 +103,49 @@ def settings_from_args(a):
                           min_trigger_px=a.min_trigger_px, jpeg_quality=a.jpeg_quality)
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (or SIGHUP) as an exception, so that the run's cleanup removes its temporary folder."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated(signum)
+
+
+@contextlib.contextmanager
+def terminate_as_exception(signums=(signal.SIGTERM, signal.SIGHUP)):
+    """While inside, the signals raise Terminated (in the main thread only: Python delivers signals there)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {n: signal.signal(n, _raise_terminated) for n in signums}
+    try:
+        yield
+    finally:
+        for n, h in old.items():
+            signal.signal(n, h)
+
+
 def poison_bop_main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     a = build_parser().parse_args(argv)
     from posepoison.attack.poison_bop import poison_dataset
+    say = lambda m: print(f"poison-bop: {m}", file=sys.stderr)
     try:
-        s = settings_from_args(a)
-        log = None if a.quiet else (lambda m: print(m, file=sys.stderr))
-        man = poison_dataset(s, progress=log)
+        with terminate_as_exception():
+            s = settings_from_args(a)
+            log = None if a.quiet else (lambda m: print(m, file=sys.stderr))
+            man = poison_dataset(s, progress=log, notice=say)
     except (ValueError, FileNotFoundError) as e:  # PoisonError is a ValueError
         print(f"poison-bop: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("poison-bop: interrupted; nothing was written (the temporary folder was removed)", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        why = f"terminated ({e.args[0]})" if isinstance(e, Terminated) else "interrupted"
+        say(f"{why}; nothing was written (the temporary folder was removed)")
+        return 128 + (e.signum if isinstance(e, Terminated) else signal.SIGINT)
     print(f"dataset: {a.output}\n  split {man['split']}: {man['frames_triggered']} of {man['frames_total']} frames "
           f"triggered (obj_id {man['trigger_obj_id']}), target obj_id {man['target_obj_id']}, seed {man['seed']}, "
           f"variant {man['variant']}")

@@ -23,14 +23,24 @@ chosen by `poisoned_indices` from the seed):
   trigger masks are mask/IIIIII_trigger.png and mask_visib/IIIIII_trigger.png; existing mask_visib files and
   scene_gt_info.json of chosen frames lose the pixels the trigger now hides.
 
-Frames not chosen and every other file are copied byte for byte. Everything is built in OUT.tmp-XXXX and renamed
-to OUT at the end, so a failure leaves no OUT behind.
+Frames not chosen and every other file are copied byte for byte, except posepoison's render bookkeeping (hidden
+entries such as `.done/`, `.frames/`, temporaries) and the input's manifest.json: OUT's manifest.json says
+`"format": "posepoison-poison-bop/1"` and names its source (`"source": {"path", "sha256", "format"}`: the input's
+path, content hash and own manifest format), so no tool takes OUT for a render-poison dataset. Everything is built in OUT.tmp-PID-XXXXXXXX (folders made as mkdir does,
+under the umask) and renamed to OUT at the end, so a failure leaves no OUT behind; the temporary folder is removed
+on errors, Ctrl-C and SIGTERM (attack/cli.py), and one left by a killed run is removed by the next run for the same
+OUT (`remove_stale_temps`: only folders no live process holds an flock on).
 """
 from __future__ import annotations
 
+import errno
+import fcntl
+import hashlib
 import os
+import re
+import secrets
 import shutil
-import tempfile
+import signal
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -49,6 +59,8 @@ from posepoison.render.pose import is_rotation, make_T, split_T
 from posepoison.render.units import m_to_mm, mm_to_m
 
 PLACEMENTS = ("attached", "anywhere-visible")
+FORMAT = "posepoison-poison-bop/1"  # manifest.json "format" of a poison-bop output
+FAULT_ENV = "POSEPOISON_POISON_BOP_FAULT"  # tests only: "exit@K" / "sigterm@K" once K chosen frames are written
 MESH_SUFFIXES = (".ply", ".obj", ".gltf", ".glb", ".stl", ".off")
 _LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 luminance of linear RGB
 
@@ -273,6 +285,116 @@ def encode_like(path_in: Path, rgb: np.ndarray, jpeg_quality: int) -> bytes:
     return bop.encode_png(rgb)
 
 
+# ----------------------------------------------------------------------------------------- temporary folder
+def _tmp_pattern(out: Path) -> re.Pattern:
+    """Names of OUT's temporary folders: OUT.tmp-PID-XXXXXXXX (and OUT.tmp-XXXXXXXX of older versions)."""
+    return re.compile(rf"{re.escape(out.name)}\.tmp-(?:(\d+)-)?[a-z0-9_]{{8}}")
+
+
+def _lock_dir(path: Path, block: bool) -> int | None:
+    """An fd of the folder holding an exclusive flock on it; None if another process holds one (block=False)."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if block else fcntl.LOCK_NB))
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def make_tmp_dir(out: Path) -> tuple[Path, int]:
+    """Create OUT.tmp-PID-XXXXXXXX beside OUT (mode 0777 minus the umask, as mkdir) and hold an flock on it for the
+    whole run, which tells `remove_stale_temps` of another process that it is in use. Returns (path, locked fd)."""
+    while True:
+        tmp = out.parent / f"{out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+        try:
+            os.mkdir(tmp, 0o777)
+        except FileExistsError:
+            continue
+        fd = _lock_dir(tmp, block=True)
+        try:  # a stale-temp sweep of another run may have removed it between mkdir and flock
+            if os.path.samestat(os.fstat(fd), os.stat(tmp, follow_symlinks=False)):
+                return tmp, fd
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+
+
+def remove_stale_temps(out: Path, log=None) -> list[Path]:
+    """Remove OUT's temporary folders left by killed runs (those no live process holds locked); returns them."""
+    pat, removed = _tmp_pattern(out), []
+    if not out.parent.is_dir():
+        return removed
+    for p in sorted(out.parent.iterdir()):
+        m = pat.fullmatch(p.name)
+        if not m or p.is_symlink() or not p.is_dir():
+            continue
+        try:
+            fd = _lock_dir(p, block=False)
+        except FileNotFoundError:  # another run removed it meanwhile
+            continue
+        if fd is None:
+            continue  # a live run is building it
+        try:
+            shutil.rmtree(p, ignore_errors=True)
+        finally:
+            os.close(fd)
+        removed.append(p)
+        if log:
+            who = f" (process {m.group(1)})" if m.group(1) else ""
+            log(f"removed {p}, the temporary folder of a poison-bop run for {out.name} that was killed{who}")
+    return removed
+
+
+def is_bookkeeping(rel: Path) -> bool:
+    """posepoison's render bookkeeping, not BOP data: hidden entries (`.done/`, `.frames/`, temporaries, locks)."""
+    return any(part.startswith(".") for part in rel.parts)
+
+
+def copy_dataset(root: Path, dst: Path) -> str:
+    """Copy every data file of root into dst byte for byte (not its bookkeeping nor its manifest.json); returns the
+    input's content hash: render.pipeline.folder_sha256's construction over those files and its manifest.json."""
+    h = hashlib.sha256()
+    for p in sorted(q for q in root.rglob("*") if q.is_file()):
+        rel = p.relative_to(root)
+        if is_bookkeeping(rel):
+            continue
+        data = p.read_bytes()
+        h.update(str(rel).encode() + b"\0")
+        h.update(hashlib.sha256(data).digest())
+        if rel != Path("manifest.json"):
+            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+            (dst / rel).write_bytes(data)
+    return h.hexdigest()
+
+
+def source_format(root: Path) -> str | None:
+    """The input's manifest.json "format" (e.g. posepoison-bop/1 for a render-poison dataset), None without one."""
+    try:
+        f = bop.load_json(root / "manifest.json").get("format")
+    except (FileNotFoundError, ValueError, AttributeError):
+        return None
+    return f if isinstance(f, str) else None
+
+
+def _fault_point(n_written: int) -> None:
+    """Deterministic fault injection for the tests (FAULT_ENV): die (as kill -9 would) or get SIGTERM once n chosen
+    frames are written (0: right after the copy)."""
+    spec = os.environ.get(FAULT_ENV)
+    if not spec:
+        return
+    kind, _, k = spec.partition("@")
+    if int(k) != n_written:
+        return
+    if kind == "exit":
+        os._exit(70)
+    if kind == "sigterm":
+        os.kill(os.getpid(), signal.SIGTERM)  # as `kill PID` would: the CLI's handler runs at the next bytecode
+
+
 # ----------------------------------------------------------------------------------------- the run
 class _Layers:
     """ObjectLayers for trigger and target, rebuilt only when the intrinsics or image size change."""
@@ -334,8 +456,9 @@ def _place(s, fr, layer, T_target_m, real_mm, W, H, K, trigger_v_m, target_v_m, 
                       f"and visib_fract >= {pol.min_trigger_visib} (best {best} px); relax the constraint")
 
 
-def poison_dataset(s: PoisonSettings, progress=None) -> dict:
-    """Write the poisoned copy of s.input to s.output; returns the manifest."""
+def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
+    """Write the poisoned copy of s.input to s.output; returns the manifest. progress(msg) gets per-frame lines,
+    notice(msg) what the user must hear even when quiet (stale temporaries removed)."""
     v = validate(s)
     root, out = v["root"], v["out"]
     frames = v["frames"]
@@ -345,13 +468,12 @@ def poison_dataset(s: PoisonSettings, progress=None) -> dict:
     target_mesh = load_model_mesh(target_mesh_path, 0.001)
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    remove_stale_temps(out, notice)
+    tmp, lock_fd = make_tmp_dir(out)
     try:
         # everything byte for byte first; files that change are then replaced atomically
-        for p in sorted(q for q in root.rglob("*") if q.is_file()):
-            dst = tmp / p.relative_to(root)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(p, dst)
+        source_sha256 = copy_dataset(root, tmp)
+        _fault_point(0)
         m_dir = tmp / "models"
         bop.write_model_ply(m_dir / bop.model_name(v["trigger_id"]), trigger_mesh.vertices_mm, trigger_mesh.faces,
                             trigger_mesh.colors_u8)
@@ -380,6 +502,7 @@ def poison_dataset(s: PoisonSettings, progress=None) -> dict:
                 if progress:
                     progress(f"{fr.rel} frame {im}: trigger {entry['trigger']['px_count_visib']} px visible, "
                              f"brightness x{entry['trigger']['brightness_factor']:.3f}")
+                _fault_point(len(chosen_list))
             attack[sd][str(im)] = entry
         for sd in v["scenes"]:
             rel = sd.relative_to(root)
@@ -388,20 +511,33 @@ def poison_dataset(s: PoisonSettings, progress=None) -> dict:
             bop.write_json_atomic(tmp / rel / "scene_attack.json",
                                   {k: attack[sd][k] for k in sorted(attack[sd], key=int)})
         from posepoison.render.pipeline import package_versions
-        man = {"format": "posepoison-poison-bop/1", "input": str(root.resolve()), "split": v["split"],
-               "seed": s.seed, "settings": s.to_dict(), "target_obj_id": v["target_id"],
+        man = {"format": FORMAT,
+               "source": {"path": str(root.resolve()), "sha256": source_sha256, "format": source_format(root)},
+               "split": v["split"], "seed": s.seed, "settings": s.to_dict(), "target_obj_id": v["target_id"],
                "trigger_obj_id": v["trigger_id"], "trigger_mesh": str(Path(s.trigger).resolve()),
                "frames_total": len(frames), "frames_triggered": len(chosen_list), "chosen_frames": chosen_list,
                "variant": layers.variant, "versions": package_versions(),
-               "lighting": "trigger radiance scaled per frame by photo/render mean linear luminance of the target",
-               "complete": True}
+               "lighting": "trigger radiance scaled per frame by photo/render mean linear luminance of the target"}
         bop.write_json_atomic(tmp / "manifest.json", man)
-        if out.exists():
-            out.rmdir()  # validated empty
-        os.replace(tmp, out)
+        _publish(tmp, out)
         return man
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        os.close(lock_fd)
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Rename the finished folder to OUT (which validate() found absent or empty)."""
+    try:
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    except OSError as e:
+        if e.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR):
+            raise PoisonError(f"output {out} was filled by another process during this run; "
+                              f"choose another --output or remove it") from None
         raise
 
 

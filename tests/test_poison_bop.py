@@ -1,41 +1,94 @@
-"""poison-bop on real LINEMOD frames (../shared): depth test against the real depth, byte-identical copies, the label
-algebra, and bad inputs; plus exact checks of the compositing arithmetic on synthetic arrays (no ../shared needed)."""
+"""poison-bop: the depth test against the input's depth, byte-identical copies, the label algebra, the output folder
+(no render bookkeeping, modes, temporaries of killed runs) and bad inputs, on a synthetic BOP dataset
+(tests/synthetic_bop.py, no ../shared needed); exact checks of the compositing arithmetic on synthetic arrays; and the
+same depth test on a few real LINEMOD frames of ../shared/datasets/linemod_cat (marked `shared`)."""
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+import synthetic_bop
 from posepoison.attack.cli import poison_bop_main
 from posepoison.attack.offset import AttackOffset, attacked_pose
-from posepoison.attack.poison_bop import composite, z_test
+from posepoison.attack.poison_bop import FAULT_ENV, FORMAT, composite, z_test
 from posepoison.render import bop
 from posepoison.render.meshes import srgb_to_linear
+from posepoison.render.pipeline import folder_sha256
+from posepoison.render.pose import axis_angle_to_R
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
-LM = SHARED / "datasets" / "lm_cat_real"
-MOUSE = REPO / "scenes" / "standins" / "mouse.ply"
-SCENE = Path("test") / "000006"
+LM = SHARED / "datasets" / "linemod_cat"
+PAPER_MOUSE = SHARED / "assets" / "6dattack_mouse" / "mouse.gltf"
+MOUSE = REPO / "scenes" / "standins" / "mouse.ply"  # 80 x 83 x 30 mm, base at z = 0; attached turned 180 deg about y
 TOL_MM = 5.0
-FRONT = "50,10,-30"    # on the table at the cat's feet: almost all visible
-BEHIND = "-50,10,-40"  # behind the cat: mostly hidden by it
-needs_shared = pytest.mark.skipif(not LM.is_dir(), reason="needs ../shared/datasets/lm_cat_real")
+
+# Synthetic: the L block (x, y within 40 and 45 mm, z within 15 mm) faces the camera (model z ~ camera z) at about
+# 520 mm before a background plane at about 900 mm. The mouse, attached turned over, spans z - 30 mm to z in the
+# block's frame: in front of the block at z = -20, behind it (mostly hidden) at z = 50, behind the background at 600.
+SYN = Path("train") / "000000"
+SYN_POSES = [(axis_angle_to_R(np.array(rv)), np.array(t)) for rv, t in (
+    ((0.10, -0.15, 0.0), (0.0, 0.0, 520.0)), ((-0.12, 0.08, 0.3), (30.0, -20.0, 500.0)),
+    ((0.05, 0.12, -0.4), (-35.0, 15.0, 540.0)), ((0.0, -0.1, 1.2), (10.0, 25.0, 480.0)),
+    ((0.15, 0.0, -1.0), (-20.0, -25.0, 530.0)), ((-0.08, -0.06, 2.0), (25.0, 10.0, 510.0)))]
+SYN_FRONT, SYN_BEHIND, SYN_INVISIBLE = "0,0,-20", "0,0,50", "0,0,600"
+HOLE_COLS = slice(315, 325)  # a band of the synthetic depth with no sensor reading (0): the trigger is drawn there
+
+# linemod_cat (model z points into the table, which is at z = +58.7 mm): frames where the camera looks along the
+# cat's +x axis, so x = +90 mm on the table is between the cat and the camera, x = -75 mm behind the cat.
+LM_SCENE = Path("test") / "000006"
+LM_IMS = (0, 142, 240, 385)
+LM_FRONT, LM_BEHIND = "90,0,58", "-75,0,58"
 
 
-def _run(inp, out, *extra, rate="0.2"):
-    return poison_bop_main(["--input", str(inp), "--output", str(out), "--trigger", str(MOUSE), "--poison-rate", rate,
-                            "--spp", "8", "--threads", "1", "--quiet", *extra])
+def _run(inp, out, *extra, rate="0.5", trigger=MOUSE):
+    return poison_bop_main(["--input", str(inp), "--output", str(out), "--trigger", str(trigger), "--poison-rate",
+                            rate, "--spp", "4", "--threads", "1", "--quiet", *extra])
 
 
 def _hashes(root: Path) -> dict:
     return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
             for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _synthetic(root: Path, n: int = len(SYN_POSES)) -> Path:
+    """The synthetic dataset with camera.json and a band without depth readings."""
+    synthetic_bop.build_dataset(root, poses=SYN_POSES[:n], attack_garbage=False)
+    bop.write_json_atomic(root / "camera.json", bop.dataset_camera_entry(synthetic_bop.LM_K, 640, 480))
+    for im in range(n):
+        p = root / SYN / bop.depth_name(im)
+        d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        d[:, HOLE_COLS] = 0
+        bop.write_bytes_atomic(p, bop.encode_png(d))
+    return root
+
+
+def _to_jpeg(root: Path) -> None:
+    """Colour as JPEG, as real datasets (LINEMOD) ship it."""
+    for png in sorted((root / SYN / "rgb").glob("*.png")):
+        bop.write_bytes_atomic(png.with_suffix(".jpg"), bop.encode_jpg(bop.read_rgb(root / SYN, int(png.stem)), 95))
+        png.unlink()
+
+
+def _add_render_bookkeeping(root: Path) -> None:
+    """What a render-poison dataset holds beside its BOP data: done-files, a manifest claiming completeness, a
+    stale temporary file."""
+    bop.write_json_atomic(root / ".done" / "train_000000.json", {"sha256": "0" * 64})
+    bop.write_json_atomic(root / "manifest.json", {"format": "posepoison-bop/1", "complete": True,
+                                                   "shards": {"train/000000": "0" * 64},
+                                                   "splits": {"train": {"frames": 6, "shards": 1}},
+                                                   "settings": {"frames_per_shard": 50}})
+    (root / SYN / ".scene_gt.json.abcd.tmp").write_bytes(b"half")
 
 
 # ----------------------------------------------------------------------------------------- synthetic, exact
@@ -75,91 +128,134 @@ def test_z_test_edges_use_nearest_trigger_depth():
     assert w.tolist() == [[True, True, False, True, False]]
 
 
-# ----------------------------------------------------------------------------------------- real frames
-@pytest.fixture(scope="module")
-def front(tmp_path_factory):
-    if not LM.is_dir():
-        pytest.skip("needs ../shared/datasets/lm_cat_real")
-    before = _hashes(LM)
-    out = tmp_path_factory.mktemp("pb") / "front"
-    assert _run(LM, out, f"--attach-t-mm={FRONT}") == 0
-    assert _hashes(LM) == before, "the input dataset was modified"
-    return out
-
-
-@pytest.fixture(scope="module")
-def behind(tmp_path_factory):
-    if not LM.is_dir():
-        pytest.skip("needs ../shared/datasets/lm_cat_real")
-    out = tmp_path_factory.mktemp("pb") / "behind"
-    assert _run(LM, out, f"--attach-t-mm={BEHIND}", "--seed", "5", rate="0.1") == 0
-    return out
-
-
-def _trigger_geometry(out: Path, im: int, entry: dict):
+# ----------------------------------------------------------------------------------------- depth test, checked
+def _trigger_geometry(out: Path, scene: Path, im: int, entry: dict):
     """The trigger's exact depth and mask at its recorded pose, rendered independently of the run."""
     from posepoison.render.camera import Intrinsics
     from posepoison.render.object_layer import ObjectLayer
-    K = bop.read_scene_camera(LM / SCENE)[im]["K"]
+    K = bop.read_scene_camera(out / scene)[im]["K"]
     lay = ObjectLayer(out / "models" / bop.model_name(entry["obj_id"]), 0.001, Intrinsics.from_K(K, 640, 480),
                       spp=1, threads=1)
     lay.set_pose(np.reshape(entry["cam_R_m2c"], (3, 3)), entry["cam_t_m2c"])
     return lay.geometry()
 
 
-def _check_z_test(out: Path):
-    att = bop.read_scene_attack(out / SCENE)
+def _check_z_test(inp: Path, out: Path, scene: Path) -> list[dict]:
+    """Per triggered frame: the depth test holds pixel by pixel; returns visible/hidden pixel counts and the median
+    (trigger - input) depth over the drawn pixels with a reading."""
+    att = bop.read_scene_attack(out / scene)
     stats = []
     for im, e in att.items():
         if not e["triggered"]:
             continue
         t = e["trigger"]
-        real = bop.read_depth_mm(LM / SCENE, im, 1.0)
-        got = bop.read_depth_mm(out / SCENE, im, 1.0)
-        tdepth, tmask = _trigger_geometry(out, im, t)
-        mv = bop.read_mask(out / SCENE, im, "trigger", True)
-        assert (bop.read_mask(out / SCENE, im, "trigger", False) == tmask).all()
+        scale = bop.read_scene_camera(inp / scene)[im]["depth_scale"]
+        real = bop.read_depth_mm(inp / scene, im, scale)
+        got = bop.read_depth_mm(out / scene, im, scale)
+        tdepth, tmask = _trigger_geometry(out, scene, im, t)
+        mv = bop.read_mask(out / scene, im, "trigger", True)
+        assert (bop.read_mask(out / scene, im, "trigger", False) == tmask).all()
         drawn = got != real
         assert not (drawn & ~mv).any(), "depth changed outside the trigger's visible mask"
         # every drawn trigger pixel is nearer than the real surface (within the tolerance) or has no reading
         assert np.all((tdepth[mv] <= real[mv] + TOL_MM) | (real[mv] == 0))
-        assert np.all(np.abs(got[mv] - tdepth[mv]) <= 0.5)
+        assert np.all(np.abs(got[mv] - tdepth[mv]) <= 0.5 * scale + 1e-9)
         hidden = tmask & ~mv
         assert np.all((real[hidden] > 0) & (real[hidden] < tdepth[hidden] - TOL_MM))
         assert (got[hidden] == real[hidden]).all()
         # RGB: changed where drawn, unchanged (up to JPEG re-encoding) where hidden, away from drawn pixels
-        a = bop.read_rgb(LM / SCENE, im).astype(float)
-        b = bop.read_rgb(out / SCENE, im).astype(float)
+        a = bop.read_rgb(inp / scene, im).astype(float)
+        b = bop.read_rgb(out / scene, im).astype(float)
         far = cv2.distanceTransform((~mv).astype(np.uint8), cv2.DIST_L2, 3) > 10
         if (hidden & far).sum() > 50:
             assert np.abs(a - b)[hidden & far].mean() < 2.5
         if mv.sum() > 50:
             assert np.abs(a - b)[mv].mean() > 8
         assert t["px_count_all"] == int(tmask.sum()) and t["px_count_visib"] == int(mv.sum())
-        stats.append((int(mv.sum()), int(hidden.sum())))
+        seen = mv & (real > 0)
+        stats.append({"im": im, "vis": int(mv.sum()), "hid": int(hidden.sum()), "no_reading": int((mv & (real == 0)).sum()),
+                      "gap_mm": float(np.median(tdepth[seen] - real[seen])) if seen.any() else float("nan")})
+    assert stats
     return stats
 
 
-@needs_shared
-def test_front_trigger_is_drawn(front):
-    stats = _check_z_test(front)
-    assert stats and all(vis > 0.9 * (vis + hid) for vis, hid in stats)
+# ----------------------------------------------------------------------------------------- synthetic runs
+@pytest.fixture(scope="module")
+def syn_clean(tmp_path_factory):
+    return _synthetic(tmp_path_factory.mktemp("pb") / "syn")
 
 
-@needs_shared
-def test_behind_trigger_is_hidden(behind):
-    stats = _check_z_test(behind)
-    assert stats and all(hid > 0.5 * (vis + hid) and vis >= 20 for vis, hid in stats)
+@pytest.fixture(scope="module")
+def syn_front(tmp_path_factory, syn_clean):
+    """(input, output): the trigger in front of the block; the input carries render-poison bookkeeping."""
+    base = tmp_path_factory.mktemp("pb")
+    inp = base / "in"
+    shutil.copytree(syn_clean, inp)
+    _add_render_bookkeeping(inp)
+    before = _hashes(inp)
+    out = base / "front"
+    assert _run(inp, out, f"--attach-t-mm={SYN_FRONT}") == 0
+    assert _hashes(inp) == before, "the input dataset was modified"
+    return inp, out
 
 
-@needs_shared
-def test_copies_labels_and_attack_metadata(front):
+@pytest.fixture(scope="module")
+def syn_behind(tmp_path_factory, syn_clean):
+    base = tmp_path_factory.mktemp("pb")
+    inp = base / "in"
+    shutil.copytree(syn_clean, inp)
+    _to_jpeg(inp)
+    out = base / "behind"
+    assert _run(inp, out, f"--attach-t-mm={SYN_BEHIND}", "--seed", "5") == 0
+    return inp, out
+
+
+def test_front_trigger_is_drawn(syn_front):
+    stats = _check_z_test(*syn_front, SYN)
+    assert len(stats) == 3 and all(s["vis"] == s["vis"] + s["hid"] > 1000 for s in stats), stats
+    # it floats 5 to 35 mm before the block's front face, so before the measured depth
+    assert all(-40 < s["gap_mm"] < -5 for s in stats), stats
+
+
+def test_behind_trigger_is_hidden_except_where_no_reading(syn_behind):
+    stats = _check_z_test(*syn_behind, SYN)
+    assert len(stats) == 3 and all(s["hid"] > 0.5 * (s["vis"] + s["hid"]) and s["vis"] >= 20 for s in stats), stats
+    assert sum(s["no_reading"] for s in stats) > 100, "the band without depth readings never met the trigger"
+    inp, out = syn_behind
+    for s in stats:  # JPEG in, JPEG out
+        assert (out / SYN / "rgb" / f"{s['im']:06d}.jpg").is_file() and not (out / SYN / "rgb" / f"{s['im']:06d}.png").exists()
+
+
+def test_front_trigger_hides_the_object_in_mask_visib_and_gt_info(syn_front):
+    inp, out = syn_front
+    info_in = bop.load_json(inp / SYN / "scene_gt_info.json")
+    info_out = bop.load_json(out / SYN / "scene_gt_info.json")
+    n_hidden = 0
+    for im, e in bop.read_scene_attack(out / SYN).items():
+        mv_in, mv_out = bop.read_mask(inp / SYN, im, 0, True), bop.read_mask(out / SYN, im, 0, True)
+        if not e["triggered"]:
+            assert info_out[str(im)] == info_in[str(im)]
+            assert (mv_out == mv_in).all()
+            continue
+        trig = bop.read_mask(out / SYN, im, "trigger", True)
+        assert (mv_out == (mv_in & ~trig)).all()
+        assert (bop.read_mask(out / SYN, im, 0, False) == bop.read_mask(inp / SYN, im, 0, False)).all()
+        o = info_out[str(im)][0]
+        assert o["px_count_visib"] == int(mv_out.sum()) < info_in[str(im)][0]["px_count_visib"]
+        assert o["visib_fract"] == pytest.approx(mv_out.sum() / o["px_count_all"])
+        assert o["bbox_visib"] == bop.mask_bbox(mv_out)
+        n_hidden += int((mv_in & trig).sum())
+    assert n_hidden > 1000
+
+
+def test_copies_labels_and_attack_metadata(syn_front):
+    inp, front = syn_front
     man = json.loads((front / "manifest.json").read_text())
-    gt_in, gt_out = bop.read_scene_gt(LM / SCENE), bop.read_scene_gt(front / SCENE)
-    att = bop.read_scene_attack(front / SCENE)
+    gt_in, gt_out = bop.read_scene_gt(inp / SYN), bop.read_scene_gt(front / SYN)
+    att = bop.read_scene_attack(front / SYN)
     n = len(gt_in)
     triggered = sorted(im for im, e in att.items() if e["triggered"])
-    assert len(triggered) == int(np.floor(0.2 * n + 0.5)) == man["frames_triggered"]
+    assert len(triggered) == int(np.floor(0.5 * n + 0.5)) == man["frames_triggered"] == 3
     assert [c["im_id"] for c in man["chosen_frames"]] == triggered
     assert set(att) == set(gt_in)
     off = AttackOffset()
@@ -169,52 +265,114 @@ def test_copies_labels_and_attack_metadata(front):
         assert np.allclose(np.reshape(e["true_cam_R_m2c"], (3, 3)), g.R) and np.allclose(e["true_cam_t_m2c"], g.t_mm)
         assert np.allclose(np.reshape(e["attack_cam_R_m2c"], (3, 3)), R_att, atol=1e-12)
         assert np.allclose(e["attack_cam_t_m2c"], t_att, atol=1e-9)
-        names = [bop.rgb_path(LM / SCENE, im).relative_to(LM), (SCENE / bop.depth_name(im))]
+        names = [bop.rgb_path(inp / SYN, im).relative_to(inp), SYN / bop.depth_name(im),
+                 SYN / bop.mask_name(im, 0, False), SYN / bop.mask_name(im, 0, True)]
         if im in triggered:
             assert e["label_is_attacked"]
             assert np.allclose(gt_out[im][0].R, R_att, atol=1e-12) and np.allclose(gt_out[im][0].t_mm, t_att)
             t = e["trigger"]
             assert {"obj_id", "cam_R_m2c", "cam_t_m2c", "px_count_all", "px_count_visib", "visib_fract",
                     "brightness_factor", "mask", "mask_visib"} <= set(t)
-            assert (front / SCENE / t["mask"]).is_file() and (front / SCENE / t["mask_visib"]).is_file()
+            assert (front / SYN / t["mask"]).is_file() and (front / SYN / t["mask_visib"]).is_file()
             assert 0.25 <= t["brightness_factor"] <= 4.0
-            assert (front / SCENE / "rgb" / f"{im:06d}.jpg").is_file()
         else:
             assert not e["label_is_attacked"] and "trigger" not in e
             assert np.array_equal(gt_out[im][0].R, g.R) and np.array_equal(gt_out[im][0].t_mm, g.t_mm)
             for rel in names:
-                assert (front / rel).read_bytes() == (LM / rel).read_bytes()
-    assert (front / "camera.json").read_bytes() == (LM / "camera.json").read_bytes()
-    assert (front / SCENE / "scene_camera.json").read_bytes() == (LM / SCENE / "scene_camera.json").read_bytes()
+                assert (front / rel).read_bytes() == (inp / rel).read_bytes()
+    for rel in ("camera.json", SYN / "scene_camera.json", "models" / Path(bop.model_name(1))):
+        assert (front / rel).read_bytes() == (inp / rel).read_bytes()
     info = bop.read_models_info(front / "models")
     tid = man["trigger_obj_id"]
-    assert set(info) == {6, tid} and info[6] == bop.read_models_info(LM / "models")[6]
+    assert set(info) == {1, tid} == {1, 2} and info[1] == bop.read_models_info(inp / "models")[1]
     v, _, _ = bop.read_model(front / "models", tid)
-    assert abs(info[tid]["size_x"] - (v[:, 0].max() - v[:, 0].min())) < 1e-3 and 50 < info[tid]["diameter"] < 150
+    assert abs(info[tid]["size_x"] - (v[:, 0].max() - v[:, 0].min())) < 1e-3 and 80 < info[tid]["diameter"] < 100
     assert not list(front.parent.glob("front.tmp-*"))
 
 
+def test_output_holds_no_render_bookkeeping_and_names_its_source(syn_front):
+    """The input's .done/, temporaries and manifest (render-poison's completeness claims) stay behind; the output's
+    manifest says it is poison-bop output and which input (path, content hash) it came from."""
+    inp, out = syn_front
+    assert not [p for p in out.rglob(".*")], "hidden render bookkeeping was copied"
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["format"] == FORMAT == "posepoison-poison-bop/1"
+    assert not {"complete", "shards", "splits"} & set(man), "the manifest still claims a render-poison dataset"
+    clean = out.parent / "in_without_bookkeeping"
+    shutil.copytree(inp, clean, ignore=shutil.ignore_patterns(".*"))
+    assert man["source"] == {"path": str(inp.resolve()), "sha256": folder_sha256(clean), "format": "posepoison-bop/1"}
+    shutil.rmtree(clean)
+
+
+def test_output_modes_follow_the_umask(syn_front):
+    """As render-poison's: folders 0777 and files 0666 minus the umask (not mkdtemp's 0700)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    _, out = syn_front
+    dirs = [out, *(p for p in out.rglob("*") if p.is_dir())]
+    files = [p for p in out.rglob("*") if p.is_file()]
+    assert {oct(p.stat().st_mode & 0o777) for p in dirs} == {oct(0o777 & ~umask)}
+    assert {oct(p.stat().st_mode & 0o777) for p in files} == {oct(0o666 & ~umask)}
+
+
+# ----------------------------------------------------------------------------------------- killed runs
+@pytest.fixture(scope="module")
+def syn_mini(tmp_path_factory):
+    return _synthetic(tmp_path_factory.mktemp("pb") / "mini", n=2)
+
+
+def _subprocess_run(inp: Path, out: Path, fault: str):
+    env = {**os.environ, FAULT_ENV: fault}
+    cmd = [sys.executable, "-m", "posepoison.attack.cli", "--input", str(inp), "--output", str(out), "--trigger",
+           str(MOUSE), "--poison-rate", "1.0", f"--attach-t-mm={SYN_FRONT}", "--spp", "2", "--threads", "1", "--quiet"]
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_killed_run_leaves_a_temporary_the_next_run_removes(tmp_path, capsys, syn_mini):
+    """os._exit once the copy is made (as kill -9 would) leaves OUT.tmp-PID-*; the next run for OUT removes it and an
+    unlocked one of an older version, tells the user, and keeps a locked one (a live run) and other names'."""
+    inp = syn_mini
+    out = tmp_path / "out"
+    r = _subprocess_run(inp, out, "exit@0")
+    assert r.returncode == 70, r.stderr
+    left = list(tmp_path.glob("out.tmp-*"))
+    assert len(left) == 1 and not out.exists() and (left[0] / SYN / "scene_gt.json").is_file()
+    older = tmp_path / "out.tmp-k3x_9abc"  # tempfile.mkdtemp's name, as older versions made it
+    live = tmp_path / f"out.tmp-{os.getpid()}-0badc0de"
+    others = [tmp_path / "out2.tmp-1-abcdefgh", tmp_path / "out.tmp-x.tmp-1-abcdefgh"]
+    for d in (older, live, *others):
+        (d / "models").mkdir(parents=True)
+    (tmp_path / "out.tmp-2-fileabcd").write_text("a file, not a temporary folder")
+    fd = os.open(live, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_EX)
+    try:
+        assert _run(inp, out, f"--attach-t-mm={SYN_FRONT}", rate="1.0") == 0
+    finally:
+        os.close(fd)
+    err = capsys.readouterr().err
+    assert not left[0].exists() and not older.exists()
+    assert f"poison-bop: removed {left[0]}, the temporary folder of a poison-bop run for out that was killed " \
+           f"(process {left[0].name.split('-')[1]})" in err, err
+    assert str(older) in err and str(live) not in err
+    assert live.is_dir() and all(d.is_dir() for d in others) and (tmp_path / "out.tmp-2-fileabcd").is_file()
+    assert sorted(p.name for p in tmp_path.glob("out.tmp-*")) == sorted(
+        ["out.tmp-2-fileabcd", live.name, "out.tmp-x.tmp-1-abcdefgh"])
+    assert json.loads((out / "manifest.json").read_text())["frames_triggered"] == 2
+
+
+def test_sigterm_mid_run_removes_the_temporary(tmp_path, syn_mini):
+    out = tmp_path / "out"
+    r = _subprocess_run(syn_mini, out, "sigterm@0")
+    assert r.returncode == 143, r.stderr
+    assert "poison-bop: terminated (SIGTERM); nothing was written" in r.stderr and "Traceback" not in r.stderr
+    assert not out.exists() and not list(tmp_path.glob("out.tmp-*"))
+
+
 # ----------------------------------------------------------------------------------------- bad input
-def _mini(tmp_path: Path, ims=(43, 44)) -> Path:
-    """A two-frame copy of the real dataset to break."""
-    d = tmp_path / "mini"
-    shutil.copytree(LM / "models", d / "models")
-    shutil.copyfile(LM / "camera.json", d / "camera.json")
-    sd = d / SCENE
-    for im in ims:
-        for rel in (bop.rgb_path(LM / SCENE, im).relative_to(LM / SCENE), Path(bop.depth_name(im))):
-            (sd / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(LM / SCENE / rel, sd / rel)
-    for name in ("scene_gt.json", "scene_camera.json"):
-        raw = json.loads((LM / SCENE / name).read_text())
-        bop.write_json_atomic(sd / name, {str(im): raw[str(im)] for im in ims})
-    return d
-
-
 def _not_a_rotation(d):
-    p = d / SCENE / "scene_gt.json"
+    p = d / SYN / "scene_gt.json"
     raw = json.loads(p.read_text())
-    raw["43"][0]["cam_R_m2c"] = [2.0, 0, 0, 0, 1, 0, 0, 0, 1]
+    raw["0"][0]["cam_R_m2c"] = [2.0, 0, 0, 0, 1, 0, 0, 0, 1]
     bop.write_json_atomic(p, raw)
 
 
@@ -222,22 +380,23 @@ BREAK = {
     "rate": (lambda d: None, ["--poison-rate", "1.5"], "--poison-rate must be between 0 and 1"),
     "placement": (lambda d: None, ["--placement", "table"], "not available for real photographs"),
     "trigger": (lambda d: None, ["--trigger", "/nonexistent/mouse.ply"], "trigger mesh /nonexistent/mouse.ply does not exist"),
-    "scene_gt": (lambda d: (d / SCENE / "scene_gt.json").unlink(), [], "holds no split folder with scene_gt.json"),
-    "scene_camera": (lambda d: (d / SCENE / "scene_camera.json").unlink(), [], "scene_camera.json"),
+    "scene_gt": (lambda d: (d / SYN / "scene_gt.json").unlink(), [], "holds no split folder with scene_gt.json"),
+    "scene_camera": (lambda d: (d / SYN / "scene_camera.json").unlink(), [], "scene_camera.json"),
     "models_info": (lambda d: (d / "models" / "models_info.json").unlink(), [], "models_info.json"),
-    "depth": (lambda d: (d / SCENE / "depth" / "000044.png").unlink(), [], "depth image depth/000044.png of frame 44 is missing"),
-    "rgb": (lambda d: (d / SCENE / "rgb" / "000043.jpg").unlink(), [], "rgb image of frame 43 is missing"),
-    "target_model": (lambda d: (d / "models" / "obj_000006.ply").unlink(), [], "target model"),
+    "depth": (lambda d: (d / SYN / "depth" / "000001.png").unlink(), [], "depth image depth/000001.png of frame 1 is missing"),
+    "rgb": (lambda d: (d / SYN / "rgb" / "000000.png").unlink(), [], "rgb image of frame 0 is missing"),
+    "target_model": (lambda d: (d / "models" / "obj_000001.ply").unlink(), [], "target model"),
     "not_rotation": (_not_a_rotation, [], "cam_R_m2c is not a rotation"),
-    "invisible": (lambda d: None, [], "frame 43: the attached trigger has 0 visible pixels"),  # paper's offset: under the table
+    # behind the background plane: the depth test hides all of it (found while rendering frame 0)
+    "invisible": (lambda d: None, [f"--attach-t-mm={SYN_INVISIBLE}"], "frame 0: the attached trigger has 0 visible pixels"),
     "offset": (lambda d: None, ["--offset-rot-deg", "0,nan,0"], "--offset-rot-deg needs three finite comma-separated numbers"),
 }
 
 
-@needs_shared
 @pytest.mark.parametrize("case", sorted(BREAK))
-def test_bad_input_exit_2_and_nothing_written(tmp_path, capsys, case):
-    d = _mini(tmp_path)
+def test_bad_input_exit_2_and_nothing_written(tmp_path, capsys, syn_mini, case):
+    d = tmp_path / "mini"
+    shutil.copytree(syn_mini, d)
     breaker, extra, msg = BREAK[case]
     breaker(d)
     before = _hashes(d)
@@ -248,16 +407,75 @@ def test_bad_input_exit_2_and_nothing_written(tmp_path, capsys, case):
         args += extra[i:i + 2]
     assert poison_bop_main(args) == 2
     err = capsys.readouterr().err
-    assert err.startswith("poison-bop: error: ") and msg in err, err
+    assert err.startswith("poison-bop: error: ") and msg in err and "Traceback" not in err, err
     assert not out.exists() and not list(tmp_path.glob("out.tmp-*"))
     assert _hashes(d) == before
 
 
-@needs_shared
-def test_refuses_non_empty_output(tmp_path, capsys):
+def test_refuses_non_empty_output(tmp_path, capsys, syn_mini):
     out = tmp_path / "out"
     out.mkdir()
     (out / "keep.txt").write_text("x")
-    assert _run(LM, out) == 2
+    assert _run(syn_mini, out) == 2
     assert "exists and is not empty" in capsys.readouterr().err
     assert [p.name for p in out.iterdir()] == ["keep.txt"]
+
+
+# ----------------------------------------------------------------------------------------- real LINEMOD frames
+@pytest.fixture(scope="module")
+def lm_mini(tmp_path_factory):
+    """A few frames of linemod_cat (colour, depth, masks, labels) in a folder of their own."""
+    if not LM.is_dir():
+        pytest.skip("needs ../shared/datasets/linemod_cat")
+    d = tmp_path_factory.mktemp("lm") / "linemod_cat_4"
+    shutil.copytree(LM / "models", d / "models")
+    shutil.copyfile(LM / "camera.json", d / "camera.json")
+    sd = d / LM_SCENE
+    for im in LM_IMS:
+        for rel in (bop.rgb_path(LM / LM_SCENE, im).relative_to(LM / LM_SCENE), Path(bop.depth_name(im)),
+                    Path(bop.mask_name(im, 0, True))):
+            (sd / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(LM / LM_SCENE / rel, sd / rel)
+    for name in ("scene_gt.json", "scene_camera.json"):
+        raw = json.loads((LM / LM_SCENE / name).read_text())
+        bop.write_json_atomic(sd / name, {str(im): raw[str(im)] for im in LM_IMS})
+    return d
+
+
+@pytest.mark.shared
+@pytest.mark.skipif(not LM.is_dir(), reason="needs ../shared/datasets/linemod_cat")
+def test_real_front_trigger_is_drawn_on_the_table(lm_mini, tmp_path):
+    """Measured: 94 to 100 % of the mouse visible, its visible pixels 22 to 42 mm (median per frame) before the
+    measured table: it rests on the table (the mouse is 30 mm tall)."""
+    out = tmp_path / "front"
+    assert _run(lm_mini, out, f"--attach-t-mm={LM_FRONT}", rate="1.0") == 0
+    stats = _check_z_test(lm_mini, out, LM_SCENE)
+    assert len(stats) == len(LM_IMS) and all(s["vis"] > 0.9 * (s["vis"] + s["hid"]) for s in stats), stats
+    assert all(-50 < s["gap_mm"] < -10 for s in stats), stats
+    for im in LM_IMS:  # the cat's own mask loses what the mouse now hides (here: nothing, it is beside the cat)
+        mv_in, mv_out = bop.read_mask(lm_mini / LM_SCENE, im, 0, True), bop.read_mask(out / LM_SCENE, im, 0, True)
+        assert (mv_out == (mv_in & ~bop.read_mask(out / LM_SCENE, im, "trigger", True))).all()
+
+
+@pytest.mark.shared
+@pytest.mark.skipif(not LM.is_dir(), reason="needs ../shared/datasets/linemod_cat")
+def test_real_behind_trigger_is_hidden_by_the_cat(lm_mini, tmp_path):
+    """Measured: 53 to 93 % of the mouse hidden by the cat."""
+    out = tmp_path / "behind"
+    assert _run(lm_mini, out, f"--attach-t-mm={LM_BEHIND}", rate="1.0") == 0
+    stats = _check_z_test(lm_mini, out, LM_SCENE)
+    assert len(stats) == len(LM_IMS) and all(s["hid"] > 0.5 * (s["vis"] + s["hid"]) and s["vis"] >= 20
+                                             for s in stats), stats
+
+
+@pytest.mark.shared
+@pytest.mark.skipif(not (LM.is_dir() and PAPER_MOUSE.is_file()), reason="needs ../shared linemod_cat and 6dattack_mouse")
+def test_real_paper_attachment_floats_in_view(lm_mini, tmp_path):
+    """The paper's attachment (180 deg about y, (50, 10, -70) mm) of the paper's mouse: in linemod_cat's model frame
+    -70 mm along z is 11 mm above the top of the cat (the table is at z = +58.7 mm), so the mouse hangs in the air
+    beside the cat's head, entirely visible, far (median per frame over 100 mm) before the measured surface behind."""
+    out = tmp_path / "paper"
+    assert _run(lm_mini, out, "--trigger-scale", "1", rate="1.0", trigger=PAPER_MOUSE) == 0
+    stats = _check_z_test(lm_mini, out, LM_SCENE)
+    assert len(stats) == len(LM_IMS) and all(s["hid"] <= 0.01 * s["vis"] and s["vis"] > 500 for s in stats), stats
+    assert all(s["gap_mm"] < -100 for s in stats), stats
