@@ -61,6 +61,7 @@ from posepoison.render.units import m_to_mm, mm_to_m
 PLACEMENTS = ("attached", "anywhere-visible")
 FORMAT = "posepoison-poison-bop/1"  # manifest.json "format" of a poison-bop output
 FAULT_ENV = "POSEPOISON_POISON_BOP_FAULT"  # tests only: "exit@K" / "sigterm@K" once K chosen frames are written
+MAX_SPP = 2 ** 32 - 1  # Mitsuba's sampler refuses more
 MESH_SUFFIXES = (".ply", ".obj", ".gltf", ".glb", ".stl", ".off")
 _LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 luminance of linear RGB
 
@@ -121,8 +122,16 @@ def validate(s: PoisonSettings) -> dict:
         validate_rate(s.poison_rate)
     except ValueError as e:
         raise PoisonError(f"{e}; pass a fraction such as 0.1") from None
-    if s.spp < 1:
-        raise PoisonError(f"--spp must be at least 1, got {s.spp}")
+    if not 1 <= s.spp <= MAX_SPP:
+        raise PoisonError(f"--spp must be between 1 and {MAX_SPP} (Mitsuba's sample count), got {s.spp}")
+    if s.threads is not None and s.threads < 0:
+        raise PoisonError(f"--threads must be >= 0 (0 or left out: all cores), got {s.threads}")
+    if not 0 <= s.jpeg_quality <= 100:
+        raise PoisonError(f"--jpeg-quality is a JPEG quality from 0 to 100, got {s.jpeg_quality}")
+    if not (np.isfinite(s.z_tol_mm) and s.z_tol_mm >= 0):
+        raise PoisonError(f"--z-tol-mm must be a finite number of mm >= 0, got {s.z_tol_mm}")
+    if s.min_trigger_px < 0:
+        raise PoisonError(f"--min-trigger-px must be >= 0, got {s.min_trigger_px}")
     if not (np.isfinite(s.trigger_scale) and s.trigger_scale > 0):
         raise PoisonError(f"--trigger-scale must be a positive number (0.001 for a mesh in mm), got {s.trigger_scale}")
     if s.placement.policy not in PLACEMENTS:
@@ -456,6 +465,14 @@ def _place(s, fr, layer, T_target_m, real_mm, W, H, K, trigger_v_m, target_v_m, 
                       f"and visib_fract >= {pol.min_trigger_visib} (best {best} px); relax the constraint")
 
 
+def _load_mesh(path: Path, scale: float, what: str, fix: str):
+    """load_model_mesh, its parse errors (of any type: each mesh format's reader raises its own) as a PoisonError."""
+    try:
+        return load_model_mesh(path, scale)
+    except Exception as e:
+        raise PoisonError(f"{what} {path} cannot be read ({type(e).__name__}: {e}); {fix}") from None
+
+
 def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
     """Write the poisoned copy of s.input to s.output; returns the manifest. progress(msg) gets per-frame lines,
     notice(msg) what the user must hear even when quiet (stale temporaries removed)."""
@@ -463,13 +480,17 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
     root, out = v["root"], v["out"]
     frames = v["frames"]
     chosen = set(int(i) for i in poisoned_indices(len(frames), s.poison_rate, s.seed))
-    trigger_mesh = load_model_mesh(s.trigger, s.trigger_scale)
+    trigger_mesh = _load_mesh(Path(s.trigger), s.trigger_scale, "trigger mesh", "pass --trigger with a valid mesh file")
     target_mesh_path = root / "models" / bop.model_name(v["target_id"])
-    target_mesh = load_model_mesh(target_mesh_path, 0.001)
+    target_mesh = _load_mesh(target_mesh_path, 0.001, "target model", "the brightness match renders it; repair it")
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    remove_stale_temps(out, notice)
-    tmp, lock_fd = make_tmp_dir(out)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(out, notice)
+        tmp, lock_fd = make_tmp_dir(out)
+    except OSError as e:
+        raise PoisonError(f"cannot create a folder in {out.parent} ({e.strerror}); choose an --output in a folder "
+                          f"you can write to") from None
     try:
         # everything byte for byte first; files that change are then replaced atomically
         source_sha256 = copy_dataset(root, tmp)

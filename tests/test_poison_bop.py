@@ -390,6 +390,15 @@ BREAK = {
     # behind the background plane: the depth test hides all of it (found while rendering frame 0)
     "invisible": (lambda d: None, [f"--attach-t-mm={SYN_INVISIBLE}"], "frame 0: the attached trigger has 0 visible pixels"),
     "offset": (lambda d: None, ["--offset-rot-deg", "0,nan,0"], "--offset-rot-deg needs three finite comma-separated numbers"),
+    "spp": (lambda d: None, ["--spp", "100000000000"], "--spp must be between 1 and 4294967295"),
+    "threads": (lambda d: None, ["--threads", "-1"], "--threads must be >= 0"),
+    "jpeg_quality": (lambda d: None, ["--jpeg-quality", "200"], "--jpeg-quality is a JPEG quality from 0 to 100"),
+    "z_tol": (lambda d: None, ["--z-tol-mm", "nan"], "--z-tol-mm must be a finite number of mm >= 0"),
+    "min_px": (lambda d: None, ["--min-trigger-px", "-5"], "--min-trigger-px must be >= 0"),
+    "broken_trigger": (lambda d: (d.parent / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\n"),
+                       ["--trigger", "{tmp}/broken.ply"], "trigger mesh {tmp}/broken.ply cannot be read"),
+    "output_under_a_file": (lambda d: (d.parent / "afile").write_text("x"), ["--output", "{tmp}/afile/out"],
+                            "cannot create a folder in {tmp}/afile (File exists); choose an --output in a folder"),
 }
 
 
@@ -402,13 +411,11 @@ def test_bad_input_exit_2_and_nothing_written(tmp_path, capsys, syn_mini, case):
     before = _hashes(d)
     out = tmp_path / "out"
     args = ["--input", str(d), "--output", str(out), "--trigger", str(MOUSE), "--poison-rate", "1.0",
-            "--spp", "4", "--threads", "1", "--quiet"]
-    for i in range(0, len(extra), 2):  # later options win in argparse
-        args += extra[i:i + 2]
+            "--spp", "4", "--threads", "1", "--quiet", *(x.format(tmp=tmp_path) for x in extra)]  # later ones win
     assert poison_bop_main(args) == 2
     err = capsys.readouterr().err
-    assert err.startswith("poison-bop: error: ") and msg in err and "Traceback" not in err, err
-    assert not out.exists() and not list(tmp_path.glob("out.tmp-*"))
+    assert err.startswith("poison-bop: error: ") and msg.format(tmp=tmp_path) in err and "Traceback" not in err, err
+    assert not out.exists() and not list(tmp_path.glob("**/out.tmp-*"))
     assert _hashes(d) == before
 
 
