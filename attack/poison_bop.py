@@ -60,6 +60,7 @@ from posepoison.render.units import m_to_mm, mm_to_m
 
 PLACEMENTS = ("attached", "anywhere-visible")
 FORMAT = "posepoison-poison-bop/1"  # manifest.json "format" of a poison-bop output
+RENDER_FORMAT = "posepoison-bop/1"  # ... and of a render-poison one (render/pipeline.py)
 FAULT_ENV = "POSEPOISON_POISON_BOP_FAULT"  # tests only: "exit@K" / "sigterm@K" once K chosen frames are written
 MAX_SPP = 2 ** 32 - 1  # Mitsuba's sampler refuses more
 MESH_SUFFIXES = (".ply", ".obj", ".gltf", ".glb", ".stl", ".off")
@@ -152,6 +153,11 @@ def validate(s: PoisonSettings) -> dict:
     root = Path(s.input)
     if not root.is_dir():
         raise PoisonError(f"input dataset {root} is not a folder; pass --input with a BOP dataset folder")
+    src_man = source_manifest(root)
+    if src_man.get("format") == RENDER_FORMAT and src_man.get("complete") is not True:
+        raise PoisonError(f"input {root} is a render-poison dataset that is not finished (manifest.json: complete "
+                          f"{src_man.get('complete')}); finish it (rerun its render-poison command, then "
+                          f"`render-poison verify {root}`) before poisoning it")
     out = Path(s.output)
     ri, ro = root.resolve(), out.resolve()
     if ro == ri or ri in ro.parents or ro in ri.parents:
@@ -227,7 +233,8 @@ def validate(s: PoisonSettings) -> dict:
     if not frames:
         raise PoisonError(f"no frame of {split_dir} labels the target obj_id {target}")
     return {"root": root, "out": out, "split": split, "scenes": scenes, "gts": gts, "cams": cams,
-            "frames": frames, "target_id": target, "trigger_id": trigger_id, "models_info": info}
+            "frames": frames, "target_id": target, "trigger_id": trigger_id, "models_info": info,
+            "source_manifest": src_man}
 
 
 # ----------------------------------------------------------------------------------------- compositing
@@ -380,13 +387,13 @@ def copy_dataset(root: Path, dst: Path) -> str:
     return h.hexdigest()
 
 
-def source_format(root: Path) -> str | None:
-    """The input's manifest.json "format" (e.g. posepoison-bop/1 for a render-poison dataset), None without one."""
+def source_manifest(root: Path) -> dict:
+    """The input's manifest.json (a render-poison or poison-bop output has one), {} without a readable one."""
     try:
-        f = bop.load_json(root / "manifest.json").get("format")
-    except (FileNotFoundError, ValueError, AttributeError):
-        return None
-    return f if isinstance(f, str) else None
+        man = bop.load_json(root / "manifest.json")
+    except (FileNotFoundError, ValueError):
+        return {}
+    return man if isinstance(man, dict) else {}
 
 
 def _fault_point(n_written: int) -> None:
@@ -533,7 +540,8 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
                                   {k: attack[sd][k] for k in sorted(attack[sd], key=int)})
         from posepoison.render.pipeline import package_versions
         man = {"format": FORMAT,
-               "source": {"path": str(root.resolve()), "sha256": source_sha256, "format": source_format(root)},
+               "source": {"path": str(root.resolve()), "sha256": source_sha256,
+                          "format": v["source_manifest"].get("format")},
                "split": v["split"], "seed": s.seed, "settings": s.to_dict(), "target_obj_id": v["target_id"],
                "trigger_obj_id": v["trigger_id"], "trigger_mesh": str(Path(s.trigger).resolve()),
                "frames_total": len(frames), "frames_triggered": len(chosen_list), "chosen_frames": chosen_list,

@@ -397,6 +397,9 @@ BREAK = {
     "min_px": (lambda d: None, ["--min-trigger-px", "-5"], "--min-trigger-px must be >= 0"),
     "broken_trigger": (lambda d: (d.parent / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\n"),
                        ["--trigger", "{tmp}/broken.ply"], "trigger mesh {tmp}/broken.ply cannot be read"),
+    "unfinished_render": (lambda d: bop.write_json_atomic(d / "manifest.json", {"format": "posepoison-bop/1",
+                                                                                 "complete": False}),
+                          [], "is a render-poison dataset that is not finished (manifest.json: complete False)"),
     "output_under_a_file": (lambda d: (d.parent / "afile").write_text("x"), ["--output", "{tmp}/afile/out"],
                             "cannot create a folder in {tmp}/afile (File exists); choose an --output in a folder"),
 }
@@ -478,9 +481,11 @@ def test_real_behind_trigger_is_hidden_by_the_cat(lm_mini, tmp_path):
 @pytest.mark.shared
 @pytest.mark.skipif(not (LM.is_dir() and PAPER_MOUSE.is_file()), reason="needs ../shared linemod_cat and 6dattack_mouse")
 def test_real_paper_attachment_floats_in_view(lm_mini, tmp_path):
-    """The paper's attachment (180 deg about y, (50, 10, -70) mm) of the paper's mouse: in linemod_cat's model frame
-    -70 mm along z is 11 mm above the top of the cat (the table is at z = +58.7 mm), so the mouse hangs in the air
-    beside the cat's head, entirely visible, far (median per frame over 100 mm) before the measured surface behind."""
+    """The paper's attachment (180 deg about y, (50, 10, -70) mm) of the paper's mouse (6dattack_mouse, metres): in
+    linemod_cat's model frame z points into the table (at z = +58.7 mm), so the mouse hangs in the air at the height
+    of the cat's head (its centre 11 mm above the cat's top at z = -58.7 mm), 7 to 15 cm beside it along x.
+    Measured: all of it visible in each of these frames, 16 to 18 cm (median per frame) before the measured surface
+    behind it (on every 30th frame of linemod_cat, 27 frames: 100 % visible, 10 to 43 cm)."""
     out = tmp_path / "paper"
     assert _run(lm_mini, out, "--trigger-scale", "1", rate="1.0", trigger=PAPER_MOUSE) == 0
     stats = _check_z_test(lm_mini, out, LM_SCENE)
