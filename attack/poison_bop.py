@@ -26,10 +26,11 @@ chosen by `poisoned_indices` from the seed):
 Frames not chosen and every other file are copied byte for byte, except posepoison's render bookkeeping (hidden
 entries such as `.done/`, `.frames/`, temporaries) and the input's manifest.json: OUT's manifest.json says
 `"format": "posepoison-poison-bop/1"` and names its source (`"source": {"path", "sha256", "format"}`: the input's
-path, content hash and own manifest format), so no tool takes OUT for a render-poison dataset. Everything is built in OUT.tmp-PID-XXXXXXXX (folders made as mkdir does,
-under the umask) and renamed to OUT at the end, so a failure leaves no OUT behind; the temporary folder is removed
-on errors, Ctrl-C and SIGTERM (attack/cli.py), and one left by a killed run is removed by the next run for the same
-OUT (`remove_stale_temps`: only folders no live process holds an flock on).
+path, content hash and own manifest format), so no tool takes OUT for a render-poison dataset. An unfinished
+render-poison input is refused. Everything is built in OUT.tmp-PID-XXXXXXXX (folders made as mkdir does, under the
+umask) and renamed to OUT at the end, so a failure leaves no OUT behind; the temporary folder is removed on errors,
+Ctrl-C and SIGTERM (attack/cli.py), and one left by a killed run is removed by the next run for the same OUT
+(`remove_stale_temps`: only folders no live process holds an flock on).
 """
 from __future__ import annotations
 

@@ -131,7 +131,8 @@ def build_dataset(root, n_frames: int = 16, n_scenes: int = 1, seed: int = 0, sy
     for s in range(n_scenes):
         w = bop.SceneWriter(root / split / f"{s:06d}")
         for i in range(n_frames if poses is None else len(poses)):
-            R, t = random_pose(rng) if poses is None else (np.asarray(poses[i][0], float), np.asarray(poses[i][1], float))
+            R, t = random_pose(rng) if poses is None else (np.asarray(poses[i][0], float),
+                                                           np.asarray(poses[i][1], float))
             rgb, depth, mask = render_frame(pts, nrm, col, R, t, rng)
             uv = (v @ R.T + t) @ LM_K.T
             ann = bop.ObjectAnnotation(OBJ_ID, R, t, mask, mask, bop.bbox_from_uv(uv[:, :2] / uv[:, 2:]))

@@ -173,7 +173,8 @@ def _check_z_test(inp: Path, out: Path, scene: Path) -> list[dict]:
             assert np.abs(a - b)[mv].mean() > 8
         assert t["px_count_all"] == int(tmask.sum()) and t["px_count_visib"] == int(mv.sum())
         seen = mv & (real > 0)
-        stats.append({"im": im, "vis": int(mv.sum()), "hid": int(hidden.sum()), "no_reading": int((mv & (real == 0)).sum()),
+        stats.append({"im": im, "vis": int(mv.sum()), "hid": int(hidden.sum()),
+                      "no_reading": int((mv & (real == 0)).sum()),
                       "gap_mm": float(np.median(tdepth[seen] - real[seen])) if seen.any() else float("nan")})
     assert stats
     return stats
@@ -223,7 +224,8 @@ def test_behind_trigger_is_hidden_except_where_no_reading(syn_behind):
     assert sum(s["no_reading"] for s in stats) > 100, "the band without depth readings never met the trigger"
     inp, out = syn_behind
     for s in stats:  # JPEG in, JPEG out
-        assert (out / SYN / "rgb" / f"{s['im']:06d}.jpg").is_file() and not (out / SYN / "rgb" / f"{s['im']:06d}.png").exists()
+        rgb = out / SYN / "rgb" / f"{s['im']:06d}"
+        assert rgb.with_suffix(".jpg").is_file() and not rgb.with_suffix(".png").exists()
 
 
 def test_front_trigger_hides_the_object_in_mask_visib_and_gt_info(syn_front):
@@ -383,12 +385,14 @@ BREAK = {
     "scene_gt": (lambda d: (d / SYN / "scene_gt.json").unlink(), [], "holds no split folder with scene_gt.json"),
     "scene_camera": (lambda d: (d / SYN / "scene_camera.json").unlink(), [], "scene_camera.json"),
     "models_info": (lambda d: (d / "models" / "models_info.json").unlink(), [], "models_info.json"),
-    "depth": (lambda d: (d / SYN / "depth" / "000001.png").unlink(), [], "depth image depth/000001.png of frame 1 is missing"),
+    "depth": (lambda d: (d / SYN / "depth" / "000001.png").unlink(), [],
+              "depth image depth/000001.png of frame 1 is missing"),
     "rgb": (lambda d: (d / SYN / "rgb" / "000000.png").unlink(), [], "rgb image of frame 0 is missing"),
     "target_model": (lambda d: (d / "models" / "obj_000001.ply").unlink(), [], "target model"),
     "not_rotation": (_not_a_rotation, [], "cam_R_m2c is not a rotation"),
     # behind the background plane: the depth test hides all of it (found while rendering frame 0)
-    "invisible": (lambda d: None, [f"--attach-t-mm={SYN_INVISIBLE}"], "frame 0: the attached trigger has 0 visible pixels"),
+    "invisible": (lambda d: None, [f"--attach-t-mm={SYN_INVISIBLE}"],
+                  "frame 0: the attached trigger has 0 visible pixels"),
     "offset": (lambda d: None, ["--offset-rot-deg", "0,nan,0"], "--offset-rot-deg needs three finite comma-separated numbers"),
     "spp": (lambda d: None, ["--spp", "100000000000"], "--spp must be between 1 and 4294967295"),
     "threads": (lambda d: None, ["--threads", "-1"], "--threads must be >= 0"),
@@ -479,7 +483,8 @@ def test_real_behind_trigger_is_hidden_by_the_cat(lm_mini, tmp_path):
 
 
 @pytest.mark.shared
-@pytest.mark.skipif(not (LM.is_dir() and PAPER_MOUSE.is_file()), reason="needs ../shared linemod_cat and 6dattack_mouse")
+@pytest.mark.skipif(not (LM.is_dir() and PAPER_MOUSE.is_file()),
+                    reason="needs ../shared/datasets/linemod_cat and ../shared/assets/6dattack_mouse")
 def test_real_paper_attachment_floats_in_view(lm_mini, tmp_path):
     """The paper's attachment (180 deg about y, (50, 10, -70) mm) of the paper's mouse (6dattack_mouse, metres): in
     linemod_cat's model frame z points into the table (at z = +58.7 mm), so the mouse hangs in the air at the height
