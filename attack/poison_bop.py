@@ -23,14 +23,25 @@ chosen by `poisoned_indices` from the seed):
   trigger masks are mask/IIIIII_trigger.png and mask_visib/IIIIII_trigger.png; existing mask_visib files and
   scene_gt_info.json of chosen frames lose the pixels the trigger now hides.
 
-Frames not chosen and every other file are copied byte for byte. Everything is built in OUT.tmp-XXXX and renamed
-to OUT at the end, so a failure leaves no OUT behind.
+Frames not chosen and every other file are copied byte for byte, except posepoison's render bookkeeping (hidden
+entries such as `.done/`, `.frames/`, temporaries) and the input's manifest.json: OUT's manifest.json says
+`"format": "posepoison-poison-bop/1"` and names its source (`"source": {"path", "sha256", "format"}`: the input's
+path, content hash and own manifest format), so no tool takes OUT for a render-poison dataset. An unfinished
+render-poison input is refused. Everything is built in OUT.tmp-PID-XXXXXXXX (folders made as mkdir does, under the
+umask) and renamed to OUT at the end, so a failure leaves no OUT behind; the temporary folder is removed on errors,
+Ctrl-C and SIGTERM (attack/cli.py), and one left by a killed run is removed by the next run for the same OUT
+(`remove_stale_temps`: only folders no live process holds an flock on).
 """
 from __future__ import annotations
 
+import errno
+import fcntl
+import hashlib
 import os
+import re
+import secrets
 import shutil
-import tempfile
+import signal
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -49,6 +60,10 @@ from posepoison.render.pose import is_rotation, make_T, split_T
 from posepoison.render.units import m_to_mm, mm_to_m
 
 PLACEMENTS = ("attached", "anywhere-visible")
+FORMAT = "posepoison-poison-bop/1"  # manifest.json "format" of a poison-bop output
+RENDER_FORMAT = "posepoison-bop/1"  # ... and of a render-poison one (render/pipeline.py)
+FAULT_ENV = "POSEPOISON_POISON_BOP_FAULT"  # tests only: "exit@K" / "sigterm@K" once K chosen frames are written
+MAX_SPP = 2 ** 32 - 1  # Mitsuba's sampler refuses more
 MESH_SUFFIXES = (".ply", ".obj", ".gltf", ".glb", ".stl", ".off")
 _LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 luminance of linear RGB
 
@@ -109,8 +124,16 @@ def validate(s: PoisonSettings) -> dict:
         validate_rate(s.poison_rate)
     except ValueError as e:
         raise PoisonError(f"{e}; pass a fraction such as 0.1") from None
-    if s.spp < 1:
-        raise PoisonError(f"--spp must be at least 1, got {s.spp}")
+    if not 1 <= s.spp <= MAX_SPP:
+        raise PoisonError(f"--spp must be between 1 and {MAX_SPP} (Mitsuba's sample count), got {s.spp}")
+    if s.threads is not None and s.threads < 0:
+        raise PoisonError(f"--threads must be >= 0 (0 or left out: all cores), got {s.threads}")
+    if not 0 <= s.jpeg_quality <= 100:
+        raise PoisonError(f"--jpeg-quality is a JPEG quality from 0 to 100, got {s.jpeg_quality}")
+    if not (np.isfinite(s.z_tol_mm) and s.z_tol_mm >= 0):
+        raise PoisonError(f"--z-tol-mm must be a finite number of mm >= 0, got {s.z_tol_mm}")
+    if s.min_trigger_px < 0:
+        raise PoisonError(f"--min-trigger-px must be >= 0, got {s.min_trigger_px}")
     if not (np.isfinite(s.trigger_scale) and s.trigger_scale > 0):
         raise PoisonError(f"--trigger-scale must be a positive number (0.001 for a mesh in mm), got {s.trigger_scale}")
     if s.placement.policy not in PLACEMENTS:
@@ -131,6 +154,11 @@ def validate(s: PoisonSettings) -> dict:
     root = Path(s.input)
     if not root.is_dir():
         raise PoisonError(f"input dataset {root} is not a folder; pass --input with a BOP dataset folder")
+    src_man = source_manifest(root)
+    if src_man.get("format") == RENDER_FORMAT and src_man.get("complete") is not True:
+        raise PoisonError(f"input {root} is a render-poison dataset that is not finished (manifest.json: complete "
+                          f"{src_man.get('complete')}); finish it (rerun its render-poison command, then "
+                          f"`render-poison verify {root}`) before poisoning it")
     out = Path(s.output)
     ri, ro = root.resolve(), out.resolve()
     if ro == ri or ri in ro.parents or ro in ri.parents:
@@ -206,7 +234,8 @@ def validate(s: PoisonSettings) -> dict:
     if not frames:
         raise PoisonError(f"no frame of {split_dir} labels the target obj_id {target}")
     return {"root": root, "out": out, "split": split, "scenes": scenes, "gts": gts, "cams": cams,
-            "frames": frames, "target_id": target, "trigger_id": trigger_id, "models_info": info}
+            "frames": frames, "target_id": target, "trigger_id": trigger_id, "models_info": info,
+            "source_manifest": src_man}
 
 
 # ----------------------------------------------------------------------------------------- compositing
@@ -273,6 +302,116 @@ def encode_like(path_in: Path, rgb: np.ndarray, jpeg_quality: int) -> bytes:
     return bop.encode_png(rgb)
 
 
+# ----------------------------------------------------------------------------------------- temporary folder
+def _tmp_pattern(out: Path) -> re.Pattern:
+    """Names of OUT's temporary folders: OUT.tmp-PID-XXXXXXXX (and OUT.tmp-XXXXXXXX of older versions)."""
+    return re.compile(rf"{re.escape(out.name)}\.tmp-(?:(\d+)-)?[a-z0-9_]{{8}}")
+
+
+def _lock_dir(path: Path, block: bool) -> int | None:
+    """An fd of the folder holding an exclusive flock on it; None if another process holds one (block=False)."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if block else fcntl.LOCK_NB))
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+def make_tmp_dir(out: Path) -> tuple[Path, int]:
+    """Create OUT.tmp-PID-XXXXXXXX beside OUT (mode 0777 minus the umask, as mkdir) and hold an flock on it for the
+    whole run, which tells `remove_stale_temps` of another process that it is in use. Returns (path, locked fd)."""
+    while True:
+        tmp = out.parent / f"{out.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+        try:
+            os.mkdir(tmp, 0o777)
+        except FileExistsError:
+            continue
+        fd = _lock_dir(tmp, block=True)
+        try:  # a stale-temp sweep of another run may have removed it between mkdir and flock
+            if os.path.samestat(os.fstat(fd), os.stat(tmp, follow_symlinks=False)):
+                return tmp, fd
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+
+
+def remove_stale_temps(out: Path, log=None) -> list[Path]:
+    """Remove OUT's temporary folders left by killed runs (those no live process holds locked); returns them."""
+    pat, removed = _tmp_pattern(out), []
+    if not out.parent.is_dir():
+        return removed
+    for p in sorted(out.parent.iterdir()):
+        m = pat.fullmatch(p.name)
+        if not m or p.is_symlink() or not p.is_dir():
+            continue
+        try:
+            fd = _lock_dir(p, block=False)
+        except FileNotFoundError:  # another run removed it meanwhile
+            continue
+        if fd is None:
+            continue  # a live run is building it
+        try:
+            shutil.rmtree(p, ignore_errors=True)
+        finally:
+            os.close(fd)
+        removed.append(p)
+        if log:
+            who = f" (process {m.group(1)})" if m.group(1) else ""
+            log(f"removed {p}, the temporary folder of a poison-bop run for {out.name} that was killed{who}")
+    return removed
+
+
+def is_bookkeeping(rel: Path) -> bool:
+    """posepoison's render bookkeeping, not BOP data: hidden entries (`.done/`, `.frames/`, temporaries, locks)."""
+    return any(part.startswith(".") for part in rel.parts)
+
+
+def copy_dataset(root: Path, dst: Path) -> str:
+    """Copy every data file of root into dst byte for byte (not its bookkeeping nor its manifest.json); returns the
+    input's content hash: render.pipeline.folder_sha256's construction over those files and its manifest.json."""
+    h = hashlib.sha256()
+    for p in sorted(q for q in root.rglob("*") if q.is_file()):
+        rel = p.relative_to(root)
+        if is_bookkeeping(rel):
+            continue
+        data = p.read_bytes()
+        h.update(str(rel).encode() + b"\0")
+        h.update(hashlib.sha256(data).digest())
+        if rel != Path("manifest.json"):
+            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
+            (dst / rel).write_bytes(data)
+    return h.hexdigest()
+
+
+def source_manifest(root: Path) -> dict:
+    """The input's manifest.json (a render-poison or poison-bop output has one), {} without a readable one."""
+    try:
+        man = bop.load_json(root / "manifest.json")
+    except (FileNotFoundError, ValueError):
+        return {}
+    return man if isinstance(man, dict) else {}
+
+
+def _fault_point(n_written: int) -> None:
+    """Deterministic fault injection for the tests (FAULT_ENV): die (as kill -9 would) or get SIGTERM once n chosen
+    frames are written (0: right after the copy)."""
+    spec = os.environ.get(FAULT_ENV)
+    if not spec:
+        return
+    kind, _, k = spec.partition("@")
+    if int(k) != n_written:
+        return
+    if kind == "exit":
+        os._exit(70)
+    if kind == "sigterm":
+        os.kill(os.getpid(), signal.SIGTERM)  # as `kill PID` would: the CLI's handler runs at the next bytecode
+
+
 # ----------------------------------------------------------------------------------------- the run
 class _Layers:
     """ObjectLayers for trigger and target, rebuilt only when the intrinsics or image size change."""
@@ -334,24 +473,36 @@ def _place(s, fr, layer, T_target_m, real_mm, W, H, K, trigger_v_m, target_v_m, 
                       f"and visib_fract >= {pol.min_trigger_visib} (best {best} px); relax the constraint")
 
 
-def poison_dataset(s: PoisonSettings, progress=None) -> dict:
-    """Write the poisoned copy of s.input to s.output; returns the manifest."""
+def _load_mesh(path: Path, scale: float, what: str, fix: str):
+    """load_model_mesh, its parse errors (of any type: each mesh format's reader raises its own) as a PoisonError."""
+    try:
+        return load_model_mesh(path, scale)
+    except Exception as e:
+        raise PoisonError(f"{what} {path} cannot be read ({type(e).__name__}: {e}); {fix}") from None
+
+
+def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
+    """Write the poisoned copy of s.input to s.output; returns the manifest. progress(msg) gets per-frame lines,
+    notice(msg) what the user must hear even when quiet (stale temporaries removed)."""
     v = validate(s)
     root, out = v["root"], v["out"]
     frames = v["frames"]
     chosen = set(int(i) for i in poisoned_indices(len(frames), s.poison_rate, s.seed))
-    trigger_mesh = load_model_mesh(s.trigger, s.trigger_scale)
+    trigger_mesh = _load_mesh(Path(s.trigger), s.trigger_scale, "trigger mesh", "pass --trigger with a valid mesh file")
     target_mesh_path = root / "models" / bop.model_name(v["target_id"])
-    target_mesh = load_model_mesh(target_mesh_path, 0.001)
+    target_mesh = _load_mesh(target_mesh_path, 0.001, "target model", "the brightness match renders it; repair it")
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(out, notice)
+        tmp, lock_fd = make_tmp_dir(out)
+    except OSError as e:
+        raise PoisonError(f"cannot create a folder in {out.parent} ({e.strerror}); choose an --output in a folder "
+                          f"you can write to") from None
     try:
         # everything byte for byte first; files that change are then replaced atomically
-        for p in sorted(q for q in root.rglob("*") if q.is_file()):
-            dst = tmp / p.relative_to(root)
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(p, dst)
+        source_sha256 = copy_dataset(root, tmp)
+        _fault_point(0)
         m_dir = tmp / "models"
         bop.write_model_ply(m_dir / bop.model_name(v["trigger_id"]), trigger_mesh.vertices_mm, trigger_mesh.faces,
                             trigger_mesh.colors_u8)
@@ -380,6 +531,7 @@ def poison_dataset(s: PoisonSettings, progress=None) -> dict:
                 if progress:
                     progress(f"{fr.rel} frame {im}: trigger {entry['trigger']['px_count_visib']} px visible, "
                              f"brightness x{entry['trigger']['brightness_factor']:.3f}")
+                _fault_point(len(chosen_list))
             attack[sd][str(im)] = entry
         for sd in v["scenes"]:
             rel = sd.relative_to(root)
@@ -388,20 +540,34 @@ def poison_dataset(s: PoisonSettings, progress=None) -> dict:
             bop.write_json_atomic(tmp / rel / "scene_attack.json",
                                   {k: attack[sd][k] for k in sorted(attack[sd], key=int)})
         from posepoison.render.pipeline import package_versions
-        man = {"format": "posepoison-poison-bop/1", "input": str(root.resolve()), "split": v["split"],
-               "seed": s.seed, "settings": s.to_dict(), "target_obj_id": v["target_id"],
+        man = {"format": FORMAT,
+               "source": {"path": str(root.resolve()), "sha256": source_sha256,
+                          "format": v["source_manifest"].get("format")},
+               "split": v["split"], "seed": s.seed, "settings": s.to_dict(), "target_obj_id": v["target_id"],
                "trigger_obj_id": v["trigger_id"], "trigger_mesh": str(Path(s.trigger).resolve()),
                "frames_total": len(frames), "frames_triggered": len(chosen_list), "chosen_frames": chosen_list,
                "variant": layers.variant, "versions": package_versions(),
-               "lighting": "trigger radiance scaled per frame by photo/render mean linear luminance of the target",
-               "complete": True}
+               "lighting": "trigger radiance scaled per frame by photo/render mean linear luminance of the target"}
         bop.write_json_atomic(tmp / "manifest.json", man)
-        if out.exists():
-            out.rmdir()  # validated empty
-        os.replace(tmp, out)
+        _publish(tmp, out)
         return man
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        os.close(lock_fd)
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Rename the finished folder to OUT (which validate() found absent or empty)."""
+    try:
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    except OSError as e:
+        if e.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR):
+            raise PoisonError(f"output {out} was filled by another process during this run; "
+                              f"choose another --output or remove it") from None
         raise
 
 
