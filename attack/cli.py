@@ -60,7 +60,8 @@ def add_placement_args(g) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    from posepoison.render.cli import SignedValueParser
+    p = SignedValueParser(
         prog="poison-bop",
         description="Write a poisoned copy of a BOP dataset of real RGB-D photographs: a rendered trigger is "
                     "inserted into round(P x N) frames (occluded by the real depth, brightness matched to the "
@@ -68,7 +69,6 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--input", required=True, help="BOP dataset folder (models/, split folders with scenes)")
     p.add_argument("--output", required=True, help="new dataset folder (must not exist or be empty)")
-    # values starting with '-' need the '=' form, e.g. --attach-t-mm=-50,10,-40
     p.add_argument("--trigger", required=True, help="trigger mesh (PLY/OBJ/glTF/STL)")
     p.add_argument("--trigger-scale", type=float, default=0.001, help="trigger mesh unit in metres (0.001: mm)")
     p.add_argument("--trigger-obj-id", type=int, default=None,

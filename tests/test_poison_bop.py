@@ -496,3 +496,10 @@ def test_real_paper_attachment_floats_in_view(lm_mini, tmp_path):
     stats = _check_z_test(lm_mini, out, LM_SCENE)
     assert len(stats) == len(LM_IMS) and all(s["hid"] <= 0.01 * s["vis"] and s["vis"] > 500 for s in stats), stats
     assert all(s["gap_mm"] < -100 for s in stats), stats
+
+
+def test_negative_comma_lists_need_no_equals_sign():
+    from posepoison.attack.cli import build_parser
+    a = build_parser().parse_args(["--input", "in", "--output", "out", "--trigger", "m.ply",
+                                   "--attach-t-mm", "-50,10,-40", "--offset-t-mm", "-80,0,0"])
+    assert (a.attach_t_mm, a.offset_t_mm) == ("-50,10,-40", "-80,0,0")
