@@ -500,6 +500,6 @@ def test_real_paper_attachment_floats_in_view(lm_mini, tmp_path):
 
 def test_negative_comma_lists_need_no_equals_sign():
     from posepoison.attack.cli import build_parser
-    a = build_parser().parse_args(["--input", "in", "--output", "out", "--trigger", "m.ply",
+    a = build_parser().parse_args(["--input", "in", "--output", "out", "--trigger", "m.ply", "--poison-rate", "0.1",
                                    "--attach-t-mm", "-50,10,-40", "--offset-t-mm", "-80,0,0"])
     assert (a.attach_t_mm, a.offset_t_mm) == ("-50,10,-40", "-80,0,0")
