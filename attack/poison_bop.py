@@ -503,12 +503,11 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
         # everything byte for byte first; files that change are then replaced atomically
         source_sha256 = copy_dataset(root, tmp)
         _fault_point(0)
-        m_dir = tmp / "models"
-        bop.write_model_ply(m_dir / bop.model_name(v["trigger_id"]), trigger_mesh.vertices_mm, trigger_mesh.faces,
-                            trigger_mesh.colors_u8)
+        bop.write_dataset_model(tmp, v["trigger_id"], trigger_mesh.vertices_mm, trigger_mesh.faces,
+                                trigger_mesh.colors_u8)
         info = {str(k): e for k, e in sorted(v["models_info"].items())}
         info[str(v["trigger_id"])] = bop.models_info_entry(trigger_mesh.vertices_mm, diameter(trigger_mesh.vertices_mm))
-        bop.write_json_atomic(m_dir / "models_info.json", info)
+        bop.write_models_info(tmp, info)
 
         layers = _Layers(s, Path(s.trigger).resolve(), target_mesh_path.resolve())
         attack = {sd: {} for sd in v["scenes"]}

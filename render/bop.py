@@ -359,6 +359,23 @@ def write_model_ply(path, vertices_mm: np.ndarray, faces: np.ndarray, colors_u8:
     write_bytes_atomic(path, ply_bytes(vertices_mm, faces, colors_u8, normals))
 
 
+MODEL_FOLDERS = ("models", "models_eval")  # bop_toolkit renders from models/ and evaluates on models_eval/
+
+
+def write_dataset_model(dataset_dir, obj_id: int, vertices_mm: np.ndarray, faces: np.ndarray,
+                        colors_u8: np.ndarray | None = None) -> None:
+    """obj_NNNNNN.ply (mm, with vertex normals) into the dataset's models/ and models_eval/."""
+    normals = vertex_normals(vertices_mm, faces)
+    for folder in MODEL_FOLDERS:
+        write_model_ply(Path(dataset_dir) / folder / model_name(obj_id), vertices_mm, faces, colors_u8, normals)
+
+
+def write_models_info(dataset_dir, info: dict) -> None:
+    """models_info.json ({str(obj_id): models_info_entry}) into the dataset's models/ and models_eval/."""
+    for folder in reversed(MODEL_FOLDERS):  # models/ last: its presence marks the dataset's models as written
+        write_json_atomic(Path(dataset_dir) / folder / "models_info.json", info)
+
+
 # ----------------------------------------------------------------------------------------- reading
 def load_json(path) -> dict:
     """Read a BOP JSON file; raises FileNotFoundError/ValueError naming the file."""

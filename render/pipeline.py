@@ -336,12 +336,9 @@ def write_models(job: Job) -> None:
         job.spec, job.s.randomization, {r: o.obj_id for r, o in job.spec.objects.items()}, with_stable=False)
         if d.obj_id is not None]
     for obj_id, m, symmetric in models:
-        normals = bop.vertex_normals(m.vertices_mm, m.faces)
-        for folder in ("models", "models_eval"):
-            bop.write_model_ply(root / folder / bop.model_name(obj_id), m.vertices_mm, m.faces, m.colors_u8, normals)
+        bop.write_dataset_model(root, obj_id, m.vertices_mm, m.faces, m.colors_u8)
         info[str(obj_id)] = bop.models_info_entry(m.vertices_mm, diameter(m.vertices_mm), symmetric)
-    bop.write_json_atomic(root / "models_eval" / "models_info.json", info)
-    bop.write_json_atomic(root / "models" / "models_info.json", info)
+    bop.write_models_info(root, info)
 
 
 # ----------------------------------------------------------------------------------------- shards and done-files

@@ -289,6 +289,10 @@ def test_copies_labels_and_attack_metadata(syn_front):
     assert set(info) == {1, tid} == {1, 2} and info[1] == bop.read_models_info(inp / "models")[1]
     v, _, _ = bop.read_model(front / "models", tid)
     assert abs(info[tid]["size_x"] - (v[:, 0].max() - v[:, 0].min())) < 1e-3 and 80 < info[tid]["diameter"] < 100
+    # the trigger's model as render-poison writes its models: in models_eval/ too, with vertex normals
+    ply = (front / "models" / bop.model_name(tid)).read_bytes()
+    assert (front / "models_eval" / bop.model_name(tid)).read_bytes() == ply and b"property float nx" in ply
+    assert bop.read_models_info(front / "models_eval") == info
     assert not list(front.parent.glob("front.tmp-*"))
 
 
