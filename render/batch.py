@@ -26,8 +26,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from . import bop
-from .pipeline import (Job, Progress, RenderSettings, finalize_shard, finish_run, folder_sha256, merge_manifest,
-                       pending_frames, prepare_output, render_frame, render_shard, run, verify_dataset)
+from .pipeline import (Job, Progress, RenderSettings, ShardLock, claim_new_output, discard_failed_output,
+                       finalize_shard, finish_run, folder_sha256, merge_manifest, pending_frames, prepare_output,
+                       render_frame, render_shard, repair_shard, run, shard_name, verify_dataset)
 
 STAGES = ("scene_update", "geometry", "render", "encode_write", "other")
 
@@ -204,14 +205,39 @@ class WorkerCrashed(RuntimeError):
 def run_local_pool(job: Job, shards, opts: BatchOptions, bar: Progress, on_frame=None) -> None:
     """Render the missing frames of `shards` with opts.workers spawned processes; finalize shards as they complete.
 
-    The output is prepared (manifest, models) only once the first worker has built its scene, so bad input fails
-    with nothing written, as in the single-process path.
+    The coordinator holds each shard's lock while it works on it: shards another process holds are done last,
+    after waiting for their lock (usually finished by then). The output is prepared (manifest, models) only once
+    the first worker has built its scene, so bad input fails with nothing written, as in the single-process path.
     """
+    locks, busy = {}, []
+    try:
+        for key in shards:
+            lock = ShardLock(job.s.out, *key)
+            if lock.acquire(blocking=False):
+                locks[key] = lock
+            else:
+                busy.append(key)
+        _pool_round(job, [k for k in shards if k in locks], opts, bar, on_frame, locks)
+        for key in busy:
+            if bar.enabled:
+                print(f"waiting for {shard_name(*key)}: another process is rendering it", file=sys.stderr, flush=True)
+            locks[key] = ShardLock(job.s.out, *key)
+            locks[key].acquire(blocking=True)
+        if busy:
+            _pool_round(job, busy, opts, bar, on_frame, locks)
+    finally:
+        for lock in locks.values():
+            lock.release()
+
+
+def _pool_round(job: Job, shards, opts: BatchOptions, bar: Progress, on_frame, locks: dict) -> None:
+    """run_local_pool's work on shards whose locks it holds; a shard's lock is released once it is finalized."""
     import multiprocessing as mp
     from multiprocessing.connection import wait
     ctx = mp.get_context("spawn")
     remaining, units = {}, deque()
     for split, sh in shards:  # shard by shard, so shards complete (and are finalized) in order
+        repair_shard(job, split, sh, quiet=not bar.enabled)
         todo = pending_frames(job, split, sh)
         remaining[(split, sh)] = set(todo)
         bar.skip(len(job.shard_frames(split, sh)) - len(todo))
@@ -224,6 +250,7 @@ def run_local_pool(job: Job, shards, opts: BatchOptions, bar: Progress, on_frame
         for key in [k for k, v in remaining.items() if not v]:
             finalize_shard(job, *key)
             del remaining[key]
+            locks.pop(key).release()
 
     if n_workers == 0:
         prepare_output(job)
@@ -286,6 +313,7 @@ def run_local_pool(job: Job, shards, opts: BatchOptions, bar: Progress, on_frame
                     if on_frame is not None:
                         on_frame(w.proc.pid, stages, t0, t1)
                     finalize_ready()
+                    bop.fault_point("after_frames")
                 if w.n >= opts.max_frames_per_worker:
                     continue  # it exits by itself; its sentinel brings the replacement
                 if units:
@@ -313,8 +341,14 @@ def _ray_render_shard(settings: RenderSettings, split: str, shard: int, threads:
         _RAY_JOBS.clear()
         job = _RAY_JOBS[key] = Job(replace(settings, threads=threads))
     n = len(job.shard_frames(split, shard))
-    todo = len(pending_frames(job, split, shard))
-    h = render_shard(job, split, shard)
+    lock = ShardLock(settings.out, split, shard)
+    lock.acquire(blocking=True)
+    try:
+        repair_shard(job, split, shard, quiet=True)
+        todo = len(pending_frames(job, split, shard))
+        h = render_shard(job, split, shard)
+    finally:
+        lock.release()
     return split, shard, h, todo, n - todo
 
 
@@ -345,11 +379,17 @@ def run_ray(job: Job, shards, opts: BatchOptions, bar: Progress) -> None:
     refs = {}
     try:
         for split, sh in shards:
-            todo = pending_frames(job, split, sh)
-            if not todo:  # nothing to render: finalize here, no task
-                bar.skip(len(job.shard_frames(split, sh)))
-                finalize_shard(job, split, sh)
-                continue
+            lock = ShardLock(job.s.out, split, sh)
+            lock.acquire(blocking=True)
+            try:
+                repair_shard(job, split, sh, quiet=not bar.enabled)
+                todo = pending_frames(job, split, sh)
+                if not todo:  # nothing to render: finalize here, no task
+                    bar.skip(len(job.shard_frames(split, sh)))
+                    finalize_shard(job, split, sh)
+                    continue
+            finally:
+                lock.release()
             refs[task.remote(settings, split, sh, threads)] = (split, sh)
         while refs:
             ready, _ = ray.wait(list(refs), num_returns=1, timeout=5.0)
@@ -358,6 +398,7 @@ def run_ray(job: Job, shards, opts: BatchOptions, bar: Progress) -> None:
                 _, _, _, rendered, skipped = ray.get(r)
                 bar.skip(skipped)
                 bar.update(rendered)
+                job.changed = job.changed or rendered > 0
     finally:
         for r in refs:
             ray.cancel(r, force=True)
@@ -384,11 +425,15 @@ def run_batch(job: Job, opts: BatchOptions, progress: bool = True) -> dict:
         signal.signal(signal.SIGTERM, on_term)
     except ValueError:  # not the main thread
         old_term = None
+    claim_new_output(job)
     try:
         if opts.backend == "ray":
             run_ray(job, shards, opts, bar)
         else:
             run_local_pool(job, shards, opts, bar)
+    except BaseException:
+        discard_failed_output(job)
+        raise
     finally:
         bar.close()
         if old_term is not None:
@@ -400,14 +445,17 @@ def run_batch(job: Job, opts: BatchOptions, progress: bool = True) -> dict:
 def verify_main(argv=None) -> int:
     """`render-poison verify OUT`: check every shard, merge the done-files into a complete manifest.json."""
     p = argparse.ArgumentParser(prog="render-poison verify",
-                                description="Check that every shard of a dataset is complete and matches its hash, "
-                                            "then merge the per-shard done-files into manifest.json (complete: true). "
-                                            "Exit 1 with the list of missing or damaged shards otherwise.")
+                                description="Check that every shard of a dataset is complete and that every frame's "
+                                            "files match the sha256 recorded when they were written, then merge the "
+                                            "per-shard done-files into manifest.json (complete: true). Exit 1 with "
+                                            "the missing shards and the damaged frames (shard, frame, file) "
+                                            "otherwise; exit 2 if the folder is not a render-poison dataset.")
     p.add_argument("out", help="dataset folder")
     a = p.parse_args(argv)
     out = Path(a.out)
-    if not (out / "manifest.json").exists():
-        print(f"render-poison verify: error: {out} holds no posepoison manifest.json", file=sys.stderr)
+    problem = _not_a_render_dataset(out)
+    if problem:
+        print(f"render-poison verify: error: {problem}", file=sys.stderr)
         return 2
     missing, bad = verify_dataset(out)
     for b in bad:
@@ -415,13 +463,32 @@ def verify_main(argv=None) -> int:
     if missing:
         print(f"missing {len(missing)} shard(s): {' '.join(missing)}", file=sys.stderr)
     if missing or bad:
-        print("rerun the render command (same settings, any --shard-range covering them) to finish them",
-              file=sys.stderr)
+        print("rerun the render command (same settings, any --shard-range covering them; --repair says so "
+              "explicitly) to render the missing shards and exactly the damaged frames again", file=sys.stderr)
         return 1
     old = bop.load_json(out / "manifest.json")
     man, _ = merge_manifest(out, None, old.get("run"))  # keeps the last run's (non-content) fields
     print(f"{out}: complete, {len(man['shards'])} shard(s), {man['frames_total']} frames; manifest.json merged")
     return 0
+
+
+def _not_a_render_dataset(out: Path) -> str | None:
+    """Why `out` is not a dataset that render-poison verify can check (with what to do instead), or None."""
+    man_path = out / "manifest.json"
+    if not man_path.is_file():
+        return f"{out} holds no posepoison manifest.json; give the folder render-poison --out wrote"
+    try:
+        man = bop.load_json(man_path)
+    except (ValueError, UnicodeDecodeError) as e:
+        return f"{e}; the dataset's identity is lost: render it again into a new --out"
+    fmt = man.get("format") if isinstance(man, dict) else None
+    if fmt == "posepoison-poison-bop/1":
+        return (f"{out} is a poison-bop output (manifest format {fmt}), not a render-poison dataset, and has no "
+                f"shards or done-files to verify; verify the dataset it was made from ({man.get('input', '?')}), "
+                f"or rerun poison-bop to make it again")
+    if fmt != "posepoison-bop/1":
+        return f"{man_path} is not a render-poison manifest (format {fmt!r}); give the folder render-poison --out wrote"
+    return None
 
 
 # ----------------------------------------------------------------------------------------- bench-batch

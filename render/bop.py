@@ -12,6 +12,7 @@ Every file is written under a temporary name and renamed into place. A frame bec
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -30,8 +31,29 @@ os.umask(_UMASK)
 
 
 # ----------------------------------------------------------------------------------------- atomic file writes
-def write_bytes_atomic(path, data: bytes) -> None:
-    """Write bytes to `path` via a temporary file in the same folder and a rename."""
+FAULT_ENV = "POSEPOISON_FAULT"  # test hook: EVENT:K ends the process at the K-th EVENT (see fault_point)
+FAULT_EXIT = 86
+_fault_counts: dict = {}
+
+
+def fault_point(event: str) -> None:
+    """End the process abruptly (os._exit(FAULT_EXIT), like a kill) at the K-th `event` when $POSEPOISON_FAULT is
+    'EVENT:K'. Events: 'after_frames' (a frame is complete), 'between_tmp_and_rename' (an atomic write's temporary
+    file is written, not yet renamed). Lets tests interrupt a run at an exact point instead of racing a kill."""
+    spec = os.environ.get(FAULT_ENV)
+    if not spec or spec.partition(":")[0] != event:
+        return
+    _fault_counts[event] = _fault_counts.get(event, 0) + 1
+    if _fault_counts[event] == int(spec.partition(":")[2] or 1):
+        os._exit(FAULT_EXIT)
+
+
+def sha256_bytes(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def write_bytes_atomic(path, data: bytes) -> str:
+    """Write bytes to `path` via a temporary file in the same folder and a rename; returns their sha256."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -39,7 +61,9 @@ def write_bytes_atomic(path, data: bytes) -> None:
         os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; datasets are shared, so as open() would
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        fault_point("between_tmp_and_rename")
         os.replace(tmp, path)
+        return sha256_bytes(data)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
@@ -51,8 +75,9 @@ def dumps_json(obj) -> str:
     return json.dumps(obj, indent=2, sort_keys=True) + "\n"
 
 
-def write_json_atomic(path, obj) -> None:
-    write_bytes_atomic(path, dumps_json(obj).encode("utf-8"))
+def write_json_atomic(path, obj) -> str:
+    """Write deterministic JSON atomically; returns the file's sha256."""
+    return write_bytes_atomic(path, dumps_json(obj).encode("utf-8"))
 
 
 def encode_png(img: np.ndarray) -> bytes:
@@ -174,7 +199,11 @@ class FrameRecord:
 
 
 class SceneWriter:
-    """Writes one BOP scene folder frame by frame; resumable (complete frames are kept)."""
+    """Writes one BOP scene folder frame by frame; resumable (complete frames are kept), checkable and repairable.
+
+    Each frame's record `.frames/IIIIII.json` lists the sha256 of every file the frame wrote; `finalize()` keeps them
+    in `scene_sha256.json` beside the BOP files (with the scene JSONs' own hashes), so damage is found per frame.
+    """
 
     def __init__(self, scene_dir, depth_scale_mm: float = DEPTH_SCALE_MM, write_exr: bool = False):
         self.dir = Path(scene_dir)
@@ -196,24 +225,30 @@ class SceneWriter:
     def write_frame(self, fr: FrameRecord) -> None:
         d, i = self.dir, fr.im_id
         depth_u16 = depth_mm_to_uint16(fr.depth_mm, self.depth_scale_mm)
-        write_bytes_atomic(d / rgb_name(i), encode_png(fr.rgb))
+        files = {}
+
+        def put(rel: str, data: bytes):
+            files[rel] = write_bytes_atomic(d / rel, data)
+
+        put(rgb_name(i), encode_png(fr.rgb))
         if self.write_exr and fr.rgb_linear is not None:
             write_exr_rgb(d / rgb_name(i, "exr"), fr.rgb_linear)
-        write_bytes_atomic(d / depth_name(i), encode_png(depth_u16))
+            files[rgb_name(i, "exr")] = sha256_bytes((d / rgb_name(i, "exr")).read_bytes())
+        put(depth_name(i), encode_png(depth_u16))
         depth_valid = depth_u16 > 0
         gt, info = [], []
         for k, ob in enumerate(fr.objects):
-            write_bytes_atomic(d / mask_name(i, k, False), encode_png(ob.mask))
-            write_bytes_atomic(d / mask_name(i, k, True), encode_png(ob.mask_visib))
+            put(mask_name(i, k, False), encode_png(ob.mask))
+            put(mask_name(i, k, True), encode_png(ob.mask_visib))
             gt.append(pose_entry(ob.R, ob.t_mm, ob.obj_id))
             info.append(gt_info_entry(ob.mask, ob.mask_visib, depth_valid, ob.bbox_obj))
         for folder, img in fr.extra_images.items():
-            write_bytes_atomic(d / f"{folder}/{i:06d}.png", encode_png(img))
+            put(f"{folder}/{i:06d}.png", encode_png(img))
         for label, (m, mv) in fr.extra_masks.items():
-            write_bytes_atomic(d / mask_name(i, label, False), encode_png(m))
-            write_bytes_atomic(d / mask_name(i, label, True), encode_png(mv))
+            put(mask_name(i, label, False), encode_png(m))
+            put(mask_name(i, label, True), encode_png(mv))
         record = {"gt": gt, "gt_info": info,
-                  "camera": camera_entry(fr.K, self.depth_scale_mm, fr.R_w2c, fr.t_w2c_mm)}
+                  "camera": camera_entry(fr.K, self.depth_scale_mm, fr.R_w2c, fr.t_w2c_mm), "files": files}
         if fr.attack is not None:
             record["attack"] = fr.attack
         if fr.scenery is not None:
@@ -221,30 +256,72 @@ class SceneWriter:
         write_json_atomic(d / _FRAMES / f"{i:06d}.json", record)  # the frame is complete from here on
 
     def finalize(self) -> None:
-        """Gather frame records into scene_gt.json, scene_camera.json, scene_gt_info.json (+ scene_attack.json)."""
+        """Gather frame records into scene_gt.json, scene_camera.json, scene_gt_info.json (+ scene_attack.json,
+        scene_scenery.json) and their files' hashes into scene_sha256.json."""
         rec_dir = self.dir / _FRAMES
         if not rec_dir.exists():
             if self.is_finalized():
                 return
             raise FileNotFoundError(f"{self.dir}: no frames to finalize")
-        gt, cam, info, attack, scenery = {}, {}, {}, {}, {}
+        tables = {name: {} for name in _SCENE_TABLES}
         for p in sorted(rec_dir.glob("*.json")):
             r = json.loads(p.read_text())
-            key = str(int(p.stem))
-            gt[key], cam[key], info[key] = r["gt"], r["camera"], r["gt_info"]
-            if "attack" in r:
-                attack[key] = r["attack"]
-            if "scenery" in r:
-                scenery[key] = r["scenery"]
+            for name, field_ in _SCENE_TABLES.items():
+                if field_ in r:
+                    tables[name][str(int(p.stem))] = r[field_]
         order = lambda d: {k: d[k] for k in sorted(d, key=int)}
-        if attack:
-            write_json_atomic(self.dir / "scene_attack.json", order(attack))
-        if scenery:
-            write_json_atomic(self.dir / "scene_scenery.json", order(scenery))
-        write_json_atomic(self.dir / "scene_camera.json", order(cam))
-        write_json_atomic(self.dir / "scene_gt_info.json", order(info))
-        write_json_atomic(self.dir / "scene_gt.json", order(gt))
+        scene_sha = {}
+        for name in ("scene_attack.json", "scene_scenery.json", "scene_camera.json", "scene_gt_info.json",
+                     "scene_gt.json"):  # scene_gt.json last: a folder with it and without .frames/ is finalized
+            if tables[name] or name in _REQUIRED_TABLES:
+                scene_sha[name] = write_json_atomic(self.dir / name, order(tables[name]))
+        write_json_atomic(self.dir / SHA_FILE, {"frames": order(tables[SHA_FILE]), "scene": scene_sha})
         shutil.rmtree(rec_dir)
+
+    def damage(self, n_frames: int) -> list[tuple]:
+        """Problems of a finalized scene against its recorded hashes: [(im_id or None for the whole scene, file,
+        what is wrong)]; [] when every file of frames 0..n_frames-1 and every scene JSON is intact."""
+        try:
+            sha = json.loads((self.dir / SHA_FILE).read_text())
+            frames, scene = sha["frames"], sha["scene"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return [(None, SHA_FILE, "is missing or not valid JSON, so no frame can be checked")]
+        out = [(None, name, why) for name, h in sorted(scene.items()) if (why := _file_problem(self.dir / name, h))]
+        for im in range(n_frames):
+            if str(im) not in frames:
+                out.append((im, None, "has no recorded hashes"))
+                continue
+            out += [(im, rel, why) for rel, h in sorted(frames[str(im)].items())
+                    if (why := _file_problem(self.dir / rel, h))]
+        return out
+
+    def reopen(self, keep: set[int]) -> None:
+        """Turn a finalized scene back into frame records for the frames in `keep` (rebuilt from its scene JSONs and
+        scene_sha256.json), so the other frames count as not rendered; the next finalize() restores the JSONs."""
+        (self.dir / _FRAMES).mkdir(exist_ok=True)
+        if not keep:
+            return
+        tables = {name: load_json(self.dir / name) if (self.dir / name).exists() else {} for name in _SCENE_TABLES}
+        tables[SHA_FILE] = tables[SHA_FILE].get("frames", {})
+        for im in sorted(keep):
+            rec = {f: tables[name][str(im)] for name, f in _SCENE_TABLES.items() if str(im) in tables[name]}
+            write_json_atomic(self.dir / _FRAMES / f"{im:06d}.json", rec)
+
+
+SHA_FILE = "scene_sha256.json"
+# scene file -> the field of a frame record it gathers
+_SCENE_TABLES = {"scene_gt.json": "gt", "scene_gt_info.json": "gt_info", "scene_camera.json": "camera",
+                 "scene_attack.json": "attack", "scene_scenery.json": "scenery", SHA_FILE: "files"}
+_REQUIRED_TABLES = ("scene_gt.json", "scene_gt_info.json", "scene_camera.json")
+
+
+def _file_problem(path: Path, sha256: str) -> str | None:
+    """Why a file does not match its recorded hash, or None when it does."""
+    if not path.is_file():
+        return "is missing"
+    if sha256_bytes(path.read_bytes()) != sha256:
+        return "differs from its recorded sha256"
+    return None
 
 
 def write_exr_rgb(path, rgb_linear: np.ndarray) -> None:

@@ -34,7 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=16, help="training frames")
     p.add_argument("--test-frames", type=int, default=None,
                    help="frames in test_clean and in test_triggered (default: a quarter of --frames, the 8:2 split)")
-    p.add_argument("--spp", type=int, default=64, help="samples per pixel of the path tracer")
+    p.add_argument("--spp", type=int, default=64, help="samples per pixel of the path tracer (1 to 65536)")
     p.add_argument("--seed", type=int, default=0, help="the one seed every random choice derives from")
     p.add_argument("--K", default=None, metavar="fx,fy,cx,cy",
                    help="intrinsics in pixels, OpenCV convention (default: the scene's sensor); fx != fy is exact")
@@ -108,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="render only every N-th global shard starting at i (e.g. $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT)")
     b.add_argument("--resume", action="store_true",
                    help="explicitly resume (rerunning the same command always resumes; finished frames are kept)")
+    b.add_argument("--repair", action="store_true",
+                   help="explicitly repair: check every finished shard's files against the sha256 recorded when they "
+                        "were written and render exactly the damaged or missing frames again, byte-identical "
+                        "(rerunning the same command always does this)")
     return p
 
 

@@ -10,6 +10,7 @@ import json
 import os
 import platform
 import sys
+import tempfile
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -30,6 +31,7 @@ from .scene_spec import SceneError, load_scene_spec
 
 STANDIN_DIR = Path(__file__).resolve().parents[1] / "scenes" / "standins"
 SPLITS = ("train", "test_clean", "test_triggered")
+MAX_SPP = 1 << 16  # 65536 samples per pixel: beyond it a 640x480 frame takes days on a CPU
 
 
 class DatasetConflict(RuntimeError):
@@ -75,8 +77,8 @@ class RenderSettings:
 def validate_settings(s: RenderSettings) -> None:
     if s.frames < 0:
         raise ValueError(f"--frames must be >= 0, got {s.frames}")
-    if s.spp <= 0:
-        raise ValueError(f"--spp must be a positive number of samples per pixel, got {s.spp}")
+    if not 0 < s.spp <= MAX_SPP:
+        raise ValueError(f"--spp must be a number of samples per pixel from 1 to {MAX_SPP}, got {s.spp}")
     if s.test_frames is not None and s.test_frames < 0:
         raise ValueError(f"--test-frames must be >= 0, got {s.test_frames}")
     if s.frames_per_shard <= 0:
@@ -112,6 +114,66 @@ def resolve_intrinsics(spec, s: RenderSettings) -> Intrinsics:
 
 def file_sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def mesh_companions(mesh: Path) -> list[Path]:
+    """Files a mesh loads besides itself: an OBJ's MTL files and their images, a glTF's buffers and images."""
+    out = []
+    if mesh.suffix.lower() == ".obj":
+        for line in mesh.read_text(errors="replace").splitlines():
+            if line.startswith("mtllib"):
+                out += [mesh.parent / n for n in line.split()[1:]]
+        for mtl in [m for m in out if m.is_file()]:
+            for line in mtl.read_text(errors="replace").splitlines():
+                parts = line.split()
+                if parts and (parts[0].lower().startswith("map_") or parts[0].lower() in ("bump", "disp", "decal",
+                                                                                         "refl", "norm")):
+                    out.append(mtl.parent / parts[-1])
+    elif mesh.suffix.lower() == ".gltf":
+        try:
+            doc = json.loads(mesh.read_text())
+        except (ValueError, OSError):
+            return []
+        out += [mesh.parent / e["uri"] for key in ("buffers", "images") for e in doc.get(key, [])
+                if isinstance(e, dict) and "uri" in e and not str(e["uri"]).startswith("data:")]
+    return [p.resolve() for p in out if p.is_file()]
+
+
+def input_files(spec, rand: RandomizationConfig) -> list[Path]:
+    """Every file the dataset's content depends on: the scene XML, each file it names (meshes, bitmaps, env maps)
+    with their companions, and the distractor meshes, texture images and env map file that randomisation uses."""
+    files = [spec.path]
+    for el in spec.root.iter("string"):
+        if el.get("name") == "filename" and el.get("value"):
+            p = Path(el.get("value"))
+            files.append(p if p.is_absolute() else spec.path.parent / p)
+    if rand.enabled:
+        from .randomize import find_meshes
+        from .textures import list_images
+        if rand.distractors[1] > 0:
+            files += find_meshes(rand.distractor_dir, exclude=[o.mesh_path for o in spec.objects.values()])
+        if rand.texture_dir:
+            files += list_images(rand.texture_dir)
+        if rand.envmap not in (None, "sky", "studio"):
+            files.append(Path(rand.envmap))
+    files = [p.resolve() for p in files if p.is_file()]
+    for p in list(files):
+        files += mesh_companions(p)
+    return sorted(set(files))
+
+
+def check_out_path(out: Path) -> None:
+    """Refuse an --out that cannot become a dataset folder (a file, a device, a read-only place); writes nothing."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} exists and is not a folder; choose a folder path for the dataset")
+    base = next(p for p in [out, *out.absolute().parents] if p.exists())
+    if not base.is_dir():
+        raise ValueError(f"--out {out}: {base} is not a folder; choose a folder path for the dataset")
+    try:  # a real probe: os.access says yes to root on read-only file systems such as /sys
+        os.rmdir(tempfile.mkdtemp(prefix=".posepoison-probe-", dir=base))
+    except OSError as e:
+        raise ValueError(f"--out {out}: cannot create folders in {base} ({e.strerror}); choose a writable "
+                         f"location") from None
 
 
 def folder_sha256(folder) -> str:
@@ -214,10 +276,23 @@ class Job:
         if s.poison_rate > 0 and self.spec.trigger is None:
             raise SceneError(f"--poison-rate {s.poison_rate} needs a shape with id=\"trigger\" in {s.scene}")
         self.sizes = split_sizes(s, self.spec.trigger is not None)
+        if sum(self.sizes.values()) == 0:
+            raise ValueError(f"the dataset would hold no frames (--frames {s.frames}, test splits "
+                             f"{ {k: v for k, v in self.sizes.items() if k != 'train'} }); give --frames >= 1 "
+                             f"(or --test-frames >= 1)")
         self.intr = resolve_intrinsics(self.spec, s)
         self.variant, self.libllvm = select_variant(s.variant)
         self._frame_renderer = None
         self.meshes = None
+        self._inputs = None
+        self.created = None      # what this process created for a new dataset (see claim_new_output)
+        self.changed = False     # this run rendered or repaired frames
+
+    def input_hashes(self) -> dict:
+        """{absolute path: sha256} of every input file (input_files), hashed once per Job."""
+        if self._inputs is None:
+            self._inputs = {str(p): file_sha256(p) for p in input_files(self.spec, self.s.randomization)}
+        return self._inputs
 
     @property
     def renderer(self):
@@ -269,7 +344,8 @@ class Job:
         fp = self.s.fingerprint_dict()
         return {"format": "posepoison-bop/1", "settings": fp,
                 "settings_sha256": hashlib.sha256(json.dumps(fp, sort_keys=True, default=str).encode()).hexdigest(),
-                "scene_sha256": file_sha256(self.spec.path), "seed": self.s.seed,
+                "scene_sha256": self.input_hashes()[str(self.spec.path)], "inputs": self.input_hashes(),
+                "seed": self.s.seed,
                 "intrinsics": self.intr.to_dict(), "variant": self.variant, "libllvm": self.libllvm,
                 "objects": {r: {"obj_id": o.obj_id, "mesh": str(o.mesh_path), "unit_scale_m": o.unit_scale,
                                 "standin": r in uses_standins(self.spec)} for r, o in self.spec.objects.items()},
@@ -303,11 +379,12 @@ class Job:
     def check_output(self) -> str:
         """'new', 'resume' or 'done'; raises DatasetConflict if the folder holds a different dataset."""
         out = Path(self.s.out)
+        check_out_path(out)
         man = out / "manifest.json"
         if man.exists():
             try:
                 old = json.loads(man.read_text())
-            except json.JSONDecodeError:
+            except (json.JSONDecodeError, UnicodeDecodeError):
                 raise DatasetConflict(f"{man} is not valid JSON; remove {out} or choose another --out") from None
             if old.get("settings_sha256") != self.manifest_base()["settings_sha256"]:
                 diff = sorted(k for k in set(old.get("settings", {})) | set(self.s.fingerprint_dict())
@@ -315,12 +392,33 @@ class Job:
                               != json.dumps(self.s.fingerprint_dict().get(k), sort_keys=True, default=str))
                 raise DatasetConflict(f"{out} holds a different dataset (settings differ in: {', '.join(diff) or '?'}); "
                                       f"choose another --out, or rerun with the original settings to resume")
+            changed = changed_inputs(old, self.input_hashes())
+            if changed:
+                raise DatasetConflict(f"{out} was rendered from other input files: {'; '.join(changed[:5])}"
+                                      f"{' ...' if len(changed) > 5 else ''}; restore the original files to resume, "
+                                      f"or render the changed scene into another --out")
             return "done" if old.get("complete") else "resume"
         # a concurrent process creating the same dataset may be between its mkdir and its manifest's rename
-        if out.exists() and any(not q.name.startswith(".manifest.json.") for q in out.iterdir()):
+        if out.exists() and any(not (q.name.startswith(".manifest.json.") or q.name == LOCK_DIR)
+                                for q in out.iterdir()):
             raise DatasetConflict(f"{out} exists and is not empty but holds no posepoison manifest.json; "
                                   f"choose another --out or empty it")
         return "new"
+
+
+def changed_inputs(old_manifest: dict, inputs: dict) -> list[str]:
+    """What differs between a manifest's input hashes and the current ones: ['PATH changed', 'PATH is new', ...]."""
+    if "inputs" not in old_manifest:  # a manifest from before input hashing: only the scene file was hashed
+        scene = old_manifest.get("settings", {}).get("scene")
+        old = {scene: old_manifest["scene_sha256"]} if scene and "scene_sha256" in old_manifest else {}
+        inputs = {k: v for k, v in inputs.items() if k in old}
+    else:
+        old = old_manifest["inputs"]
+    out = [f"{p} changed (sha256 {old[p][:12]} -> {inputs[p][:12]})" for p in sorted(old) if p in inputs
+           and old[p] != inputs[p]]
+    out += [f"{p} is missing or no longer used" for p in sorted(set(old) - set(inputs))]
+    out += [f"{p} is new" for p in sorted(set(inputs) - set(old))]
+    return out
 
 
 def write_models(job: Job) -> None:
@@ -346,6 +444,7 @@ def write_models(job: Job) -> None:
 # finalized, so processes rendering disjoint shard sets into one folder never write the same file; the manifest's
 # shard list is merged from the done-files (`merge_manifest`).
 DONE_DIR = ".done"
+LOCK_DIR = ".locks"  # <split>_<shard>.lock: held (flock) by the one process that renders or finalizes the shard
 NON_CONTENT_KEYS = ("run", "wall_s_last_run")  # manifest fields that describe a run, not the dataset
 
 
@@ -386,6 +485,99 @@ def _remove_stale_temps(folder: Path) -> None:
             p.unlink(missing_ok=True)
 
 
+class ShardLock:
+    """An exclusive OS lock (flock) on one shard: whoever holds it alone renders, repairs or finalizes the shard.
+
+    The kernel drops it when the process ends, however it ends, so a killed run never leaves a shard locked.
+    """
+
+    def __init__(self, out, split: str, shard: int):
+        self.path = Path(out) / LOCK_DIR / f"{split}_{shard:06d}.lock"
+        self.fd = None
+
+    def acquire(self, blocking: bool) -> bool:
+        import fcntl
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | (0 if blocking else fcntl.LOCK_NB))
+        except BlockingIOError:
+            os.close(fd)
+            return False
+        self.fd = fd
+        return True
+
+    def release(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)  # closing the descriptor releases the flock
+            self.fd = None
+
+
+def locked_shards(job: Job, shards, quiet: bool = False):
+    """Yield the shards with their lock held (released when the caller moves on): first those no other process
+    holds, then, waiting for each, those another process was rendering (finished by then, or resumed here)."""
+    busy = []
+    for key in shards:
+        lock = ShardLock(job.s.out, *key)
+        if not lock.acquire(blocking=False):
+            busy.append(key)
+            continue
+        try:
+            yield key
+        finally:
+            lock.release()
+    for key in busy:
+        if not quiet:
+            print(f"waiting for {shard_name(*key)}: another process is rendering it", file=sys.stderr, flush=True)
+        lock = ShardLock(job.s.out, *key)
+        lock.acquire(blocking=True)
+        try:
+            yield key
+        finally:
+            lock.release()
+
+
+def repair_shard(job: Job, split: str, shard: int, quiet: bool = False) -> list[int]:
+    """Check a finalized shard's files against their recorded hashes; reopen a damaged one so that exactly its
+    damaged frames count as not rendered (all of them when a scene JSON or the hash file is damaged). Returns the
+    frames to render again. Call with the shard's lock held."""
+    writer = bop.SceneWriter(job.shard_dir(split, shard))
+    if not writer.is_finalized():
+        return []
+    n = len(job.shard_frames(split, shard))
+    problems = shard_damage(job.s.out, split, shard, n)
+    if not problems:
+        return []
+    bad = set(range(n)) if any(im is None for im, _, _ in problems) else {im for im, _, _ in problems}
+    if not quiet:
+        for line in describe_damage(shard_name(split, shard), problems)[:20]:
+            print(f"damaged: {line}", file=sys.stderr)
+        print(f"{shard_name(split, shard)}: rendering {len(bad)} damaged frame(s) again", file=sys.stderr, flush=True)
+    done_path(job.s.out, split, shard).unlink(missing_ok=True)  # not complete until finalized again
+    writer.reopen(set(range(n)) - bad)
+    job.changed = True
+    first = job.shard_frames(split, shard).start
+    return sorted(first + im for im in bad)
+
+
+def shard_damage(out, split: str, shard: int, n_frames: int) -> list[tuple]:
+    """SceneWriter.damage of a finalized shard; a shard written before per-frame hashes (no scene_sha256.json)
+    counts as intact when its folder hash equals its done-file's."""
+    d = Path(out) / split / f"{shard:06d}"
+    problems = bop.SceneWriter(d).damage(n_frames)
+    if problems and not (d / bop.SHA_FILE).exists() and len(problems) == 1:
+        rec = read_done(out, split, shard)
+        if rec is not None and folder_sha256(d) == rec["sha256"]:
+            return []
+    return problems
+
+
+def describe_damage(name: str, problems: list[tuple]) -> list[str]:
+    """One line per problem: 'train/000002 frame 0: rgb/000000.png differs from its recorded sha256'."""
+    return [f"{name}{'' if im is None else f' frame {im}'}: {rel + ' ' if rel else ''}{why}"
+            for im, rel, why in problems]
+
+
 def finalize_shard(job: Job, split: str, shard: int) -> str:
     """Gather a shard whose frames are all written into its scene JSONs, write its done-file; returns its hash.
 
@@ -423,18 +615,24 @@ def render_frame(job: Job, split: str, i: int, timings: dict | None = None) -> N
     t1 = time.perf_counter()
     rec.im_id = im_id
     writer.write_frame(rec)
+    job.changed = True
     if timings is not None:
         timings.setdefault("frame_s", []).append(t1 - t0)
         timings.setdefault("write_s", []).append(time.perf_counter() - t1)
 
 
 def render_shard(job: Job, split: str, shard: int, progress: Progress | None = None, timings: dict | None = None) -> str:
-    """Render the missing frames of one shard and finalize it; returns the shard's folder hash."""
+    """Repair or render the missing frames of one shard and finalize it; returns the shard's folder hash.
+
+    Call with the shard's lock held (locked_shards, ShardLock).
+    """
+    repair_shard(job, split, shard, quiet=progress is None or not progress.enabled)
     todo = pending_frames(job, split, shard)
     if progress:
         progress.skip(len(job.shard_frames(split, shard)) - len(todo))
     for i in todo:
         render_frame(job, split, i, timings)
+        bop.fault_point("after_frames")
         if progress:
             progress.update()
     return finalize_shard(job, split, shard)
@@ -454,8 +652,21 @@ def _create_exclusive(path: Path, obj) -> bool:
         tmp.unlink(missing_ok=True)
 
 
+def claim_new_output(job: Job) -> None:
+    """Note what a run on a new dataset will create (the folder and missing parents, or, for an existing empty
+    folder, its contents) so that discard_failed_output can remove exactly that if the run fails before any frame."""
+    out = Path(job.s.out).absolute()
+    if job.check_output() != "new":
+        return
+    top = out
+    while not top.parent.exists():
+        top = top.parent
+    job.created = {"root": top if not out.exists() else None, "out": out, "manifest": False}
+
+
 def prepare_output(job: Job) -> str:
-    """Check the folder (DatasetConflict), create it with a partial manifest when new, write models/ and camera.json.
+    """Check the folder (DatasetConflict), create it with a partial manifest when new, write models/ and camera.json
+    (not for a finished dataset: they are left as they are).
 
     Returns the state check_output found. Several processes may call this at once on the same folder.
     """
@@ -464,11 +675,40 @@ def prepare_output(job: Job) -> str:
     out = Path(job.s.out)
     if state == "new":
         out.mkdir(parents=True, exist_ok=True)
-        if not _create_exclusive(out / "manifest.json", {**job.manifest_base(), "complete": False, "shards": {}}):
+        if _create_exclusive(out / "manifest.json", {**job.manifest_base(), "complete": False, "shards": {}}):
+            if job.created is not None:
+                job.created["manifest"] = True
+        else:
             job.check_output()  # another process created it first: it must be this dataset
-    write_models(job)
-    bop.write_json_atomic(out / "camera.json", bop.dataset_camera_entry(job.intr.K, *job.intr.size))
+    if state != "done":
+        write_models(job)
+        bop.write_json_atomic(out / "camera.json", bop.dataset_camera_entry(job.intr.K, *job.intr.size))
     return state
+
+
+def discard_failed_output(job: Job) -> bool:
+    """After a failed run: remove what it created for a new dataset if no frame of it is complete and no other
+    process works in it (holds a shard lock or created the manifest). Returns whether anything was removed."""
+    import shutil
+    c, out = job.created, Path(job.s.out)
+    if c is None or not out.is_dir():
+        return False
+    if (out / "manifest.json").exists() and not c["manifest"]:
+        return False  # another process's dataset
+    if any(out.glob(f"*/*/{bop.SHA_FILE}")) or any(out.glob("*/*/.frames/*.json")) or any(out.glob(f"{DONE_DIR}/*")):
+        return False  # finished frames: keep them, the same command resumes
+    for p in (out / LOCK_DIR).glob("*.lock"):
+        lock = ShardLock(out, "", 0)
+        lock.path = p
+        if not lock.acquire(blocking=False):
+            return False  # another process is rendering here
+        lock.release()
+    if c["root"] is not None:
+        shutil.rmtree(c["root"], ignore_errors=True)
+    else:
+        for q in out.iterdir():
+            shutil.rmtree(q, ignore_errors=True) if q.is_dir() and not q.is_symlink() else q.unlink(missing_ok=True)
+    return True
 
 
 def expected_shards(man: dict) -> list[tuple[str, int]]:
@@ -476,7 +716,8 @@ def expected_shards(man: dict) -> list[tuple[str, int]]:
     return [(split, sh) for split in SPLITS if split in man["splits"] for sh in range(man["splits"][split]["shards"])]
 
 
-def merge_manifest(out, base: dict | None = None, run_info: dict | None = None) -> tuple[dict, list[str]]:
+def merge_manifest(out, base: dict | None = None, run_info: dict | None = None,
+                   write: bool = True) -> tuple[dict, list[str]]:
     """Merge the done-files into manifest.json; returns (manifest, names of shards not done yet).
 
     The manifest is rewritten (atomically) only when every shard is done, so a process that sees a partial set never
@@ -495,13 +736,14 @@ def merge_manifest(out, base: dict | None = None, run_info: dict | None = None) 
     if run_info is not None:
         man["run"] = run_info
         man["wall_s_last_run"] = run_info.get("wall_s")
-    if not missing:
+    if not missing and write:
         bop.write_json_atomic(out / "manifest.json", man)
     return man, missing
 
 
 def verify_dataset(out) -> tuple[list[str], list[str]]:
-    """Check every shard of a dataset: finalized, all frames, hash equal to its done-file. Returns (missing, bad)."""
+    """Check every shard of a dataset: finalized, every frame's files equal to their recorded hashes, folder hash
+    equal to its done-file. Returns (missing shards, damage lines naming shard, frame and file)."""
     out = Path(out)
     man = bop.load_json(out / "manifest.json")
     fps = man["settings"]["frames_per_shard"]
@@ -510,15 +752,22 @@ def verify_dataset(out) -> tuple[list[str], list[str]]:
         name, d = shard_name(split, sh), out / split / f"{sh:06d}"
         rec = read_done(out, split, sh)
         n_expected = min(fps, man["splits"][split]["frames"] - sh * fps)
-        if rec is None or not bop.SceneWriter(d).is_finalized():
+        if not bop.SceneWriter(d).is_finalized():
             missing.append(name)
+            continue
+        problems = shard_damage(out, split, sh, n_expected)
+        bad += describe_damage(name, problems)
+        if rec is None:
+            missing.append(name)
+        if problems or rec is None:
             continue
         n = len(bop.load_json(d / "scene_gt.json"))
         h = folder_sha256(d)
         if n != n_expected:
             bad.append(f"{name}: {n} frames, expected {n_expected}")
         elif h != rec["sha256"]:
-            bad.append(f"{name}: folder hash {h[:12]} differs from its done-file's {rec['sha256'][:12]}")
+            bad.append(f"{name}: folder hash {h[:12]} differs from its done-file's {rec['sha256'][:12]} "
+                       f"(a file was added or removed)")
         elif man.get("shards", {}).get(name, h) != h:
             bad.append(f"{name}: folder hash {h[:12]} differs from the manifest's {man['shards'][name][:12]}")
     return missing, bad
@@ -531,21 +780,32 @@ def run(job: Job, progress: bool = True, shards: list[tuple[str, int]] | None = 
     `complete: False` and `missing_shards`.
     """
     job.renderer  # load the scene before touching the output (bad meshes fail here, nothing written)
-    prepare_output(job)
+    claim_new_output(job)
     shards = job.all_shards() if shards is None else shards
     total = sum(len(job.shard_frames(sp, sh)) for sp, sh in shards)
     bar = Progress(total, "render", progress)
     try:
-        for split, sh in shards:
+        prepare_output(job)
+        for split, sh in locked_shards(job, shards, quiet=not progress):
             render_shard(job, split, sh, bar)
+    except BaseException:
+        discard_failed_output(job)
+        raise
     finally:
         bar.close()
     return finish_run(job, bar, progress, workers=1, threads=job.s.threads, backend="local", shards_this_run=len(shards))
 
 
 def finish_run(job: Job, bar: Progress, progress: bool, **run_info) -> dict:
-    """Merge the done-files into the manifest, print the run summary; the manifest lists missing shards, if any."""
-    man, missing = merge_manifest(job.s.out, job.manifest_base(), {**bar.stats(), **run_info})
+    """Merge the done-files into the manifest, print the run summary; the manifest lists missing shards, if any.
+
+    A finished dataset that this run did not touch keeps its manifest byte for byte.
+    """
+    old = bop.load_json(Path(job.s.out) / "manifest.json")
+    if old.get("complete") and not job.changed:
+        man, missing = merge_manifest(job.s.out, job.manifest_base(), old.get("run"), write=False)
+    else:
+        man, missing = merge_manifest(job.s.out, job.manifest_base(), {**bar.stats(), **run_info})
     if progress:
         print(bar.summary(), file=sys.stderr, flush=True)
     if missing:

@@ -6,7 +6,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -66,26 +65,49 @@ def test_one_and_two_workers_give_identical_bytes(reference, tmp_path):
     assert run["workers"] == 2 and run["frames_rendered"] == 14 and run["frames_skipped"] == 0
 
 
-def test_killed_run_resumes_to_identical_bytes(reference, tmp_path):
-    out = tmp_path / "killed"
-    p = cli(*ARGS, "--out", str(out), "--workers", "2", start_new_session=True)
-    t0 = time.time()
-    while len(list(out.glob("*/*/.frames/*.json"))) + len(list(out.glob(".done/*.json"))) < 3:
-        assert p.poll() is None, p.communicate()
-        assert time.time() - t0 < 120, "no frame records appeared"
-        time.sleep(0.02)
-    os.killpg(p.pid, signal.SIGKILL)  # coordinator and workers, as a batch scheduler kills a job
-    p.wait()
-    man = manifest(out)
-    assert not man["complete"], "the run finished before it was killed: the test proves nothing"
-    done = len(list(out.glob("*/*/.frames/*.json")))
-    r = cli(*ARGS, "--out", str(out), "--resume", "--quiet")
-    _, err = r.communicate(timeout=300)
-    assert r.returncode == 0, err
+def run_until_fault(fault: str, out: Path, *args) -> None:
+    """Run the CLI with $POSEPOISON_FAULT set: the process ends abruptly (os._exit) at that exact point."""
+    from posepoison.render.bop import FAULT_ENV, FAULT_EXIT
+    p = cli(*ARGS, "--out", str(out), *args, env={**os.environ, FAULT_ENV: fault}, start_new_session=True)
+    try:
+        _, err = p.communicate(timeout=300)  # its workers end by themselves once the coordinator is gone
+    finally:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)  # whatever is left of the group, as a batch scheduler would
+        except ProcessLookupError:
+            pass
+        p.wait()
+    assert p.returncode == FAULT_EXIT, (p.returncode, err)
+    assert not manifest(out)["complete"]
+
+
+def resume_and_compare(reference: Path, out: Path) -> dict:
+    r = subprocess.run([sys.executable, "-m", "posepoison.render.cli", *ARGS, "--out", str(out), "--resume"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
     assert_same_dataset(reference, out)
-    run = manifest(out)["run"]
-    assert run["frames_skipped"] >= done and run["frames_rendered"] + run["frames_skipped"] == 14
     assert not list(out.rglob(".*.tmp*"))
+    return manifest(out)["run"]
+
+
+def test_run_killed_after_three_frames_resumes_to_identical_bytes(reference, tmp_path):
+    out = tmp_path / "killed"
+    run_until_fault("after_frames:3", out, "--workers", "2")  # the coordinator dies on its 3rd finished frame
+    done = len(list(out.glob("*/*/.frames/*.json"))) + sum(json.loads(p.read_text())["frames"]
+                                                           for p in out.glob(".done/*.json"))
+    assert done >= 3
+    run = resume_and_compare(reference, out)
+    assert run["frames_skipped"] == done and run["frames_rendered"] + run["frames_skipped"] == 14
+
+
+def test_run_killed_between_a_temporary_file_and_its_rename_resumes_to_identical_bytes(reference, tmp_path):
+    out = tmp_path / "killed"
+    # atomic writes: 2 model PLYs, models_info.json, camera.json, then frame 0's files: the 12th is inside frame 1
+    run_until_fault("between_tmp_and_rename:12", out)
+    assert len(list(out.rglob(".*.tmp"))) == 1  # the temporary file it was about to rename
+    assert len(list(out.glob("train/000000/.frames/*.json"))) == 1
+    run = resume_and_compare(reference, out)
+    assert run["frames_skipped"] == 1 and run["frames_rendered"] == 13
 
 
 def test_changed_setting_is_refused_but_layout_options_are_not(reference, capsys):
@@ -94,8 +116,9 @@ def test_changed_setting_is_refused_but_layout_options_are_not(reference, capsys
     err = capsys.readouterr().err
     assert "holds a different dataset" in err and "frames_per_shard" in err
     # workers, threads, shard selection do not change the content: accepted, nothing rendered again
+    man = (reference / "manifest.json").read_bytes()
     assert main("--out", str(reference), "--workers", "2", "--threads", "1", "--shard-range", "1:3") == 0
-    assert manifest(reference)["run"]["frames_rendered"] == 0
+    assert (reference / "manifest.json").read_bytes() == man  # a finished dataset left as it is
     assert files_bytes(reference) == before
 
 
@@ -135,7 +158,7 @@ def test_verify_names_missing_and_damaged_shards(tmp_path, capsys):
     png = out / "train" / "000002" / "rgb" / "000000.png"
     png.write_bytes(png.read_bytes() + b"\0")
     assert verify_main([str(out)]) == 1
-    assert "damaged: train/000002: folder hash" in capsys.readouterr().err
+    assert "damaged: train/000002 frame 0: rgb/000000.png differs from its recorded sha256" in capsys.readouterr().err
     assert not manifest(out)["complete"]
 
 
