@@ -28,7 +28,7 @@ from pathlib import Path
 from . import bop
 from .pipeline import (Job, Progress, RenderSettings, ShardLock, claim_new_output, discard_failed_output,
                        finalize_shard, finish_run, folder_sha256, merge_manifest, pending_frames, prepare_output,
-                       render_frame, render_shard, repair_shard, run, shard_name, verify_dataset)
+                       render_frame, render_shard, repair_shard, run, verify_dataset, wait_for_shard)
 
 STAGES = ("scene_update", "geometry", "render", "encode_write", "other")
 
@@ -219,10 +219,7 @@ def run_local_pool(job: Job, shards, opts: BatchOptions, bar: Progress, on_frame
                 busy.append(key)
         _pool_round(job, [k for k in shards if k in locks], opts, bar, on_frame, locks)
         for key in busy:
-            if bar.enabled:
-                print(f"waiting for {shard_name(*key)}: another process is rendering it", file=sys.stderr, flush=True)
-            locks[key] = ShardLock(job.s.out, *key)
-            locks[key].acquire(blocking=True)
+            locks[key] = wait_for_shard(job, key, quiet=not bar.enabled)
         if busy:
             _pool_round(job, busy, opts, bar, on_frame, locks)
     finally:
@@ -343,8 +340,7 @@ def _ray_render_shard(settings: RenderSettings, split: str, shard: int, threads:
     n = len(job.shard_frames(split, shard))
     lock = ShardLock(settings.out, split, shard)
     lock.acquire(blocking=True)
-    try:
-        repair_shard(job, split, shard, quiet=True)
+    try:  # the driver has repaired the shard already (repair_shard) under this lock
         todo = len(pending_frames(job, split, shard))
         h = render_shard(job, split, shard)
     finally:

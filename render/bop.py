@@ -8,7 +8,8 @@ Layout written by posepoison (https://github.com/thodan/bop_toolkit/blob/master/
         and, beside them, scene_attack.json (posepoison's attack metadata; BOP tools ignore it).
 
 Every file is written under a temporary name and renamed into place. A frame becomes complete when its record
-`.frames/IIIIII.json` is renamed into place, after its images; `finalize()` gathers the records into the scene JSONs.
+`.frames/IIIIII.json` is renamed into place, after its images; `finalize()` gathers the records into the scene JSONs
+and the sha256 of every file into scene_sha256.json (posepoison's, beside the BOP files like scene_attack.json).
 """
 from __future__ import annotations
 

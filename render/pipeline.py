@@ -1,7 +1,9 @@
 """From a scene file and settings to a complete dataset: validation, models/, splits of shard folders, manifest.
 
-Everything that can be wrong with the input is checked before the output folder is touched. Frames are written
-atomically and a rerun of the same command resumes where it stopped; other settings into the same folder are refused.
+Everything that can be wrong with the input is checked before the output folder is touched, and a run that fails
+before its first frame removes what it created. Frames are written atomically and a rerun of the same command resumes
+where it stopped and renders damaged frames of finished shards again; other settings, or other content of the input
+files (the manifest's `inputs` hashes), into the same folder are refused.
 """
 from __future__ import annotations
 
@@ -162,6 +164,9 @@ def input_files(spec, rand: RandomizationConfig) -> list[Path]:
     return sorted(set(files))
 
 
+PROBE_PREFIX = ".posepoison-probe-"
+
+
 def check_out_path(out: Path) -> None:
     """Refuse an --out that cannot become a dataset folder (a file, a device, a read-only place); writes nothing."""
     if out.exists() and not out.is_dir():
@@ -170,7 +175,7 @@ def check_out_path(out: Path) -> None:
     if not base.is_dir():
         raise ValueError(f"--out {out}: {base} is not a folder; choose a folder path for the dataset")
     try:  # a real probe: os.access says yes to root on read-only file systems such as /sys
-        os.rmdir(tempfile.mkdtemp(prefix=".posepoison-probe-", dir=base))
+        os.rmdir(tempfile.mkdtemp(prefix=PROBE_PREFIX, dir=base))
     except OSError as e:
         raise ValueError(f"--out {out}: cannot create folders in {base} ({e.strerror}); choose a writable "
                          f"location") from None
@@ -399,7 +404,7 @@ class Job:
                                       f"or render the changed scene into another --out")
             return "done" if old.get("complete") else "resume"
         # a concurrent process creating the same dataset may be between its mkdir and its manifest's rename
-        if out.exists() and any(not (q.name.startswith(".manifest.json.") or q.name == LOCK_DIR)
+        if out.exists() and any(not (q.name.startswith((".manifest.json.", PROBE_PREFIX)) or q.name == LOCK_DIR)
                                 for q in out.iterdir()):
             raise DatasetConflict(f"{out} exists and is not empty but holds no posepoison manifest.json; "
                                   f"choose another --out or empty it")
@@ -440,9 +445,10 @@ def write_models(job: Job) -> None:
 
 # ----------------------------------------------------------------------------------------- shards and done-files
 # A shard is complete once its done-file `.done/<split>_<shard>.json` exists: it is written (atomically) after the
-# shard folder is finalized and names the folder's hash. Each process writes only the done-files of the shards it
-# finalized, so processes rendering disjoint shard sets into one folder never write the same file; the manifest's
-# shard list is merged from the done-files (`merge_manifest`).
+# shard folder is finalized and names the folder's hash. Only the process holding a shard's lock
+# (`.locks/<split>_<shard>.lock`) renders, repairs or finalizes it, so processes on overlapping shard sets never
+# write the same shard at once; the manifest's shard list is merged from the done-files (`merge_manifest`). Every
+# frame's files are checked against the sha256 in the shard's scene_sha256.json (`repair_shard`, `verify_dataset`).
 DONE_DIR = ".done"
 LOCK_DIR = ".locks"  # <split>_<shard>.lock: held (flock) by the one process that renders or finalizes the shard
 NON_CONTENT_KEYS = ("run", "wall_s_last_run")  # manifest fields that describe a run, not the dataset
@@ -491,9 +497,18 @@ class ShardLock:
     The kernel drops it when the process ends, however it ends, so a killed run never leaves a shard locked.
     """
 
-    def __init__(self, out, split: str, shard: int):
-        self.path = Path(out) / LOCK_DIR / f"{split}_{shard:06d}.lock"
+    def __init__(self, out, split: str, shard: int, path: Path | None = None):
+        self.path = path or Path(out) / LOCK_DIR / f"{split}_{shard:06d}.lock"
         self.fd = None
+
+    @classmethod
+    def held_elsewhere(cls, path: Path) -> bool:
+        """Whether another process holds the lock file `path` now."""
+        lock = cls(None, "", 0, path)
+        if lock.acquire(blocking=False):
+            lock.release()
+            return False
+        return True
 
     def acquire(self, blocking: bool) -> bool:
         import fcntl
@@ -527,14 +542,20 @@ def locked_shards(job: Job, shards, quiet: bool = False):
         finally:
             lock.release()
     for key in busy:
-        if not quiet:
-            print(f"waiting for {shard_name(*key)}: another process is rendering it", file=sys.stderr, flush=True)
-        lock = ShardLock(job.s.out, *key)
-        lock.acquire(blocking=True)
+        lock = wait_for_shard(job, key, quiet)
         try:
             yield key
         finally:
             lock.release()
+
+
+def wait_for_shard(job: Job, key: tuple[str, int], quiet: bool = False) -> ShardLock:
+    """Block until this process holds the lock of shard `key` (split, shard), saying why it waits."""
+    if not quiet:
+        print(f"waiting for {shard_name(*key)}: another process is rendering it", file=sys.stderr, flush=True)
+    lock = ShardLock(job.s.out, *key)
+    lock.acquire(blocking=True)
+    return lock
 
 
 def repair_shard(job: Job, split: str, shard: int, quiet: bool = False) -> list[int]:
@@ -661,7 +682,7 @@ def claim_new_output(job: Job) -> None:
     top = out
     while not top.parent.exists():
         top = top.parent
-    job.created = {"root": top if not out.exists() else None, "out": out, "manifest": False}
+    job.created = {"root": top if not out.exists() else None, "manifest": False}
 
 
 def prepare_output(job: Job) -> str:
@@ -697,12 +718,8 @@ def discard_failed_output(job: Job) -> bool:
         return False  # another process's dataset
     if any(out.glob(f"*/*/{bop.SHA_FILE}")) or any(out.glob("*/*/.frames/*.json")) or any(out.glob(f"{DONE_DIR}/*")):
         return False  # finished frames: keep them, the same command resumes
-    for p in (out / LOCK_DIR).glob("*.lock"):
-        lock = ShardLock(out, "", 0)
-        lock.path = p
-        if not lock.acquire(blocking=False):
-            return False  # another process is rendering here
-        lock.release()
+    if any(ShardLock.held_elsewhere(p) for p in (out / LOCK_DIR).glob("*.lock")):
+        return False  # another process is rendering here
     if c["root"] is not None:
         shutil.rmtree(c["root"], ignore_errors=True)
     else:
