@@ -296,6 +296,16 @@ class SceneWriter:
                     if (why := _file_problem(self.dir / rel, h))]
         return out
 
+    def unrecorded_files(self) -> list[str]:
+        """Files of a finalized scene that no frame wrote and scene_sha256.json does not list (added by hand)."""
+        try:
+            sha = json.loads((self.dir / SHA_FILE).read_text())
+        except (OSError, ValueError):
+            return []
+        known = {SHA_FILE, *sha.get("scene", {}), *(rel for f in sha.get("frames", {}).values() for rel in f)}
+        return sorted(r for p in self.dir.rglob("*") if p.is_file()
+                      and (r := str(p.relative_to(self.dir))) not in known)
+
     def reopen(self, keep: set[int]) -> None:
         """Turn a finalized scene back into frame records for the frames in `keep` (rebuilt from its scene JSONs and
         scene_sha256.json), so the other frames count as not rendered; the next finalize() restores the JSONs."""

@@ -778,6 +778,11 @@ def verify_dataset(out) -> tuple[list[str], list[str]]:
             missing.append(name)
         if problems or rec is None:
             continue
+        extra = bop.SceneWriter(d).unrecorded_files()
+        if extra:
+            bad += [f"{name}: {rel} was not written by render-poison (not in {bop.SHA_FILE}); remove it"
+                    for rel in extra]
+            continue
         n = len(bop.load_json(d / "scene_gt.json"))
         h = folder_sha256(d)
         if n != n_expected:

@@ -105,6 +105,9 @@ def test_rerun_repairs_exactly_the_damaged_frame_byte_identical(reference, tmp_p
     run = manifest(out)["run"]
     assert run["frames_rendered"] == 1 and run["frames_skipped"] == 4  # only the damaged frame rendered again
     assert verify(out, capsys)[0] == 0
+    (out / "train" / "000001" / "depth" / "000007.png").write_bytes(b"")  # a file no frame wrote
+    rc, err = verify(out, capsys)
+    assert rc == 1 and "damaged: train/000001: depth/000007.png was not written by render-poison" in err
 
 
 def test_repair_after_a_missing_mask_and_a_truncated_scene_gt(reference, tmp_path, capsys):
