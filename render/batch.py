@@ -143,8 +143,21 @@ def _picklable(e: BaseException) -> BaseException:
         return RuntimeError(f"{type(e).__name__}: {e}")
 
 
-def _worker_main(conn, settings: RenderSettings, threads: int, max_frames: int) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: have the kernel kill this worker when its coordinator dies (PR_SET_PDEATHSIG), so an orphan never
+    writes into a shard whose lock a later run holds; elsewhere workers stop at their next message instead."""
+    try:
+        import ctypes
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # 1 = PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent_pid:  # the coordinator died before prctl took effect
+        os._exit(1)
+
+
+def _worker_main(conn, settings: RenderSettings, threads: int, max_frames: int, parent_pid: int) -> None:
     """A worker process: build the scene once, then render the frames the coordinator sends until told to stop."""
+    _die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the coordinator decides when workers stop
     try:
         job = Job(replace(settings, threads=threads))
@@ -175,7 +188,8 @@ def _worker_main(conn, settings: RenderSettings, threads: int, max_frames: int) 
 class _Worker:
     def __init__(self, ctx, settings, threads, max_frames):
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, settings, threads, max_frames), daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, settings, threads, max_frames, os.getpid()),
+                                daemon=True)
         old = signal.signal(signal.SIGINT, signal.SIG_IGN)  # inherited through spawn: Ctrl-C goes to the coordinator
         try:
             self.proc.start()
