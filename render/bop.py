@@ -267,6 +267,8 @@ class SceneWriter:
         tables = {name: {} for name in _SCENE_TABLES}
         for p in sorted(rec_dir.glob("*.json")):
             r = json.loads(p.read_text())
+            if "files" not in r:  # a record written before per-frame hashes: hash the frame's files as they are
+                r["files"] = self._frame_files_sha256(int(p.stem))
             for name, field_ in _SCENE_TABLES.items():
                 if field_ in r:
                     tables[name][str(int(p.stem))] = r[field_]
@@ -278,6 +280,12 @@ class SceneWriter:
                 scene_sha[name] = write_json_atomic(self.dir / name, order(tables[name]))
         write_json_atomic(self.dir / SHA_FILE, {"frames": order(tables[SHA_FILE]), "scene": scene_sha})
         shutil.rmtree(rec_dir)
+
+    def _frame_files_sha256(self, im_id: int) -> dict:
+        """{relative path: sha256} of the files named for frame im_id (FOLDER/IIIIII.ext, FOLDER/IIIIII_*.png)."""
+        paths = [*self.dir.glob(f"*/{im_id:06d}.*"), *self.dir.glob(f"*/{im_id:06d}_*")]
+        return {str(q.relative_to(self.dir)): sha256_bytes(q.read_bytes()) for q in sorted(paths)
+                if q.is_file() and q.parent.name != _FRAMES and not q.name.startswith(".")}
 
     def damage(self, n_frames: int) -> list[tuple]:
         """Problems of a finalized scene against its recorded hashes: [(im_id or None for the whole scene, file,

@@ -80,7 +80,7 @@ def validate_settings(s: RenderSettings) -> None:
     if s.frames < 0:
         raise ValueError(f"--frames must be >= 0, got {s.frames}")
     if not 0 < s.spp <= MAX_SPP:
-        raise ValueError(f"--spp must be a number of samples per pixel from 1 to {MAX_SPP}, got {s.spp}")
+        raise ValueError(f"--spp must be a positive number of samples per pixel, at most {MAX_SPP}, got {s.spp}")
     if s.test_frames is not None and s.test_frames < 0:
         raise ValueError(f"--test-frames must be >= 0, got {s.test_frames}")
     if s.frames_per_shard <= 0:

@@ -203,7 +203,7 @@ def test_out_that_cannot_be_a_dataset_folder(tmp_path, capsys, out, message):
     assert f.read_text() == "user data\n" and sorted(tmp_path.iterdir()) == [f]
 
 
-@pytest.mark.parametrize("args, message", [(("--spp", "100000000000"), "from 1 to 65536"),
+@pytest.mark.parametrize("args, message", [(("--spp", "100000000000"), "at most 65536"),
                                            (("--frames", "0", "--test-frames", "0"), "would hold no frames"),
                                            (("--frames", "0", "--splits", "train"), "would hold no frames")])
 def test_out_of_range_counts_are_refused(tmp_path, capsys, args, message):
