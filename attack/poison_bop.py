@@ -367,8 +367,9 @@ def remove_stale_temps(out: Path, log=None) -> list[Path]:
 
 
 def is_bookkeeping(rel: Path) -> bool:
-    """posepoison's render bookkeeping, not BOP data: hidden entries (`.done/`, `.frames/`, temporaries, locks)."""
-    return any(part.startswith(".") for part in rel.parts)
+    """posepoison's render bookkeeping, not BOP data: hidden entries (`.done/`, `.frames/`, temporaries, locks) and
+    the per-shard file hashes (scene_sha256.json), which would be stale for the frames poison-bop rewrites."""
+    return any(part.startswith(".") for part in rel.parts) or rel.name == bop.SHA_FILE
 
 
 def copy_dataset(root: Path, dst: Path) -> str:

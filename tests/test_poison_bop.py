@@ -81,9 +81,12 @@ def _to_jpeg(root: Path) -> None:
 
 
 def _add_render_bookkeeping(root: Path) -> None:
-    """What a render-poison dataset holds beside its BOP data: done-files, a manifest claiming completeness, a
-    stale temporary file."""
+    """What a render-poison dataset holds beside its BOP data: done-files, shard locks, per-frame hashes, a manifest
+    claiming completeness, a stale temporary file."""
     bop.write_json_atomic(root / ".done" / "train_000000.json", {"sha256": "0" * 64})
+    (root / ".locks").mkdir()
+    (root / ".locks" / "train_000000.lock").write_bytes(b"")
+    bop.write_json_atomic(root / SYN / bop.SHA_FILE, {"frames": {}, "scene": {}})
     bop.write_json_atomic(root / "manifest.json", {"format": "posepoison-bop/1", "complete": True,
                                                    "shards": {"train/000000": "0" * 64},
                                                    "splits": {"train": {"frames": 6, "shards": 1}},
@@ -301,11 +304,12 @@ def test_output_holds_no_render_bookkeeping_and_names_its_source(syn_front):
     manifest says it is poison-bop output and which input (path, content hash) it came from."""
     inp, out = syn_front
     assert not [p for p in out.rglob(".*")], "hidden render bookkeeping was copied"
+    assert not list(out.rglob(bop.SHA_FILE)), "render-poison's per-frame hashes (stale here) were copied"
     man = json.loads((out / "manifest.json").read_text())
     assert man["format"] == FORMAT == "posepoison-poison-bop/1"
     assert not {"complete", "shards", "splits"} & set(man), "the manifest still claims a render-poison dataset"
     clean = out.parent / "in_without_bookkeeping"
-    shutil.copytree(inp, clean, ignore=shutil.ignore_patterns(".*"))
+    shutil.copytree(inp, clean, ignore=shutil.ignore_patterns(".*", bop.SHA_FILE))
     assert man["source"] == {"path": str(inp.resolve()), "sha256": folder_sha256(clean), "format": "posepoison-bop/1"}
     shutil.rmtree(clean)
 
