@@ -230,8 +230,6 @@ def main(argv=None) -> int:
     from posepoison.render.scene_spec import SceneError
     try:
         job = Job(settings_from_args(a))
-        if a.K:
-            job.intr.check_in_image("--K/--size")
         man = run_batch(job, batch_options_from_args(a), progress=not a.quiet)
         out = Path(a.out)
         if not man["complete"]:

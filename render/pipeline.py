@@ -107,8 +107,8 @@ def split_sizes(s: RenderSettings, has_trigger: bool) -> dict:
 def resolve_intrinsics(spec, s: RenderSettings) -> Intrinsics:
     base = spec.intrinsics or Intrinsics.from_fov_x(50.0, 640, 480)
     W, H = s.size if s.size else base.size
-    if s.K is not None:
-        return Intrinsics(*s.K, W, H)
+    if s.K is not None:  # the scene's own cam_K / sensor were checked when the scene was read
+        return Intrinsics(*s.K, W, H).check_in_image("--K/--size")
     if s.size and base.size != (W, H):  # keep the field of view when only the size changes
         return base.scaled(W / base.width, H / base.height)
     return base

@@ -128,8 +128,8 @@ def test_tiny_trigger_fails_at_once_naming_its_scale(capsys, tmp_path, monkeypat
     monkeypatch.setattr(FrameRenderer, "_measure", lambda self, *a: casts.append(1) or measure(self, *a))
     rc, err = render_poison(capsys, CAT_SCENE, "-D", "trigger_scale=0.00001", "--poison-rate", "1", *SMALL,
                             "--out", tmp_path / "out")
-    # not asserted: an empty --out; the check runs at the first triggered frame, after the output is prepared
     assert rc == 2, err
+    assert not (tmp_path / "out").exists()  # the failed run removed what it created
     assert "trigger is too small to be seen: 0.943 mm across" in err and "-D trigger_scale=" in err, err
     assert casts == []
 
