@@ -359,6 +359,51 @@ def write_model_ply(path, vertices_mm: np.ndarray, faces: np.ndarray, colors_u8:
     write_bytes_atomic(path, ply_bytes(vertices_mm, faces, colors_u8, normals))
 
 
+# ----------------------------------------------------------------------------------------- bop_toolkit targets
+# bop_toolkit's evaluation scripts (scripts/eval_bop19_pose.py, eval_calc_errors.py, eval_calc_scores.py) read the
+# estimation targets from DATASET/<--targets_filename>; the instances at least this visible are targets, as in
+# bop_toolkit's scripts/create_test_targets.py and inout.get_im_targets.
+TARGETS_VISIB_MIN = 0.1
+
+
+def targets_filename(split_dir_name: str) -> str:
+    """Name of a split folder's targets file at the dataset root, for eval_bop19_pose.py --targets_filename:
+    test_clean -> test_clean_targets_bop19.json (a folder `test` gets bop_toolkit's default test_targets_bop19.json).
+    One file per test split, since the scene ids of test_clean and test_triggered coincide."""
+    return f"{split_dir_name}_targets_bop19.json"
+
+
+def test_targets(split_dir, visib_min: float = TARGETS_VISIB_MIN) -> list[dict]:
+    """bop_toolkit's 6D localization targets of a split folder: one {"im_id", "inst_count", "obj_id", "scene_id"} per
+    image and object with inst_count >= 1 instances of visib_fract >= visib_min (scene_gt.json order pairs with
+    scene_gt_info.json), sorted by scene, image, object; the scene id is the scene folder's number."""
+    scene_dirs = find_scene_dirs(split_dir)
+    if not scene_dirs:
+        raise FileNotFoundError(f"{split_dir} holds no BOP scene folder (NNNNNN/scene_gt.json); "
+                                "pass a rendered split folder such as DATASET/test_clean")
+    targets = []
+    for sd in scene_dirs:
+        gt, info = read_scene_gt(sd), read_scene_gt_info(sd)
+        for im_id in sorted(gt):
+            if len(info.get(im_id, ())) != len(gt[im_id]):
+                raise ValueError(f"{sd}: image {im_id} has {len(gt[im_id])} poses in scene_gt.json but "
+                                 f"{len(info.get(im_id, ()))} entries in scene_gt_info.json; re-render the scene")
+            counts: dict[int, int] = {}
+            for g, gi in zip(gt[im_id], info[im_id]):
+                if gi["visib_fract"] >= visib_min:
+                    counts[g.obj_id] = counts.get(g.obj_id, 0) + 1
+            targets += [{"im_id": im_id, "inst_count": n, "obj_id": obj_id, "scene_id": int(sd.name)}
+                        for obj_id, n in sorted(counts.items())]
+    return targets
+
+
+def write_test_targets(dataset_dir, split_dir_name: str, visib_min: float = TARGETS_VISIB_MIN) -> Path:
+    """Write DATASET/<targets_filename(split)> with the split's test_targets; returns its path."""
+    path = Path(dataset_dir) / targets_filename(split_dir_name)
+    write_json_atomic(path, test_targets(Path(dataset_dir) / split_dir_name, visib_min))
+    return path
+
+
 # ----------------------------------------------------------------------------------------- reading
 def load_json(path) -> dict:
     """Read a BOP JSON file; raises FileNotFoundError/ValueError naming the file."""
