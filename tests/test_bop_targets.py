@@ -16,10 +16,10 @@ from posepoison.render import bop
 R9 = np.eye(3).reshape(9).tolist()
 
 
-def _scene(split_dir, scene_id: int, frames: dict[int, list[tuple[int, float]]]) -> None:
+def _scene(split_dir, scene_id: int, frames: dict[int, list[tuple[int, float]]], t_mm=(0.0, 0.0, 500.0)) -> None:
     """A scene folder whose scene_gt.json / scene_gt_info.json hold, per image, (obj_id, visib_fract) instances."""
     d = split_dir / f"{scene_id:06d}"
-    gt = {str(i): [{"obj_id": o, "cam_R_m2c": R9, "cam_t_m2c": [0.0, 0.0, 500.0]} for o, _ in inst]
+    gt = {str(i): [{"obj_id": o, "cam_R_m2c": R9, "cam_t_m2c": list(t_mm)} for o, _ in inst]
           for i, inst in frames.items()}
     info = {str(i): [{"visib_fract": v, "px_count_visib": 10} for _, v in inst] for i, inst in frames.items()}
     bop.write_json_atomic(d / "scene_gt.json", gt)
@@ -84,3 +84,44 @@ def test_targets_refuse_a_folder_without_scenes_and_mismatched_info(tmp_path):
     with pytest.raises(ValueError, match="image 0 has 1 poses in scene_gt.json but 0 entries"):
         bop.write_test_targets(tmp_path, "test_clean")
     assert not (tmp_path / "test_clean_targets_bop19.json").exists()
+
+
+# ----------------------------------------------------------------------------------------- dataset_params lines
+def _hand_dataset(root):
+    bop.write_json_atomic(root / "camera.json", bop.dataset_camera_entry(np.eye(3), 160, 120))
+    info = {"1": {"diameter": 100.0}, "2": {"diameter": 50.0, "symmetries_continuous": [{"axis": [0, 0, 1],
+                                                                                        "offset": [0, 0, 0]}]}}
+    bop.write_json_atomic(root / "models_eval" / "models_info.json", info)
+    _scene(root / "train", 0, {0: [(1, 1.0)]})
+    _scene(root / "train", 1, {0: [(1, 1.0)]})
+    _scene(root / "test_clean", 0, {0: [(1, 1.0)], 1: [(1, 0.5)]}, t_mm=(30.0, 40.0, 1200.0))  # |t| = 1201.04 mm
+    _scene(root / "test_triggered", 0, {0: [(1, 1.0)]}, t_mm=(0.0, 0.0, 450.0))
+
+
+def test_bop_toolkit_params_registration_and_lines(tmp_path, capsys):
+    from posepoison.eval import bop_toolkit_params as btp
+    _hand_dataset(tmp_path)
+    assert btp.bop_split("test_clean") == ("test", "clean") and btp.bop_split("train") == ("train", None)
+    reg = btp.registration(tmp_path)
+    assert reg == {"name": "posepoison", "obj_ids": [1, 2], "symmetric_obj_ids": [2], "im_size": (160, 120),
+                   "scene_ids": {"test": [0], "train": [0, 1]}, "depth_range": (450.0, 1201.04)}
+    assert btp.main([str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    for line in ['        "posepoison": [1, 2],', '        "posepoison": [2],',
+                 '    elif dataset_name == "posepoison":',
+                 '        p["scene_ids"] = {"test": [0], "train": [0, 1]}[split]',
+                 '        p["im_size"] = (160, 120)',
+                 '            p["depth_range"] = (450.00, 1201.04)  # Range of camera-object distances.']:
+        assert line in out.splitlines()
+
+
+def test_bop_toolkit_params_bad_input_exits_2(tmp_path, capsys):
+    from posepoison.eval import bop_toolkit_params as btp
+    with pytest.raises(SystemExit) as e:
+        btp.main([str(tmp_path / "missing")])
+    assert e.value.code == 2
+    assert "lacks camera.json or models_eval/models_info.json" in capsys.readouterr().err
+    _hand_dataset(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        btp.main([str(tmp_path), "--name", "my_data"])
+    assert e.value.code == 2 and "holds '_' or '-'" in capsys.readouterr().err
