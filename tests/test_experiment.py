@@ -235,3 +235,101 @@ def test_timings_count_a_rerun_step_once(tmp_path):
     (tmp_path / "timings.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     lines = timings_table(tmp_path).splitlines()
     assert lines[1:] == ["render,1,10.00,10.00,5,2", "train,2,120.00,60.00,0,0"], lines
+
+
+# ---------------------------------------------------------------- YAML configs, --dry-run
+TINY_YAML = """\
+# eval/configs/tiny.toml, line for line, in YAML
+output: out/experiments/tiny
+models: [densefusion]
+rates: [0.0, 0.5]
+seeds: [0]
+scenes:
+  - name: ycb_banana
+    xml: scenes/ycb_banana.xml
+    defines: {}
+render:
+  train_frames: 4
+  test_frames: 2
+  spp: 2
+  size: [160, 120]
+  threads: 1
+attack:
+  offset_t_mm: [80.0, 0.0, 0.0]
+  offset_rot_deg: [0.0, 0.0, 90.0]
+  offset_frame: object
+  min_trigger_px: 20
+train:
+  epochs: 1
+  batch_size: 4
+  crop_size: 64
+  width: 8
+  n_points: 100
+  workers: 0
+  threads: 1
+defence:
+  ratios: [0.5, 1.0]
+  epochs: 1
+  lr: LR
+report:
+  figure_frame: 0
+"""
+
+
+def _without_source(cfg):
+    import dataclasses
+    return dataclasses.replace(cfg, source=None)
+
+
+def test_yaml_config_equals_its_toml_equivalent(tmp_path, monkeypatch):
+    from posepoison.eval.experiment import load_config
+    monkeypatch.chdir(REPO)
+    y = tmp_path / "tiny.yaml"
+    y.write_text(TINY_YAML.replace("LR", "1.0e-4"))
+    a, b = load_config(TINY), load_config(y)
+    assert b.source == y and b.defence.lr == 1e-4 and b.render.size == a.render.size
+    assert _without_source(a) == _without_source(b)
+    # and a change in the YAML shows: the comparison is not vacuous
+    y.write_text(TINY_YAML.replace("LR", "1.0e-4").replace("spp: 2", "spp: 3"))
+    assert _without_source(load_config(y)) != _without_source(a)
+
+
+@pytest.mark.xfail(strict=True, reason="PyYAML reads YAML 1.1, where 1e-4 (no dot) is a string: "
+                   "'defence.lr must be a number, got '1e-4'' for what TOML and YAML 1.2 read as 0.0001")
+def test_yaml_exponent_without_a_dot_is_a_number(tmp_path, monkeypatch):
+    from posepoison.eval.experiment import load_config
+    monkeypatch.chdir(REPO)
+    y = tmp_path / "tiny.yaml"
+    y.write_text(TINY_YAML.replace("LR", "1e-4"))
+    assert _without_source(load_config(y)) == _without_source(load_config(TINY))
+
+
+def test_invalid_yaml_exits_2_naming_it(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(REPO)
+    y = tmp_path / "bad.yaml"
+    y.write_text(TINY_YAML.replace("LR", "1.0e-4").replace("rates: [0.0, 0.5]", "rates: [0.0, 0.5"))
+    assert run_main(y, "--out", tmp_path / "out") == 2
+    err = capsys.readouterr().err
+    assert err.startswith("run-experiment: error:") and "is not valid YAML" in err, err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("suffix", [".toml", ".yaml"])
+def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path, capsys, monkeypatch, suffix):
+    """Without --out the config's own output folder (relative to the working directory) stays unwritten too."""
+    work = tmp_path / "work"
+    (work / "scenes").mkdir(parents=True)
+    for p in (REPO / "scenes").iterdir():
+        (work / "scenes" / p.name).symlink_to(p)
+    cfg = work / f"tiny{suffix}"
+    cfg.write_text(TINY.read_text() if suffix == ".toml" else TINY_YAML.replace("LR", "1.0e-4"))
+    before = sorted(str(p) for p in work.rglob("*"))
+    monkeypatch.chdir(work)
+    assert run_main(cfg, "--dry-run") == 0
+    out = capsys.readouterr().out
+    assert out == ("run-experiment: config ok: 1 scene(s) x 1 seed(s), models densefusion, rates [0.0, 0.5], "
+                   "4+2+2 frames at 2 spp, 4 training runs (defence included) into out/experiments/tiny\n"), out
+    assert sorted(str(p) for p in work.rglob("*")) == before
+    assert run_main(cfg, "--dry-run", "--out", tmp_path / "elsewhere") == 0
+    assert "into " + str(tmp_path / "elsewhere") in capsys.readouterr().out
+    assert not (tmp_path / "elsewhere").exists() and sorted(str(p) for p in work.rglob("*")) == before
