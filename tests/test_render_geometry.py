@@ -57,6 +57,13 @@ def test_projected_vertices_land_in_amodal_mask(dataset):
         px[:, 1] = px[:, 1].clip(0, H - 1)
         frac = md[px[:, 1], px[:, 0]].mean()
         assert frac >= 0.99, f"{sd.name}/{i}: only {frac:.4f} of vertices inside the amodal mask"
+        # and the other way round: the mask lies inside the projected vertices' convex hull (dilated by 1 px),
+        # so a mask grown beyond the silhouette (an all-True mask) fails
+        import cv2
+        hull = np.zeros((H, W), np.uint8)
+        cv2.fillConvexPoly(hull, np.rint(cv2.convexHull(uv.astype(np.float32))[:, 0]).astype(np.int32), 1)
+        outside = m & ~binary_dilation(hull.astype(bool), iterations=1)
+        assert not outside.any(), f"{sd.name}/{i}: {int(outside.sum())} amodal pixels outside the projected model"
 
 
 def test_depth_lies_on_the_posed_mesh(dataset):
