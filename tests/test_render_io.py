@@ -114,10 +114,42 @@ def test_output_reads_back_as_bop(small):
             assert rgb.dtype == np.uint8 and rgb.shape == (480, 640, 3)
             m = cv2.imread(str(sd / bop.mask_name(int(k), 0, True)), cv2.IMREAD_UNCHANGED)
             assert m.dtype == np.uint8 and set(np.unique(m)) <= {0, 255}
-            # the world-to-camera transform and the object pose agree with the scene_attack true pose
     man = json.loads((root / "manifest.json").read_text())
     assert man["seed"] == 7 and man["variant"] and man["complete"] and "mitsuba" in man["versions"]
     assert man["splits"]["train"]["frames"] == 3 and (root / "contact_sheet.png").exists() is False
+
+
+def test_world_to_camera_agrees_with_the_poses(small):
+    """cam_R_w2c / cam_t_w2c are the camera the poses were rendered from: the table (world z = 0) seen in the depth
+    maps back to z = 0, and the target's true pose taken to the world rests on it near the table centre."""
+    root = small
+    n_table_px = 0
+    for split in ("train", "test_clean", "test_triggered"):
+        sd = root / split / "000000"
+        gt, cam, att = (json.loads((sd / n).read_text()) for n in ("scene_gt.json", "scene_camera.json",
+                                                                    "scene_attack.json"))
+        for k in gt:
+            i = int(k)
+            R_w2c, t_w2c = np.reshape(cam[k]["cam_R_w2c"], (3, 3)), np.asarray(cam[k]["cam_t_w2c"], float)
+            K = np.reshape(cam[k]["cam_K"], (3, 3))
+            to_world = lambda p_cam: (p_cam - t_w2c) @ R_w2c  # rows: R_w2c^T (p - t)
+            v, _, _ = bop.read_model(root / "models", gt[k][0]["obj_id"])
+            w = to_world(v @ np.reshape(att[k]["true_cam_R_m2c"], (3, 3)).T + att[k]["true_cam_t_m2c"])
+            assert abs(w[:, 2].min()) < 0.01, f"{split}/{i}: target's lowest vertex at z = {w[:, 2].min():.4f} mm"
+            assert np.linalg.norm((w.min(0) + w.max(0))[:2] / 2) <= 120.0 + 1e-6  # PlacementConfig.table_radius_m
+            # table pixels: a depth reading that is neither the target nor the trigger
+            depth = bop.read_depth_mm(sd, i, cam[k]["depth_scale"])
+            table = depth > 0
+            for tag in (0, bop.TRIGGER_MASK_SUFFIX):
+                if (sd / bop.mask_name(i, tag, True)).exists():
+                    table &= ~bop.read_mask(sd, i, tag, visib=True)
+            rows, cols = np.nonzero(table)
+            rays = np.linalg.solve(K, np.stack([cols, rows, np.ones_like(cols)]).astype(float)).T
+            z_world = to_world(rays * depth[rows, cols][:, None])[:, 2]
+            # 0.05 mm of depth rounding along a ray at least 15 degrees above the table: < 0.2 mm off the plane
+            assert np.abs(z_world).max() < 0.2, f"{split}/{i}: table pixels up to {np.abs(z_world).max():.3f} mm off z = 0"
+            n_table_px += len(rows)
+    assert n_table_px > 5 * 100000
 
 
 def test_same_seed_same_bytes_other_seed_differs(small, tmp_path):
@@ -153,6 +185,7 @@ def test_resume_after_interruption_equals_uninterrupted(small, tmp_path):
 
 
 # ---------------------------------------------------------------- real meshes
+@pytest.mark.shared
 @pytest.mark.skipif(not (SHARED / "assets").exists(), reason="../shared/assets is absent")
 @pytest.mark.parametrize("scene,defs", [
     (DEFAULT_SCENE, {"target_mesh": "ycb_019_pitcher_base/textured.obj", "trigger_mesh": "ycb_011_banana/textured.obj"}),
