@@ -1,4 +1,5 @@
-"""Attack: label algebra, frame selection, trigger presence only where chosen, clean frames shared across rates."""
+"""Attack: label algebra, frame selection, trigger presence only where chosen, clean frames shared across rates, and
+the attached and anywhere-visible placements with their visibility bounds."""
 from __future__ import annotations
 
 import numpy as np
@@ -175,3 +176,75 @@ def test_weak_offset_warns_and_is_recorded(tmp_path):
         warnings.simplefilter("error")
         strong.warn_weak_offset()  # the default offset meets all four criteria for the default target
     assert strong.offset_check()["all_four_criteria_fraction"] >= 0.95
+
+
+# ---------------------------------------------------------------- placement policies that succeed
+def pose_T(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = np.reshape(R, (3, 3)), t
+    return T
+
+
+def test_attached_trigger_is_the_fixed_offset_in_the_target_frame(tmp_path):
+    """Attached: the trigger's pose in scene_attack.json is T_target (true pose) @ T_attach in every triggered frame."""
+    attach_t_mm = (0.0, -150.0, 60.0)  # beside the pitcher, above its base
+    render(tmp_path, frames=3, test_frames=1, poison_rate=1.0, spp=1, size=(160, 120), seed=5,
+           trigger_policy=PlacementPolicy(policy="attached", attach_t_mm=attach_t_mm, min_trigger_px=20))
+    # the default attachment rotation: 180 degrees about y
+    T_attach = pose_T([[-1, 0, 0], [0, 1, 0], [0, 0, -1]], attach_t_mm)
+    n = 0
+    for split in ("train", "test_triggered"):
+        sd = tmp_path / split / "000000"
+        for i, a in bop.read_scene_attack(sd).items():
+            assert a["triggered"] and a["trigger"]["policy"] == "attached"
+            T_target = pose_T(a["true_cam_R_m2c"], a["true_cam_t_m2c"])
+            T_trigger = pose_T(a["trigger"]["cam_R_m2c"], a["trigger"]["cam_t_m2c"])
+            assert np.abs(T_trigger - T_target @ T_attach).max() < 1e-6, f"{split}/{i}"
+            assert bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=True).sum() >= 20
+            n += 1
+    assert n == 4
+
+
+def hidden_fraction(sd, i) -> float:
+    """Share of the target's amodal silhouette that the trigger's visible pixels cover."""
+    target = bop.read_mask(sd, i, 0, visib=False)
+    return float((target & bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=True)).sum()) / target.sum()
+
+
+def render_anywhere(out, **policy):
+    render(out, frames=4, test_frames=0, poison_rate=1.0, spp=1, size=(120, 90), K=(120.0, 156.0, 50.0, 34.0),
+           seed=2, trigger_policy=PlacementPolicy(policy="anywhere-visible", min_trigger_px=40, **policy))
+    return out / "train" / "000000"
+
+
+def test_anywhere_visible_trigger_meets_its_visibility_and_max_target_hidden(tmp_path):
+    """Anywhere-visible: every trigger keeps at least min_trigger_visib of itself in view and hides at most
+    max_target_hidden of the target. The bound binds: without it one of these frames hides 22 % of the target."""
+    free = render_anywhere(tmp_path / "free", max_target_hidden=1.0)
+    assert max(hidden_fraction(free, i) for i in range(4)) > 0.1
+    sd = render_anywhere(tmp_path / "bounded", max_target_hidden=0.1, min_trigger_visib=0.5)
+    for i, a in bop.read_scene_attack(sd).items():
+        tr = a["trigger"]
+        m, mv = (bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=v) for v in (False, True))
+        assert tr["policy"] == "anywhere-visible" and mv.sum() == tr["px_count_visib"] >= 40
+        assert mv.sum() / m.sum() == pytest.approx(tr["visib_fract"]) and tr["visib_fract"] >= 0.5
+        assert hidden_fraction(sd, i) <= 0.1, f"frame {i} hides {hidden_fraction(sd, i):.3f} of the target"
+
+
+def test_too_strict_max_target_hidden_fails_naming_it(tmp_path):
+    """A trigger that is the target's own mesh 5 % larger, attached with no offset, wraps the target: it hides most
+    of it in every view, so --max-target-hidden 0.5 cannot be met and the error names that constraint; with the
+    bound at 1 the same placement renders."""
+    from posepoison.render.frame import PlacementError
+    from posepoison.render.sampling import PlacementConfig
+    def wrapped(out, max_hidden):
+        render(out, frames=1, test_frames=0, poison_rate=1.0, spp=1, size=(120, 90),
+               defines={"trigger_mesh": "standins/pitcher.obj", "trigger_scale": "1.05"},
+               placement=PlacementConfig(max_tries=2),
+               trigger_policy=PlacementPolicy(policy="attached", attach_rot_deg=(0.0, 0.0, 0.0),
+                                              attach_t_mm=(0.0, 0.0, 0.0), max_target_hidden=max_hidden,
+                                              min_trigger_px=1, max_tries=2))
+    with pytest.raises(PlacementError, match=r"most often failed: trigger hides at most 0\.5 of the target"):
+        wrapped(tmp_path / "strict", 0.5)
+    wrapped(tmp_path / "loose", 1.0)
+    assert hidden_fraction(tmp_path / "loose" / "train" / "000000", 0) > 0.5
