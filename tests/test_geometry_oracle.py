@@ -165,7 +165,8 @@ def frames_with_oracle(root: Path, with_table: bool) -> list:
         cams = json.loads((sd / "scene_camera.json").read_text())
         for k in sorted(cams, key=int):
             i = int(k)
-            frames.append((f"{sd.name}/{i}", oracle(root, sd, i, with_table), read_frame(sd, i, cams[k]["depth_scale"])))
+            frames.append((f"{sd.name}/{i}", oracle(root, sd, i, with_table),
+                           read_frame(sd, i, cams[k]["depth_scale"])))
     return frames
 
 
@@ -217,9 +218,9 @@ def test_depth_is_zero_exactly_where_no_ray_hits(frames):
 def test_amodal_masks_are_any_hit_of_the_object(frames):
     for name, o, r in frames:
         for role, m in r["amodal"].items():
-            bad = m != o["amodal"][role]
-            assert not bad.any(), f"{name} {role}: {int(bad.sum())} amodal pixels differ from the ray casts " \
-                                  f"({int((m & ~o['amodal'][role]).sum())} extra, {int((~m & o['amodal'][role]).sum())} missing)"
+            extra, missing = int((m & ~o["amodal"][role]).sum()), int((~m & o["amodal"][role]).sum())
+            assert extra == missing == 0, f"{name} {role}: amodal mask differs from the ray casts ({extra} extra, " \
+                                          f"{missing} missing pixels)"
 
 
 def test_visible_masks_are_the_nearest_hit_including_occlusion_by_the_trigger(frames):

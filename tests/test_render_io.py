@@ -147,7 +147,8 @@ def test_world_to_camera_agrees_with_the_poses(small):
             rays = np.linalg.solve(K, np.stack([cols, rows, np.ones_like(cols)]).astype(float)).T
             z_world = to_world(rays * depth[rows, cols][:, None])[:, 2]
             # 0.05 mm of depth rounding along a ray at least 15 degrees above the table: < 0.2 mm off the plane
-            assert np.abs(z_world).max() < 0.2, f"{split}/{i}: table pixels up to {np.abs(z_world).max():.3f} mm off z = 0"
+            off = np.abs(z_world).max()
+            assert off < 0.2, f"{split}/{i}: table pixels up to {off:.3f} mm off z = 0"
             n_table_px += len(rows)
     assert n_table_px > 5 * 100000
 
