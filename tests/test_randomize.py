@@ -10,22 +10,24 @@ import pytest
 from posepoison.render import bop
 from posepoison.render.camera import depth_to_points, project
 from posepoison.render.randomize import RandomizationConfig
-from posepoison.render.sensor_noise import DepthNoiseConfig, RgbDegradeConfig, axial_sigma_mm, noisy_depth
+from posepoison.render.sensor_noise import DepthNoiseConfig, RgbDegradeConfig, noisy_depth
 
 from helpers import REPO, distance_to_mesh, render
 
 
 @pytest.fixture(scope="module")
 def pool(tmp_path_factory):
-    """A distractor folder made of the repository's own stand-ins (the target and trigger are the pitcher and banana)."""
+    """A distractor folder of four meshes made of the repository's own stand-ins (the target and trigger are the
+    pitcher and banana), so that a frame can hold three or more distractors."""
     d = tmp_path_factory.mktemp("pool")
-    for name in ("cat.ply", "mouse.ply"):
-        shutil.copy(REPO / "scenes" / "standins" / name, d / name)
+    for name in ("cat", "mouse"):
+        for copy in ("a", "b"):
+            shutil.copy(REPO / "scenes" / "standins" / f"{name}.ply", d / f"{name}_{copy}.ply")
     return d
 
 
 def dr_settings(pool, **kw):
-    rand = RandomizationConfig(textures=True, distractor_dir=str(pool), distractors=(1, 2), annotate_distractors=True,
+    rand = RandomizationConfig(textures=True, distractor_dir=str(pool), distractors=(3, 4), annotate_distractors=True,
                                envmap="sky", area_lights=(1, 2))
     return dict(frames=3, test_frames=1, poison_rate=1 / 3, seed=5, randomization=rand,
                 depth_noise=DepthNoiseConfig(), rgb_degrade=RgbDegradeConfig(), **kw)
@@ -82,23 +84,50 @@ def test_geometry_exact_with_everything_randomised(randomised):
     assert check_geometry(randomised) == {"target", "trigger", "distractor"}
 
 
+def world_vertices_m(root, sd, i) -> dict:
+    """{name: (N,3) world vertices in m} of the target (true pose), the trigger and every distractor of frame i."""
+    cam, att = bop.read_scene_camera(sd)[i], bop.read_scene_attack(sd)[i]
+    c2w_R = np.asarray(cam["R_w2c"]).T
+    c2w_t = -c2w_R @ np.asarray(cam["t_w2c_mm"])
+    def from_camera(obj_id, R, t):
+        v, _, _ = bop.read_model(root / "models", obj_id)
+        return ((v @ np.reshape(R, (3, 3)).T + t) @ c2w_R.T + c2w_t) / 1000.0
+    out = {"target": from_camera(bop.read_scene_gt(sd)[i][0].obj_id, att["true_cam_R_m2c"], att["true_cam_t_m2c"])}
+    if att["triggered"]:
+        out["trigger"] = from_camera(att["trigger"]["obj_id"], att["trigger"]["cam_R_m2c"], att["trigger"]["cam_t_m2c"])
+    for k, d in enumerate(bop.load_json(sd / "scene_scenery.json")[str(i)]["distractors"]):
+        T = np.asarray(d["model_to_world"])
+        v, _, _ = bop.read_model(root / "models", d["obj_id"])
+        out[f"distractor {k}"] = (v / 1000.0) @ T[:3, :3].T + T[:3, 3]
+    return out
+
+
+def footprint(v_world_m):
+    """Convex hull of the xy footprint, in 0.1 mm units (cv2 wants float32)."""
+    import cv2
+    return cv2.convexHull((v_world_m[:, :2] * 1e4).astype(np.float32))
+
+
 def test_distractors_never_intersect(randomised):
-    """Footprints on the table (xy discs of the resting objects) are disjoint; all rest on the table plane."""
+    """Three or more distractors per frame rest on the table; the footprints (xy convex hulls) of every pair of
+    distractors, target and trigger are disjoint."""
+    import cv2
     root = randomised
+    n_frames = 0
     for sd in bop.find_scene_dirs(root):
-        scen = bop.load_json(sd / "scene_scenery.json")
-        for i, e in scen.items():
-            discs = []
-            for d in e["distractors"]:
-                T = np.asarray(d["model_to_world"])
-                v, _, _ = bop.read_model(root / "models", d["obj_id"])
-                w = (v / 1000.0) @ T[:3, :3].T + T[:3, 3]
-                c = (w.min(0) + w.max(0)) / 2
-                discs.append((c[:2], np.linalg.norm((w - c)[:, :2], axis=1).max()))
-                assert abs(w[:, 2].min()) < 1e-6, "a distractor floats or sinks"
-            for a in range(len(discs)):
-                for b in range(a + 1, len(discs)):
-                    assert np.linalg.norm(discs[a][0] - discs[b][0]) > discs[a][1] + discs[b][1]
+        for i in bop.read_scene_gt(sd):
+            n_frames += 1
+            w = world_vertices_m(root, sd, i)
+            names = sorted(w)
+            assert sum(n.startswith("distractor") for n in names) >= 3, f"{sd.name}/{i}: {names}"
+            for n in names:
+                if n.startswith("distractor"):
+                    assert abs(w[n][:, 2].min()) < 1e-6, f"{sd.name}/{i}: {n} floats or sinks"
+            for a in range(len(names)):
+                for b in range(a + 1, len(names)):
+                    area, _ = cv2.intersectConvexConvex(footprint(w[names[a]]), footprint(w[names[b]]))
+                    assert area == 0.0, f"{sd.name}/{i}: footprints of {names[a]} and {names[b]} overlap"
+    assert n_frames == 5
 
 
 def test_randomised_frames_are_deterministic(randomised, pool, tmp_path):
@@ -128,35 +157,55 @@ def test_scenery_differs_between_frames_and_is_recorded(randomised):
     assert write_contact_sheet(randomised).stat().st_size > 10000
 
 
+# Published coefficients, written out here rather than read from DepthNoiseConfig: Nguyen, Izadi, Lovell 2012 (axial
+# sigma 1.2 mm + 1.9 mm/m^2 (z - 0.4 m)^2) and Khoshelham and Elberink 2012 (depth resolution 2.85 mm at 1 m, ~ z^2).
+def nguyen_axial_sigma_mm(z_mm):
+    return 1.2 + 1.9 * (z_mm / 1000.0 - 0.4) ** 2
+
+
+def khoshelham_step_mm(z_mm):
+    return 2.85 * (z_mm / 1000.0) ** 2
+
+
 def test_depth_noise_statistics_on_a_flat_plane():
     rng = np.random.default_rng(0)
     cfg = DepthNoiseConfig(angle_noise=False, edge_px=1)
-    K = np.array([[572.4, 0, 320], [0, 573.6, 240], [0, 0, 1.0]])
+    K = np.array([[572.4, 0, 160], [0, 573.6, 120], [0, 0, 1.0]])
     for z in (600.0, 1000.0, 2000.0):
         depth = np.full((240, 320), z)
         noisy = noisy_depth(rng, depth, K, cfg)
         inner = noisy[5:-5, 5:-5]
         assert np.all(inner > 0), "a fronto-parallel plane loses no pixels"
         err = inner - z
-        step = (z / 1000.0) ** 2 * cfg.quant_per_m * 1000.0
-        expected = np.sqrt(axial_sigma_mm(z, cfg) ** 2 + step ** 2 / 12)
+        step = khoshelham_step_mm(z)
+        # Gaussian noise rounded to a grid of `step`: variance sigma^2 + step^2 / 12 (Sheppard)
+        expected = np.sqrt(nguyen_axial_sigma_mm(z) ** 2 + step ** 2 / 12)
         assert abs(err.mean()) < 0.05 * expected + 0.02
-        assert err.std() == pytest.approx(expected, rel=0.1)
+        assert err.std() == pytest.approx(expected, rel=0.05)
         levels = np.unique(np.round(inner / step, 6))
         assert np.allclose(levels, np.round(levels)), "values lie on the quantisation grid"
 
 
 def test_depth_noise_drops_grazing_angles_and_edges():
+    """No reading beyond 78 degrees of incidence (README): readings at 77 degrees and below, none at 79 and above."""
     rng = np.random.default_rng(1)
     cfg = DepthNoiseConfig()
-    K = np.array([[572.4, 0, 160], [0, 573.6, 120], [0, 0, 1.0]])
+    fx, fy, cx, cy = 572.4, 573.6, 160.0, 120.0
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1.0]])
     v, u = np.mgrid[0:240, 0:320].astype(float)
-    y = (v - 120) / 573.6
-    # a plane through (0, 0, 1000) mm tilted 88 degrees away from facing the camera
-    c = np.cos(np.radians(88.0))
-    depth = np.where(c - np.sin(np.radians(88.0)) * y > 1e-3, c * 1000 / (c - np.sin(np.radians(88.0)) * y), 0.0)
+    x, y = (u - cx) / fx, (v - cy) / fy
+    # a plane through (0, 0, 1000) mm with normal n = (0, -sin a, cos a), tilted a = 78 degrees: z (c - s y) = 1000 c
+    a = np.radians(78.0)
+    c, s = np.cos(a), np.sin(a)
+    depth = np.where(c - s * y > 1e-3, c * 1000 / (c - s * y), 0.0)
+    incidence = np.degrees(np.arccos(np.abs(c - s * y) / np.sqrt(x ** 2 + y ** 2 + 1)))
     noisy = noisy_depth(rng, depth, K, cfg)
-    assert np.all(noisy[60:130, 10:-10] == 0), "surfaces seen at grazing angles give no reading"
+    inner = np.zeros_like(depth, bool)
+    inner[3:-3, 3:-3] = True  # the normals at the image border come from one-sided differences
+    below, above = inner & (incidence <= 77.0), inner & (incidence >= 79.0)
+    assert below.sum() > 5000 and above.sum() > 5000, (below.sum(), above.sum())
+    assert np.all(noisy[below] > 0), f"{int((noisy[below] == 0).sum())} pixels seen at <= 77 degrees lost"
+    assert np.all(noisy[above] == 0), f"{int((noisy[above] > 0).sum())} pixels seen at >= 79 degrees kept"
     step = np.full((240, 320), 800.0)
     step[:, 160:] = 1200.0
     n2 = noisy_depth(rng, step, K, cfg)
@@ -178,37 +227,55 @@ def test_object_colour_jitter_changes_colours_not_geometry(tmp_path):
     assert np.argmax(ratio) == np.argmax(tint) and np.argmin(ratio) == np.argmin(tint)
 
 
+def physics_settings(pool, physics: bool) -> dict:
+    rand = RandomizationConfig(distractor_dir=str(pool), distractors=(2, 2), annotate_distractors=True, physics=physics)
+    return dict(frames=2, test_frames=1, poison_rate=0.5, seed=4, size=(320, 240), randomization=rand)
+
+
 @pytest.fixture(scope="module")
 def settled(pool, tmp_path_factory):
     pytest.importorskip("pybullet")
     out = tmp_path_factory.mktemp("physics")
-    rand = RandomizationConfig(distractor_dir=str(pool), distractors=(2, 2), annotate_distractors=True, physics=True)
-    render(out, frames=2, test_frames=1, poison_rate=0.5, seed=4, size=(320, 240), randomization=rand)
+    render(out, **physics_settings(pool, physics=True))
     return out
 
 
-def test_physics_settled_objects_rest_on_the_table_without_interpenetrating(settled):
+@pytest.fixture(scope="module")
+def unsettled(pool, tmp_path_factory):
+    """The same frames placed without physics (quasi-static stable poses): the camera and draws are the same."""
+    out = tmp_path_factory.mktemp("no_physics")
+    render(out, **physics_settings(pool, physics=False))
+    return out
+
+
+def test_physics_moves_the_objects_and_they_come_to_rest_on_the_table(settled, unsettled):
+    """Dropped tilted and lifted, the objects end elsewhere than the quasi-static placement puts them; each one's lowest
+    vertex then lies on the table (z = 0) within 1 mm, but for at most one leaning on another object; none sinks."""
+    moved = []
+    for sd in bop.find_scene_dirs(settled):
+        sd0 = unsettled / sd.relative_to(settled)
+        for i in bop.read_scene_gt(sd):
+            cam, cam0 = bop.read_scene_camera(sd)[i], bop.read_scene_camera(sd0)[i]
+            assert np.allclose(cam["R_w2c"], cam0["R_w2c"]) and np.allclose(cam["t_w2c_mm"], cam0["t_w2c_mm"])
+            w, w0 = world_vertices_m(settled, sd, i), world_vertices_m(unsettled, sd0, i)
+            assert set(w) >= {"target", "distractor 0", "distractor 1"}, sorted(w)
+            for name in ("target", "trigger"):
+                if name in w:
+                    moved.append(np.abs(w[name] - w0[name]).max() * 1000.0)  # mm, same model, other pose
+            lowest_mm = {n: v[:, 2].min() * 1000.0 for n, v in w.items()}
+            assert min(lowest_mm.values()) > -1.0, f"{sd.name}/{i}: something sinks into the table {lowest_mm}"
+            on_table = [n for n, z in lowest_mm.items() if abs(z) <= 1.0]
+            assert len(on_table) >= len(w) - 1, f"{sd.name}/{i}: lowest vertices {lowest_mm} mm"
+    # measured: 6.9 to 330 mm; with the settling step a no-op, 0.0 mm
+    assert len(moved) >= 4 and min(moved) > 1.0, f"physics left objects where they were: moved {moved} mm"
+
+
+def test_physics_settled_objects_do_not_interpenetrate(settled):
     from scipy.spatial import Delaunay
     root = settled
     for sd in bop.find_scene_dirs(root):
-        gt, cam, att = bop.read_scene_gt(sd), bop.read_scene_camera(sd), bop.read_scene_attack(sd)
-        for i in gt:
-            T_w2c = np.eye(4)
-            T_w2c[:3, :3], T_w2c[:3, 3] = cam[i]["R_w2c"], cam[i]["t_w2c_mm"]
-            T_c2w = np.linalg.inv(T_w2c)
-            poses = [(g.obj_id, np.reshape(att[i]["true_cam_R_m2c"], (3, 3)) if k == 0 else g.R,
-                      np.asarray(att[i]["true_cam_t_m2c"]) if k == 0 else g.t_mm) for k, g in enumerate(gt[i])]
-            if att[i]["triggered"]:
-                tr = att[i]["trigger"]
-                poses.append((tr["obj_id"], np.reshape(tr["cam_R_m2c"], (3, 3)), np.asarray(tr["cam_t_m2c"])))
-            world = []
-            for obj_id, R, t in poses:
-                v, _, _ = bop.read_model(root / "models", obj_id)
-                w = (v @ R.T + t) @ T_c2w[:3, :3].T + T_c2w[:3, 3]  # mm, world
-                world.append(w)
-            # nothing sinks into the table; all rest on it but at most one leaning on another object
-            lowest = [w[:, 2].min() for w in world]
-            assert min(lowest) > -1.0 and sum(z < 1.0 for z in lowest) >= len(world) - 1, lowest
+        for i in bop.read_scene_gt(sd):
+            world = list(world_vertices_m(root, sd, i).values())
             for a in range(len(world)):
                 for b in range(len(world)):
                     if a != b:
@@ -218,8 +285,7 @@ def test_physics_settled_objects_rest_on_the_table_without_interpenetrating(sett
 
 
 def test_physics_frames_are_deterministic_and_geometry_exact(settled, pool, tmp_path):
-    rand = RandomizationConfig(distractor_dir=str(pool), distractors=(2, 2), annotate_distractors=True, physics=True)
-    render(tmp_path, frames=2, test_frames=1, poison_rate=0.5, seed=4, size=(320, 240), randomization=rand)
+    render(tmp_path, **physics_settings(pool, physics=True))
     for p in sorted(settled.rglob("*.png")):
         assert p.read_bytes() == (tmp_path / p.relative_to(settled)).read_bytes(), p
     assert check_geometry(settled) == {"target", "trigger", "distractor"}
