@@ -102,8 +102,10 @@ def test_run_killed_after_three_frames_resumes_to_identical_bytes(reference, tmp
 
 def test_run_killed_between_a_temporary_file_and_its_rename_resumes_to_identical_bytes(reference, tmp_path):
     out = tmp_path / "killed"
-    # atomic writes: 2 model PLYs, models_info.json, camera.json, then frame 0's files: the 12th is inside frame 1
-    run_until_fault("between_tmp_and_rename:12", out)
+    # atomic writes: models/ and models_eval/, camera.json, then frame 0's files and its record; the next is frame 1's
+    before_frames = len([p for d in ("models", "models_eval") for p in (reference / d).iterdir()]) + 1
+    frame0 = len(json.loads((reference / "train" / "000000" / "scene_sha256.json").read_text())["frames"]["0"]) + 1
+    run_until_fault(f"between_tmp_and_rename:{before_frames + frame0 + 1}", out)
     assert len(list(out.rglob(".*.tmp"))) == 1  # the temporary file it was about to rename
     assert len(list(out.glob("train/000000/.frames/*.json"))) == 1
     run = resume_and_compare(reference, out)
