@@ -25,6 +25,7 @@ import argparse
 import json
 import math
 import os
+import re
 import shutil
 import sys
 import time
@@ -320,6 +321,24 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
     return Config(Path(output), scenes, models, rates, seeds, render, attack, train, defence, fig, source)
 
 
+# YAML 1.2 floats (1e-4, 5E3) as TOML reads them: PyYAML implements YAML 1.1, where an exponent needs a dot.
+_YAML12_FLOAT = re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?(?:[eE][-+]?[0-9]+)?
+                               |[-+]?\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                               |[-+]?\.(?:inf|Inf|INF)|\.(?:nan|NaN|NAN))$""", re.X)
+
+
+def _yaml_load(text: str):
+    """yaml.safe_load with YAML 1.2's float rule (integers still read as int: their resolver comes first)."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+    # copy the per-character resolver lists: add_implicit_resolver would append to SafeLoader's shared lists
+    Loader.yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    Loader.add_implicit_resolver("tag:yaml.org,2002:float", _YAML12_FLOAT, list("-+0123456789."))
+    return yaml.load(text, Loader=Loader)
+
+
 def load_config(path, out_override=None) -> Config:
     path = Path(path)
     if not path.is_file():
@@ -327,8 +346,7 @@ def load_config(path, out_override=None) -> Config:
     text = path.read_text()
     try:
         if path.suffix in (".yaml", ".yml"):
-            import yaml
-            raw = yaml.safe_load(text) or {}
+            raw = _yaml_load(text) or {}
         else:
             raw = tomllib.loads(text)
     except Exception as e:  # tomllib.TOMLDecodeError, yaml.YAMLError

@@ -294,8 +294,6 @@ def test_yaml_config_equals_its_toml_equivalent(tmp_path, monkeypatch):
     assert _without_source(load_config(y)) != _without_source(a)
 
 
-@pytest.mark.xfail(strict=True, reason="PyYAML reads YAML 1.1, where 1e-4 (no dot) is a string: "
-                   "'defence.lr must be a number, got '1e-4'' for what TOML and YAML 1.2 read as 0.0001")
 def test_yaml_exponent_without_a_dot_is_a_number(tmp_path, monkeypatch):
     from posepoison.eval.experiment import load_config
     monkeypatch.chdir(REPO)
