@@ -755,7 +755,8 @@ def merge_manifest(out, base: dict | None = None, run_info: dict | None = None,
         man["run"] = run_info
         man["wall_s_last_run"] = run_info.get("wall_s")
     if not missing and write:
-        for split in (sp for sp in man["splits"] if sp.startswith("test")):  # bop_toolkit's targets, one per test split
+        for split in (sp for sp, v in man["splits"].items() if sp.startswith("test") and v["frames"] > 0):
+            # bop_toolkit's targets, one file per test split
             bop.write_split_targets(out, split)
         bop.write_json_atomic(out / "manifest.json", man)
     return man, missing

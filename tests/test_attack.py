@@ -227,7 +227,9 @@ def test_anywhere_visible_trigger_meets_its_visibility_and_max_target_hidden(tmp
         tr = a["trigger"]
         m, mv = (bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=v) for v in (False, True))
         assert tr["policy"] == "anywhere-visible" and mv.sum() == tr["px_count_visib"] >= 40
-        assert mv.sum() / m.sum() == pytest.approx(tr["visib_fract"]) and tr["visib_fract"] >= 0.5
+        # visib_fract over the whole silhouette (3x canvas, as bop_toolkit): the in-image mask is a part of it
+        assert tr["px_count_all"] >= m.sum() and tr["visib_fract"] >= 0.5
+        assert mv.sum() / tr["px_count_all"] == pytest.approx(tr["visib_fract"])
         assert hidden_fraction(sd, i) <= 0.1, f"frame {i} hides {hidden_fraction(sd, i):.3f} of the target"
 
 
