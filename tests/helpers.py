@@ -21,6 +21,20 @@ def render(out, scene=DEFAULT_SCENE, **kw):
     return run(Job(RenderSettings(scene=str(scene), out=str(out), **kw)), progress=False)
 
 
+def render_within(timeout_s: float, out, scene=DEFAULT_SCENE, **kw) -> None:
+    """render() in a spawned child process, killed and the test failed after timeout_s: for tests that guard
+    against a hang, so a regression fails in minutes instead of stalling the suite."""
+    import multiprocessing as mp
+    p = mp.get_context("spawn").Process(target=render, args=(out, scene), kwargs=kw)
+    p.start()
+    p.join(timeout_s)
+    if p.is_alive():
+        p.kill()
+        p.join()
+        raise AssertionError(f"rendering {out} did not finish within {timeout_s} s: a hang")
+    assert p.exitcode == 0, f"rendering {out} failed in its child process (exit code {p.exitcode})"
+
+
 def point_triangle_distance(p, a, b, c):
     """Exact distances (N,) from points p (N,3) to triangles (N,3) a, b, c (Ericson's closest-point regions)."""
     ab, ac, ap = b - a, c - a, p - a

@@ -181,7 +181,8 @@ def test_resume_after_interruption_equals_uninterrupted(small, tmp_path):
     man = json.loads((out / "manifest.json").read_text())
     man["complete"] = False
     (out / "manifest.json").write_text(json.dumps(man))
-    render(out, frames=3, test_frames=1, poison_rate=1 / 3, seed=7)
+    from helpers import render_within
+    render_within(300, out, frames=3, test_frames=1, poison_rate=1 / 3, seed=7)  # a resume that hangs fails
     assert files_bytes(out) == files_bytes(small)
 
 
@@ -296,6 +297,7 @@ def test_scalar_fallback_variant_renders_exact_geometry(tmp_path):
 def test_one_thread_loads_textured_scenes(tmp_path):
     """Regression: loading bitmaps/envmaps with a one-thread pool hung inside Mitsuba."""
     from posepoison.render.randomize import RandomizationConfig
-    render(tmp_path, frames=1, test_frames=0, spp=1, size=(64, 48), threads=1,
-           randomization=RandomizationConfig(textures=True, envmap="sky"))
+    from helpers import render_within
+    render_within(180, tmp_path, frames=1, test_frames=0, spp=1, size=(64, 48), threads=1,
+                  randomization=RandomizationConfig(textures=True, envmap="sky"))
     assert (tmp_path / "train" / "000000" / "scene_gt.json").exists()
