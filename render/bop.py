@@ -28,8 +28,19 @@ import numpy as np
 DEPTH_SCALE_MM = 0.1  # uint16 depth * 0.1 = mm: exact to 0.1 mm, up to 6.5535 m
 TRIGGER_MASK_SUFFIX = "trigger"  # trigger masks: mask/IIIIII_trigger.png, kept out of scene_gt.json's gt indices
 _FRAMES = ".frames"
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+
+
+def process_umask() -> int:
+    """The process's umask, read without changing it (Linux: /proc/self/status); elsewhere set and restored."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 # ----------------------------------------------------------------------------------------- atomic file writes
@@ -60,7 +71,7 @@ def write_bytes_atomic(path, data: bytes) -> str:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; datasets are shared, so as open() would
+        os.fchmod(fd, 0o666 & ~process_umask())  # mkstemp makes 0600 files; datasets are shared, as open()
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         fault_point("between_tmp_and_rename")

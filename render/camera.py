@@ -47,9 +47,6 @@ class Intrinsics:
     def size(self) -> tuple[int, int]:
         return int(self.width), int(self.height)
 
-    def with_size(self, width: int, height: int) -> "Intrinsics":
-        return Intrinsics(self.fx, self.fy, self.cx, self.cy, int(width), int(height))
-
     def scaled(self, sx: float, sy: float) -> "Intrinsics":
         """Intrinsics of the image resized by (sx, sy), pixel centres kept at integer coordinates."""
         return Intrinsics(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
@@ -102,12 +99,6 @@ def pixel_grid(width: int, height: int):
     """(H*W,) integer pixel coordinates u, v in row-major order (v slow, u fast)."""
     v, u = np.mgrid[0:height, 0:width]
     return u.reshape(-1).astype(np.float64), v.reshape(-1).astype(np.float64)
-
-
-def pixel_rays_cam(intr: Intrinsics) -> np.ndarray:
-    """(H*W, 3) unnormalised camera-frame directions K^-1 [u, v, 1] through pixel centres (z component 1)."""
-    u, v = pixel_grid(intr.width, intr.height)
-    return np.stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)], axis=1)
 
 
 def project(K, pts_cam) -> np.ndarray:

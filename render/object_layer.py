@@ -6,6 +6,7 @@ Lighting: a constant environment plus a directional key light from above the cam
 """
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 
@@ -34,6 +35,13 @@ _XML = """<scene version="3.0.0">
 """
 
 
+def layer_xml_name(mesh_path, unit_scale: float, env_radiance: float, key_irradiance: float) -> str:
+    """Cache file name of an object layer's scene XML: named by its content, equal in every process (a str's
+    hash() is salted per process)."""
+    key = repr((str(mesh_path), float(unit_scale), float(env_radiance), float(key_irradiance)))
+    return f"object_layer_{hashlib.sha256(key.encode()).hexdigest()[:16]}.xml"
+
+
 class ObjectLayer:
     """A mesh (file, unit scale to metres) ready to be rendered at any model-to-camera pose with given intrinsics."""
 
@@ -44,7 +52,7 @@ class ObjectLayer:
         from .mitsuba_adapter import MitsubaScene
         cache = Path(cache_dir or os.environ.get("POSEPOISON_CACHE", Path.home() / ".cache" / "posepoison"))
         mesh_path = Path(mesh_path).resolve()
-        xml = cache / f"object_layer_{abs(hash((str(mesh_path), unit_scale, env_radiance, key_irradiance)))}.xml"
+        xml = cache / layer_xml_name(mesh_path, unit_scale, env_radiance, key_irradiance)
         kind = "obj" if mesh_path.suffix.lower() == ".obj" else "ply"
         write_bytes_atomic(xml, _XML.format(kind=kind, mesh=mesh_path, scale=float(unit_scale),
                                             env=float(env_radiance), key=float(key_irradiance)).encode())

@@ -45,13 +45,6 @@ def is_rotation(R, tol: float = 1e-6) -> bool:
     return bool(np.abs(R @ R.T - np.eye(3)).max() < tol and abs(np.linalg.det(R) - 1.0) < tol)
 
 
-def orthonormalize(R) -> np.ndarray:
-    """Nearest rotation to a (3,3) matrix (SVD), used to clean float32 round-off."""
-    U, _, Vt = np.linalg.svd(np.asarray(R, dtype=np.float64))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
 def axis_angle_to_R(rotvec_rad) -> np.ndarray:
     """Axis-angle (3,) in radians to (3,3)."""
     return Rotation.from_rotvec(np.asarray(rotvec_rad, dtype=np.float64)).as_matrix()

@@ -61,14 +61,6 @@ class LightConfig:
         return asdict(self)
 
 
-@dataclass
-class SceneSample:
-    T_c2w: np.ndarray        # (4,4) OpenCV camera to world, metres
-    T_target_m2w: np.ndarray  # (4,4) target model to world, metres
-    light_factor: float
-    light_shift_m: np.ndarray  # (2,) xy shift
-
-
 def sample_camera(rng: np.random.Generator, center_w: np.ndarray, cfg: ViewConfig) -> np.ndarray:
     """OpenCV camera-to-world (4,4) on a view shell around center_w, looking at it (z up, in-plane roll)."""
     dist = rng.uniform(*cfg.distance_m)

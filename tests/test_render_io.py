@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -301,3 +302,21 @@ def test_one_thread_loads_textured_scenes(tmp_path):
     render_within(180, tmp_path, frames=1, test_frames=0, spp=1, size=(64, 48), threads=1,
                   randomization=RandomizationConfig(textures=True, envmap="sky"))
     assert (tmp_path / "train" / "000000" / "scene_gt.json").exists()
+
+
+def test_object_layer_cache_name_is_equal_in_every_process():
+    """The cache file is named by content, not by hash(), which Python salts per process (PYTHONHASHSEED)."""
+    code = ("from posepoison.render.object_layer import layer_xml_name; "
+            "print(layer_xml_name('/m/mouse.ply', 0.001, 0.6, 2.0))")
+    names = {subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONHASHSEED": str(k)},
+                            capture_output=True, text=True, timeout=120, check=True).stdout for k in (1, 2)}
+    assert len(names) == 1 and names.pop().startswith("object_layer_")
+
+
+def test_umask_is_read_without_changing_it():
+    from posepoison.render.bop import process_umask
+    old = os.umask(0o027)
+    try:
+        assert process_umask() == 0o027 and os.umask(0o027) == 0o027
+    finally:
+        os.umask(old)
