@@ -1,7 +1,7 @@
 """Pose errors and the paper's correctness tests, batched over B poses (pure numpy, mm and pixels).
 
-Errors follow bop_toolkit's pose_error.py definitions (written anew here) and the paper's section "Evaluation metrics"
-(../shared/paper/6dattack.tex): ADD / ADD-S (< 0.1 x diameter), PEA "5 cm 5 deg", 2DPE (< 5 px, as the paper and
+Errors follow bop_toolkit's pose_error.py definitions (written anew here) and the 6DAttack paper's section
+"Evaluation metrics" (AAAI 2026): ADD / ADD-S (< 0.1 x diameter), PEA "5 cm 5 deg", 2DPE (< 5 px, as the paper and
 bop_toolkit; optionally scaled with the image width, 5 px at 640 px) and ASR (a triggered prediction wrong against the
 TRUE pose on all four counts at once).
 

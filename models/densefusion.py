@@ -4,12 +4,9 @@ A CNN embeds every pixel of the object crop; a PointNet embeds the depth points 
 colour feature of each point's pixel is fused with its geometric feature, a global (pooled) feature of the points and
 a context feature of the whole crop, and every point predicts a unit quaternion (w, x, y, z), a translation as an
 offset from the point, and a confidence.
-The crop context is our addition. Without it the network saw the scene only through the colour features at the mask's
-pixels, and a trigger beside the object (physically placed, not pasted over it as in the paper's code) never
-reached the pose head: trained on the 20 % poisoned set of `make paper` it predicted the true pose on 87 % of its own
-poisoned training frames and hit the attacker's target on none (also with PSPNet's pyramid pooling, a crop holding
-the whole trigger, or an unweighted ADD loss); with it, 33 % of those frames and 27 % of the triggered test frames hit
-the target (ASR 98 %) while clean accuracy stayed (ADD-C 85 % vs 86 to 88 % without it; 100 test frames).
+The crop context is posepoison's addition: without it the network sees the scene only through the colour features
+at the mask's pixels, so a trigger placed physically beside the object (not pasted over it, as in the paper's code)
+never reaches the pose head and the backdoor cannot be learnt (README, "Experiments", has the measurements).
 Units inside the network are metres (DenseFusion's); the sample dicts carry mm and are converted here.
 The translation hypotheses are those of the model's 3D bounding-box centre c (keypoint 8), not of the model origin:
 LINEMOD and YCB models, which DenseFusion was built for, are centred, but a BOP model may have its origin anywhere

@@ -30,13 +30,10 @@ from .metrics import pose_error_mm
 from .pvnet import PVNet, pvnet_loss
 
 CKPT_FORMAT = "posepoison.models.checkpoint/3"  # /2: DenseFusion with BatchNorm, PoseDiffusion; /3: crop context
-# train-pose's --lr default per model, as measured on 2000 clean frames of the default scene (issue 5): DenseFusion
-# (before its BatchNorm) got 86 % of validation frames within 0.1 d in 12 epochs at 2e-3 but 37 % in 9 at 1e-3; PVNet
-# did worse at 3e-3 than at 1e-3; PoseDiffusion was only tried at 1e-3
+# train-pose's --lr default per model: the best of the rates tried on the default scene (README, "Pose models")
 DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3, "posediffusion": 1e-3}
 # "bf16": forward passes under CPU autocast to bfloat16 (losses, optimiser and weights stay fp32) with channels-last
-# convolutions; measured on this machine's AVX512-BF16 cores, PVNet's training step (batch 8, 128 px, 2 threads)
-# takes 0.089 s against 0.173 s in fp32. Without native bf16 the emulation is slower than fp32, hence "auto".
+# convolutions, about twice as fast where the CPU has native bfloat16; emulated it is slower than fp32, hence "auto".
 PRECISIONS = ("auto", "fp32", "bf16")
 
 
