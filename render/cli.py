@@ -49,6 +49,10 @@ def _floats3(text: str, what: str) -> tuple:
     return v
 
 
+def _span(lo_hi: tuple) -> str:
+    return f"{lo_hi[0]:g}:{lo_hi[1]:g}"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = SignedValueParser(
         prog="render-poison",
@@ -98,6 +102,22 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--splits", default=None, help="comma-separated subset of train,test_clean,test_triggered")
     r.add_argument("--no-contact-sheet", action="store_true", help="skip contact_sheet.png")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    from posepoison.render.sampling import PlacementConfig, ViewConfig
+    view, place = ViewConfig(), PlacementConfig()
+    v = p.add_argument_group("views and poses")
+    v.add_argument("--view-distance-m", default=_span(view.distance_m), metavar="A:B",
+                   help="camera distance to the target (m)")
+    v.add_argument("--view-elevation-deg", default=_span(view.elevation_deg), metavar="A:B",
+                   help="camera elevation above the table (deg; 90 looks straight down)")
+    v.add_argument("--view-inplane-deg", default=_span(view.inplane_deg), metavar="A:B",
+                   help="camera roll about its optical axis (deg)")
+    v.add_argument("--view-lookat-jitter-m", type=float, default=view.lookat_jitter_m,
+                   help="shift of the point looked at (m): spreads the target over the image")
+    v.add_argument("--upright-fraction", type=float, default=place.upright_fraction,
+                   help="share of frames with the target standing on its base (random yaw), the rest in a stable "
+                        "resting pose (0 to 1; needs a table)")
+    v.add_argument("--up-model", default=",".join(f"{x:g}" for x in place.up_model), metavar="x,y,z",
+                   help="the model axis that points up when the target stands (LINEMOD models: 0,0,-1)")
     d = p.add_argument_group("domain randomisation and sensor realism (all off by default; recorded per frame in "
                              "scene_scenery.json and in the manifest)")
     d.add_argument("--textures", action="store_true",
@@ -164,7 +184,7 @@ def settings_from_args(a):
     from posepoison.render.camera import parse_K_arg, parse_size_arg
     from posepoison.render.pipeline import RenderSettings
     from posepoison.render.randomize import RandomizationConfig
-    from posepoison.render.sampling import PlacementConfig
+    from posepoison.render.sampling import PlacementConfig, ViewConfig
     from posepoison.render.scene_spec import load_scene_spec, parse_define
     from posepoison.render.sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 
@@ -182,7 +202,12 @@ def settings_from_args(a):
         trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
                                        max_target_hidden=a.max_target_hidden, table_max_gap_m=a.table_max_gap_mm / 1000.0,
                                        table_side=a.table_side),
-        placement=PlacementConfig(min_visib_fract=a.min_visib), frames_per_shard=a.frames_per_shard,
+        view=ViewConfig(distance_m=_range(a.view_distance_m, "--view-distance-m", float),
+                        elevation_deg=_range(a.view_elevation_deg, "--view-elevation-deg", float),
+                        inplane_deg=_range(a.view_inplane_deg, "--view-inplane-deg", float),
+                        lookat_jitter_m=a.view_lookat_jitter_m),
+        placement=PlacementConfig(min_visib_fract=a.min_visib, upright_fraction=a.upright_fraction,
+                                  up_model=_floats3(a.up_model, "--up-model")), frames_per_shard=a.frames_per_shard,
         sampler=a.sampler, threads=a.threads, write_exr=a.exr,
         splits=tuple(x.strip() for x in a.splits.split(",")) if a.splits else None,
         randomization=RandomizationConfig(

@@ -19,7 +19,7 @@ from .camera import Intrinsics, project
 from .meshes import ModelMesh, hull_vertices, stable_rotations
 from .pose import invert_T, split_T, transform_points
 from .sampling import (LightConfig, PlacementConfig, ViewConfig, frame_rng, render_seed, sample_camera,
-                       sample_free_pose, sample_lights, sample_resting_pose)
+                       sample_free_pose, sample_lights, sample_target_on_table)
 from .units import m_to_mm
 
 if TYPE_CHECKING:
@@ -117,8 +117,10 @@ class FrameRenderer:
         tm = self.meshes["target"]
         if self.spec.has_table:
             R, p = self.stable["target"]
-            return sample_resting_pose(rng, R, p, tm.vertices_m, self.table_center_xy, self.cfg.place.table_radius_m,
-                                       self.table_z)
+            return sample_target_on_table(rng, R, p, tm.vertices_m, self.table_center_xy, self.table_z, self.cfg.place)
+        if self.cfg.place.upright_fraction > 0:
+            raise PlacementError("--upright-fraction stands the target on a table: the scene needs a shape with "
+                                 "id=\"table\", or leave --upright-fraction at 0")
         t = self.spec.target
         return sample_free_pose(rng, t.R_xml, t.t_xml_m, self.cfg.place.free_jitter_m)
 

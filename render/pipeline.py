@@ -73,6 +73,9 @@ class RenderSettings:
         for k in ("out", "threads"):
             d.pop(k)
         d["scene"] = str(Path(self.scene).resolve())
+        if self.placement.upright_fraction == 0:  # off: the fingerprint of datasets made without the option
+            for k in ("upright_fraction", "up_model"):
+                d["placement"].pop(k)
         return d
 
 
@@ -86,6 +89,8 @@ def validate_settings(s: RenderSettings) -> None:
     if s.frames_per_shard <= 0:
         raise ValueError(f"--frames-per-shard must be positive, got {s.frames_per_shard}")
     s.randomization.validate()
+    s.view.validate()
+    s.placement.validate()
     validate_rate(s.poison_rate)
     if s.sampler not in ("multijitter", "stratified", "independent", "ldsampler", "orthogonal"):
         raise ValueError(f"unknown sampler {s.sampler!r}")

@@ -35,6 +35,16 @@ class ViewConfig:
     inplane_deg: tuple = (-15.0, 15.0)
     lookat_jitter_m: float = 0.03
 
+    def validate(self) -> None:
+        for name, (lo, hi) in (("distance-m", self.distance_m), ("elevation-deg", self.elevation_deg),
+                               ("inplane-deg", self.inplane_deg)):
+            if lo > hi:
+                raise ValueError(f"--view-{name} expects A:B with A <= B, got {lo}:{hi}")
+        if self.distance_m[0] <= 0:
+            raise ValueError(f"--view-distance-m must be positive, got {self.distance_m[0]}")
+        if not (-90 <= self.elevation_deg[0] and self.elevation_deg[1] <= 90):
+            raise ValueError(f"--view-elevation-deg must lie within -90:90, got {self.elevation_deg}")
+
     def to_dict(self):
         return asdict(self)
 
@@ -47,6 +57,14 @@ class PlacementConfig:
     min_visib_fract: float = 0.6      # resample frames where less of the target is visible
     min_px: int = 400                 # ... or fewer pixels
     max_tries: int = 50
+    upright_fraction: float = 0.0     # on a table: share of frames with the target standing on its base, random yaw
+    up_model: tuple = (0.0, 0.0, -1.0)  # the model axis that points up when it stands (LINEMOD: +z into the table)
+
+    def validate(self) -> None:
+        if not 0.0 <= self.upright_fraction <= 1.0:
+            raise ValueError(f"--upright-fraction must be within 0 to 1, got {self.upright_fraction}")
+        if len(self.up_model) != 3 or not np.any(self.up_model):
+            raise ValueError(f"the model's up axis must be a non-zero x,y,z vector, got {self.up_model}")
 
     def to_dict(self):
         return asdict(self)
@@ -94,6 +112,29 @@ def sample_resting_pose(rng, stable_R: np.ndarray, stable_p: np.ndarray, vertice
     phi = rng.uniform(0, 2 * np.pi)
     xy = np.asarray(center_xy, dtype=np.float64) + r * np.array([np.cos(phi), np.sin(phi)])
     return rest_on_plane(rot_z(yaw) @ stable_R[k], vertices_m, xy, z_plane)
+
+
+def rotation_taking(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3,3) rotation turning direction a onto direction b (the shortest turn; 180 deg about x or y when opposite)."""
+    a, b = (np.asarray(v, dtype=np.float64) / np.linalg.norm(v) for v in (a, b))
+    v, c = np.cross(a, b), float(a @ b)
+    if c < -1.0 + 1e-9:
+        axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        axis /= np.linalg.norm(axis)
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx / (1.0 + c)
+
+
+def sample_target_on_table(rng, stable_R: np.ndarray, stable_p: np.ndarray, vertices_m: np.ndarray,
+                           center_xy: np.ndarray, z_plane: float, cfg: PlacementConfig) -> np.ndarray:
+    """The target on the table: upright on its base (model axis cfg.up_model along world z) with probability
+    cfg.upright_fraction, else a stable resting pose; random yaw and spot. With upright_fraction 0 it draws exactly
+    what sample_resting_pose draws (the same frames as without the option)."""
+    if cfg.upright_fraction <= 0.0 or rng.uniform() >= cfg.upright_fraction:
+        return sample_resting_pose(rng, stable_R, stable_p, vertices_m, center_xy, cfg.table_radius_m, z_plane)
+    upright = rotation_taking(cfg.up_model, (0.0, 0.0, 1.0))
+    return sample_resting_pose(rng, upright[None], np.ones(1), vertices_m, center_xy, cfg.table_radius_m, z_plane)
 
 
 def sample_free_pose(rng, R_xml: np.ndarray, t_xml_m: np.ndarray, jitter_m: float) -> np.ndarray:
