@@ -111,12 +111,28 @@ class Frame:
         return self.rgb.nbytes + self.depth_mm.nbytes + (0 if self.mask is None else self.mask.nbytes)
 
 
+SENSOR_DEPTH_FOLDER = "depth_noisy"   # render-poison --depth-noise: Kinect-like depth beside the exact depth/
+
+
+def read_frame_depth_mm(ref: FrameRef, shape_hw: tuple) -> np.ndarray:
+    """(H,W) float32 depth in mm, 0 = no reading: the sensor-like depth_noisy/ where the frame has one (models that
+    take depth learn the real sensor's noise and holes from it), else depth/, else zeros."""
+    noisy = ref.scene_dir / SENSOR_DEPTH_FOLDER / Path(bop.depth_name(ref.im_id)).name
+    if noisy.exists():
+        d = cv2.imread(str(noisy), cv2.IMREAD_UNCHANGED)
+        if d is None:
+            raise FileNotFoundError(f"{noisy} is unreadable; re-render the frame or delete {noisy.parent}")
+        return d.astype(np.float32) * np.float32(ref.depth_scale)
+    if (ref.scene_dir / bop.depth_name(ref.im_id)).exists():
+        return bop.read_depth_mm(ref.scene_dir, ref.im_id, ref.depth_scale).astype(np.float32)
+    return np.zeros(shape_hw, np.float32)
+
+
 def load_frame(ref: FrameRef, need_mask: bool = True) -> Frame:
-    """Decode rgb, depth and the target's visible mask (mask_visib/IIIIII_000000.png, else mask/)."""
+    """Decode rgb, depth (read_frame_depth_mm) and the target's visible mask (mask_visib/IIIIII_000000.png, else
+    mask/)."""
     rgb = bop.read_rgb(ref.scene_dir, ref.im_id)
-    depth_p = ref.scene_dir / bop.depth_name(ref.im_id)
-    depth = (bop.read_depth_mm(ref.scene_dir, ref.im_id, ref.depth_scale).astype(np.float32) if depth_p.exists()
-             else np.zeros(rgb.shape[:2], np.float32))
+    depth = read_frame_depth_mm(ref, rgb.shape[:2])
     mask = None
     for visib in (True, False):
         if (ref.scene_dir / bop.mask_name(ref.im_id, 0, visib)).exists():
