@@ -49,6 +49,13 @@ def _floats3(text: str, what: str) -> tuple:
     return v
 
 
+def _float(text, what: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"{what} expects a number, got {text!r}") from None
+
+
 def _span(lo_hi: tuple) -> str:
     return f"{lo_hi[0]:g}:{lo_hi[1]:g}"
 
@@ -104,20 +111,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress output")
     from posepoison.render.sampling import PlacementConfig, ViewConfig
     view, place = ViewConfig(), PlacementConfig()
-    v = p.add_argument_group("views and poses")
-    v.add_argument("--view-distance-m", default=_span(view.distance_m), metavar="A:B",
-                   help="camera distance to the target (m)")
-    v.add_argument("--view-elevation-deg", default=_span(view.elevation_deg), metavar="A:B",
-                   help="camera elevation above the table (deg; 90 looks straight down)")
-    v.add_argument("--view-inplane-deg", default=_span(view.inplane_deg), metavar="A:B",
-                   help="camera roll about its optical axis (deg)")
-    v.add_argument("--view-lookat-jitter-m", type=float, default=view.lookat_jitter_m,
-                   help="shift of the point looked at (m): spreads the target over the image")
-    v.add_argument("--upright-fraction", type=float, default=place.upright_fraction,
+    v = p.add_argument_group("views and poses (each default: the scene's <default> of the flag's name with _ for -, "
+                             "e.g. view_distance_m, else the value shown)")
+    for flag, default, unit in (("--view-distance-m", view.distance_m, "camera distance to the target (m)"),
+                                ("--view-elevation-deg", view.elevation_deg,
+                                 "camera elevation above the table (deg; 90 looks straight down)"),
+                                ("--view-inplane-deg", view.inplane_deg, "camera roll about its optical axis (deg)")):
+        v.add_argument(flag, default=argparse.SUPPRESS, metavar="A:B", help=f"{unit}; else {_span(default)}")
+    v.add_argument("--view-lookat-jitter-m", type=float, default=argparse.SUPPRESS, metavar="M",
+                   help=f"shift of the point looked at (m): spreads the target over the image; else {view.lookat_jitter_m}")
+    v.add_argument("--upright-fraction", type=float, default=argparse.SUPPRESS, metavar="P",
                    help="share of frames with the target standing on its base (random yaw), the rest in a stable "
-                        "resting pose (0 to 1; needs a table)")
-    v.add_argument("--up-model", default=",".join(f"{x:g}" for x in place.up_model), metavar="x,y,z",
-                   help="the model axis that points up when the target stands (LINEMOD models: 0,0,-1)")
+                        f"resting pose (0 to 1; needs a table); else {place.upright_fraction}")
+    v.add_argument("--up-model", default=argparse.SUPPRESS, metavar="x,y,z",
+                   help="the model axis that points up when the target stands; else "
+                        f"{','.join(f'{x:g}' for x in place.up_model)} (LINEMOD models)")
     d = p.add_argument_group("domain randomisation and sensor realism (all off by default; recorded per frame in "
                              "scene_scenery.json and in the manifest)")
     d.add_argument("--textures", action="store_true",
@@ -189,10 +197,15 @@ def settings_from_args(a):
     from posepoison.render.sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 
     defines = dict(parse_define(d) for d in a.defines)
-    policy = a.trigger_policy
-    if policy is None:
-        spec = load_scene_spec(a.scene, defines)
-        policy = spec.defaults.get("trigger_policy", "table")
+    scene_defaults = load_scene_spec(a.scene, defines).defaults
+    policy = a.trigger_policy or scene_defaults.get("trigger_policy", "table")
+
+    def opt(name: str, default):
+        """The flag --NAME, else the scene's <default name=NAME>, else `default` (as text, parsed by the caller)."""
+        given = getattr(a, name, None)
+        return str(given) if given is not None else scene_defaults.get(name, default)
+
+    view, place = ViewConfig(), PlacementConfig()
     off = AttackOffset(_floats3(a.offset_t_mm, "--offset-t-mm"), _floats3(a.offset_rot_deg, "--offset-rot-deg"),
                        a.offset_rot_kind, a.offset_frame)
     return RenderSettings(
@@ -202,12 +215,16 @@ def settings_from_args(a):
         trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
                                        max_target_hidden=a.max_target_hidden, table_max_gap_m=a.table_max_gap_mm / 1000.0,
                                        table_side=a.table_side),
-        view=ViewConfig(distance_m=_range(a.view_distance_m, "--view-distance-m", float),
-                        elevation_deg=_range(a.view_elevation_deg, "--view-elevation-deg", float),
-                        inplane_deg=_range(a.view_inplane_deg, "--view-inplane-deg", float),
-                        lookat_jitter_m=a.view_lookat_jitter_m),
-        placement=PlacementConfig(min_visib_fract=a.min_visib, upright_fraction=a.upright_fraction,
-                                  up_model=_floats3(a.up_model, "--up-model")), frames_per_shard=a.frames_per_shard,
+        view=ViewConfig(distance_m=_range(opt("view_distance_m", _span(view.distance_m)), "--view-distance-m", float),
+                        elevation_deg=_range(opt("view_elevation_deg", _span(view.elevation_deg)),
+                                             "--view-elevation-deg", float),
+                        inplane_deg=_range(opt("view_inplane_deg", _span(view.inplane_deg)), "--view-inplane-deg", float),
+                        lookat_jitter_m=_float(opt("view_lookat_jitter_m", view.lookat_jitter_m), "--view-lookat-jitter-m")),
+        placement=PlacementConfig(min_visib_fract=a.min_visib,
+                                  upright_fraction=_float(opt("upright_fraction", place.upright_fraction),
+                                                          "--upright-fraction"),
+                                  up_model=_floats3(opt("up_model", ",".join(map(str, place.up_model))), "--up-model")),
+        frames_per_shard=a.frames_per_shard,
         sampler=a.sampler, threads=a.threads, write_exr=a.exr,
         splits=tuple(x.strip() for x in a.splits.split(",")) if a.splits else None,
         randomization=RandomizationConfig(

@@ -184,3 +184,17 @@ def test_linemod_cat_stands_on_its_base_model_z_into_the_table():
         st = pose_stats.frame_stats(g.R, g.t_mm, c["K"], pose_stats.LINEMOD_UP_MODEL)
         assert np.degrees(np.arccos(n @ (g.R @ [0, 0, -1.0]))) < 10.0
         assert st["elevation_deg"] > 5.0 and 600.0 < st["distance_mm"] < 1200.0
+
+
+def test_the_real_transfer_scene_sets_the_measured_views_and_flags_override_it():
+    from posepoison.render.cli import build_parser, settings_from_args
+    from helpers import REPO
+
+    def settings(*extra):
+        return settings_from_args(build_parser().parse_args([str(REPO / "scenes" / "lm_cat_real.xml"), *extra]))
+    s = settings()
+    assert (s.view.distance_m, s.view.elevation_deg, s.view.inplane_deg) == ((0.65, 1.1), (10.0, 85.0), (-40.0, 40.0))
+    assert (s.view.lookat_jitter_m, s.placement.upright_fraction, s.placement.up_model) == (0.1, 0.8, (0, 0, -1))
+    assert settings("--upright-fraction", "0.25", "--view-inplane-deg", "-5:5").placement.upright_fraction == 0.25
+    assert settings("--view-inplane-deg", "-5:5").view.inplane_deg == (-5.0, 5.0)
+    assert settings("-D", "upright_fraction=0").placement.upright_fraction == 0.0
