@@ -173,14 +173,17 @@ def stable_rotations(vertices_m: np.ndarray, faces: np.ndarray, min_prob: float 
     return Rs, p
 
 
+def obj_mtl_files(obj_path) -> list[Path]:
+    """The MTL files an OBJ names (`mtllib` lines, relative to the OBJ), in order; they may not exist."""
+    obj_path = Path(obj_path)
+    return [obj_path.parent / line.split(None, 1)[1].strip()
+            for line in obj_path.read_text(errors="replace").splitlines()
+            if line.startswith("mtllib") and len(line.split(None, 1)) == 2]
+
+
 def read_mtl_texture(obj_path) -> tuple[Path | None, tuple[float, float, float] | None]:
     """The first map_Kd image and Kd colour of an OBJ's MTL file (either may be None)."""
-    obj_path = Path(obj_path)
-    mtl = None
-    for line in obj_path.read_text(errors="replace").splitlines():
-        if line.startswith("mtllib"):
-            mtl = obj_path.parent / line.split(None, 1)[1].strip()
-            break
+    mtl = next(iter(obj_mtl_files(obj_path)), None)
     if mtl is None or not mtl.exists():
         return None, None
     tex, kd = None, None

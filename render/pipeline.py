@@ -127,9 +127,8 @@ def mesh_companions(mesh: Path) -> list[Path]:
     """Files a mesh loads besides itself: an OBJ's MTL files and their images, a glTF's buffers and images."""
     out = []
     if mesh.suffix.lower() == ".obj":
-        for line in mesh.read_text(errors="replace").splitlines():
-            if line.startswith("mtllib"):
-                out += [mesh.parent / n for n in line.split()[1:]]
+        from .meshes import obj_mtl_files
+        out += obj_mtl_files(mesh)
         for mtl in [m for m in out if m.is_file()]:
             for line in mtl.read_text(errors="replace").splitlines():
                 parts = line.split()
