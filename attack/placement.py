@@ -32,7 +32,7 @@ class PlacementPolicy:
             raise ValueError(f"unknown trigger placement policy {self.policy!r}; choose one of {', '.join(POLICIES)}")
         if self.table_side not in TABLE_SIDES:
             raise ValueError(f"--table-side must be one of {', '.join(TABLE_SIDES)}, got {self.table_side!r}")
-        if self.table_max_gap_m < 0:
+        if not (np.isfinite(self.table_max_gap_m) and self.table_max_gap_m >= 0):
             raise ValueError(f"--table-max-gap-mm must be >= 0, got {self.table_max_gap_m * 1000:g}")
         for name in ("min_trigger_visib", "max_target_hidden"):
             v = getattr(self, name)
