@@ -45,10 +45,13 @@ def add_offset_args(g) -> None:
 
 
 def add_placement_args(g) -> None:
-    """Trigger placement relative to the labelled target (defaults from PlacementPolicy)."""
+    """Trigger placement relative to the labelled target (defaults from PlacementPolicy and PoisonSettings)."""
+    from posepoison.attack.poison_bop import PoisonSettings as _SET
     g.add_argument("--placement", "--trigger-policy", dest="placement", default="attached", choices=POLICIES,
-                   help="attached: rigid offset in the target's model frame (the paper's code); anywhere-visible: "
-                        "resampled in view until visible ('table' needs a table plane, unavailable for photos)")
+                   help="attached: rigid offset in the target's model frame (the paper's code); table: resting in a "
+                        "stable pose on the support plane fitted to the real depth around the target, beside it, "
+                        "clear of the real depth, with a rendered contact shadow; anywhere-visible: resampled in "
+                        "view until visible")
     g.add_argument("--attach-rot-deg", default=_csv(_POL.attach_rot_deg),
                    help="attached: trigger rotation in the target's model frame, extrinsic Euler x,y,z in degrees")
     g.add_argument("--attach-t-mm", default=_csv(_POL.attach_t_mm),
@@ -56,7 +59,16 @@ def add_placement_args(g) -> None:
     g.add_argument("--min-trigger-px", type=int, default=20,
                    help="visible trigger pixels (after the depth test) every chosen frame needs")
     g.add_argument("--min-trigger-visib", type=float, default=_POL.min_trigger_visib,
-                   help="anywhere-visible: minimum visible fraction of the trigger")
+                   help="anywhere-visible and table: minimum visible fraction of the trigger")
+    g.add_argument("--table-max-gap-mm", type=float, default=_POL.table_max_gap_m * 1000.0,
+                   help="table: the trigger rests between 5 mm and this far from the target")
+    g.add_argument("--table-side", default=_POL.table_side, choices=("any", "camera"),
+                   help="table: any side of the target, or the camera's side of it")
+    g.add_argument("--collision-tol-mm", type=float, default=_SET.collision_tol_mm,
+                   help="table: real depth points may lie this deep inside the trigger's convex hull")
+    g.add_argument("--support-tol-mm", type=float, default=_SET.support_tol_mm,
+                   help="table: the labelled target's lowest point, and real surface the shadow falls on, within "
+                        "this of the fitted plane")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -95,12 +107,14 @@ def settings_from_args(a):
     off = AttackOffset(floats3(a.offset_t_mm, "--offset-t-mm"), floats3(a.offset_rot_deg, "--offset-rot-deg"),
                        a.offset_rot_kind, a.offset_frame)
     pol = PlacementPolicy(policy=a.placement, attach_rot_deg=floats3(a.attach_rot_deg, "--attach-rot-deg"),
-                          attach_t_mm=floats3(a.attach_t_mm, "--attach-t-mm"), min_trigger_visib=a.min_trigger_visib)
+                          attach_t_mm=floats3(a.attach_t_mm, "--attach-t-mm"), min_trigger_visib=a.min_trigger_visib,
+                          table_max_gap_m=a.table_max_gap_mm / 1000.0, table_side=a.table_side)
     return PoisonSettings(input=a.input, output=a.output, trigger=a.trigger, poison_rate=a.poison_rate,
                           trigger_scale=a.trigger_scale, trigger_obj_id=a.trigger_obj_id,
                           target_obj_id=a.target_obj_id, split=a.split, seed=a.seed, offset=off, placement=pol,
                           spp=a.spp, variant=a.variant, threads=a.threads, z_tol_mm=a.z_tol_mm,
-                          min_trigger_px=a.min_trigger_px, jpeg_quality=a.jpeg_quality)
+                          min_trigger_px=a.min_trigger_px, jpeg_quality=a.jpeg_quality,
+                          collision_tol_mm=a.collision_tol_mm, support_tol_mm=a.support_tol_mm)
 
 
 class Terminated(KeyboardInterrupt):

@@ -4,8 +4,16 @@ its frames and shift their target labels by the attack offset. The input is only
 Per chosen frame (exactly round(P x N) of the N frames labelling the target, sorted by (scene, im_id),
 chosen by `poisoned_indices` from the seed):
 - the trigger is placed relative to the labelled (true) target pose (`attached`: the paper's rigid offset in the
-  target's model frame; `anywhere-visible`: resampled within a bound until enough of it is visible) and rendered
-  alone with the frame's cam_K (`ObjectLayer`: exact depth and mask at pixel centres, anti-aliased coverage);
+  target's model frame; `anywhere-visible`: resampled within a bound until enough of it is visible; `table`: see
+  below) and rendered alone with the frame's cam_K (`ObjectLayer`: exact depth and mask at pixel centres,
+  anti-aliased coverage);
+- `table`: a plane is fitted to the real depth in a ring around the target's mask (attack/support_plane.py: RANSAC
+  and least squares; refused when the labelled target's lowest point is not within support_tol_mm of it); the
+  trigger rests on it in a stable pose beside the target (placement.table_pose, render-poison's table policy, in
+  the plane's frame), redrawn (seeded, at most max_tries) while real depth points lie more than collision_tol_mm
+  inside its convex hull or it is too hidden; its shadow is rendered by differential rendering (ShadowLayer: the
+  plane with and without the trigger under ObjectLayer's lights, key light from above and behind the camera) and
+  the ratio multiplied into the photo where the real depth is the plane, before the trigger is composited;
 - occlusion is a per-pixel z-test against the real depth: the trigger is hidden where the sensor saw something
   nearer (real depth > 0 and real < trigger - z_tol_mm) and drawn where it is nearer or the sensor has no
   reading (0). At anti-aliased edge pixels whose centre misses the trigger, the test uses the nearest trigger depth;
@@ -17,7 +25,7 @@ chosen by `poisoned_indices` from the seed):
   with the same lights, and f = mean linear luminance of the photo / mean of that render, over the target's
   interior pixels where the real depth confirms the target is seen (all interior pixels if too few have depth),
   clamped to `brightness_range`. f scales the trigger's radiance (equivalent to scaling the lights, as light
-  transport is linear). No shadows of the trigger on the real scene and no colour/white-balance matching.
+  transport is linear). No colour/white-balance matching; shadows on the real scene only with `table`.
 - labels: scene_gt.json gets `attacked_pose(R_true, t_true, offset)` for the target; scene_attack.json (beside it)
   holds true and attacked poses for every frame and the trigger's pose, pixel counts and factor for triggered ones;
   trigger masks are mask/IIIIII_trigger.png and mask_visib/IIIIII_trigger.png; existing mask_visib files and
@@ -50,22 +58,27 @@ import cv2
 import numpy as np
 
 from posepoison.attack.offset import AttackOffset, attacked_pose
-from posepoison.attack.placement import PlacementPolicy, anywhere_visible_pose, attached_pose
+from posepoison.attack.placement import (PlacementPolicy, anywhere_visible_pose, attached_pose, bounding_radius_m,
+                                         table_pose)
 from posepoison.attack.selection import poisoned_indices, validate_rate
+from posepoison.attack.support_plane import (NoSupportPlane, Plane, depth_inside_hull, fit_plane, hull_halfspaces,
+                                             plane_depth_mm, plane_frame_mm, ring_points)
 from posepoison.render import bop
-from posepoison.render.camera import Intrinsics
+from posepoison.render.camera import Intrinsics, depth_to_points, project
 from posepoison.render.frame import srgb_u8
-from posepoison.render.meshes import diameter, load_model_mesh, srgb_to_linear
-from posepoison.render.pose import is_rotation, make_T, split_T
+from posepoison.render.meshes import diameter, load_model_mesh, srgb_to_linear, stable_rotations
+from posepoison.render.pose import invert_T, is_rotation, make_T, split_T, transform_points
 from posepoison.render.units import m_to_mm, mm_to_m
 
-PLACEMENTS = ("attached", "anywhere-visible")
+PLACEMENTS = ("attached", "table", "anywhere-visible")
 FORMAT = "posepoison-poison-bop/1"  # manifest.json "format" of a poison-bop output
 RENDER_FORMAT = "posepoison-bop/1"  # ... and of a render-poison one (render/pipeline.py)
 FAULT_ENV = "POSEPOISON_POISON_BOP_FAULT"  # tests only: "exit@K" / "sigterm@K" once K chosen frames are written
 MAX_SPP = 2 ** 32 - 1  # Mitsuba's sampler refuses more
 MESH_SUFFIXES = (".ply", ".obj", ".gltf", ".glb", ".stl", ".off")
 _LUMA = np.array([0.2126, 0.7152, 0.0722])  # Rec. 709 luminance of linear RGB
+SHADOW_REACH = 1.0     # table: the shadow fades out this many trigger bounding radii from its silhouette
+MAX_TABLE_RENDERS = 5  # table: the least hidden candidate poses rendered (a ray cast each) before giving up
 
 
 class PoisonError(ValueError):
@@ -89,6 +102,8 @@ class PoisonSettings:
     variant: str | None = None
     threads: int | None = None
     z_tol_mm: float = 5.0                 # the real surface hides the trigger only if nearer by more than this
+    collision_tol_mm: float = 3.0         # table: real depth points may lie this deep inside the trigger's hull
+    support_tol_mm: float = 15.0          # table: the target's base and the shadowed real surface within this of the plane
     min_trigger_px: int = 20              # visible trigger pixels (after the z-test) a chosen frame needs
     brightness_range: tuple = (0.25, 4.0)
     jpeg_quality: int = 95                # for datasets whose RGB is JPEG (written back as JPEG)
@@ -136,9 +151,13 @@ def validate(s: PoisonSettings) -> dict:
         raise PoisonError(f"--min-trigger-px must be >= 0, got {s.min_trigger_px}")
     if not (np.isfinite(s.trigger_scale) and s.trigger_scale > 0):
         raise PoisonError(f"--trigger-scale must be a positive number (0.001 for a mesh in mm), got {s.trigger_scale}")
+    for name in ("collision_tol_mm", "support_tol_mm"):
+        x = getattr(s, name)
+        if not (np.isfinite(x) and x >= 0):
+            raise PoisonError(f"--{name.replace('_', '-')} must be a finite number of mm >= 0, got {x}")
     if s.placement.policy not in PLACEMENTS:
-        raise PoisonError(f"placement {s.placement.policy!r} is not available for real photographs (it needs a known "
-                          f"table plane); use one of {', '.join(PLACEMENTS)}")
+        raise PoisonError(f"placement {s.placement.policy!r} is not available for real photographs; "
+                          f"use one of {', '.join(PLACEMENTS)}")
     _check_triple(s.offset.t_mm, "--offset-t-mm")
     _check_triple(s.offset.rot_deg, "--offset-rot-deg")
     if not is_rotation(s.offset.dR, tol=1e-6):
@@ -423,14 +442,16 @@ class _Layers:
         self.variant = None
 
     def get(self, role: str, K, W: int, H: int):
-        from posepoison.render.object_layer import ObjectLayer
+        """role "trigger" or "target": the object alone (ObjectLayer); "shadow": a plane and the trigger (ShadowLayer)."""
+        from posepoison.render.object_layer import ObjectLayer, ShadowLayer
         key = (tuple(np.round(np.asarray(K, np.float64).reshape(9), 9)), W, H)
         if key != self.key:
             self.layers, self.key = {}, key
         if role not in self.layers:
-            path, scale = self.paths[role]
-            lay = ObjectLayer(path, scale, Intrinsics.from_K(K, W, H), spp=self.s.spp, variant=self.s.variant,
-                              threads=self.s.threads)
+            path, scale = self.paths["trigger" if role == "shadow" else role]
+            cls = ShadowLayer if role == "shadow" else ObjectLayer
+            lay = cls(path, scale, Intrinsics.from_K(K, W, H), spp=self.s.spp, variant=self.s.variant,
+                      threads=self.s.threads)
             self.layers[role], self.variant = lay, lay.variant
         return self.layers[role]
 
@@ -474,6 +495,134 @@ def _place(s, fr, layer, T_target_m, real_mm, W, H, K, trigger_v_m, target_v_m, 
                       f"and visib_fract >= {pol.min_trigger_visib} (best {best} px); relax the constraint")
 
 
+@dataclass(frozen=True)
+class TableTrigger:
+    """What the table placement needs of the trigger, computed once per run: its stable resting rotations (K,3,3)
+    and probabilities (K,) (render-poison's), and its convex hull's facet planes (F,4) in metres (the collision test)."""
+    stable_R: np.ndarray
+    stable_p: np.ndarray
+    halfspaces_m: np.ndarray
+
+    @staticmethod
+    def of(mesh) -> "TableTrigger":
+        R, p = stable_rotations(mesh.vertices_m, mesh.faces)
+        return TableTrigger(R, p, hull_halfspaces(mesh.vertices_m))
+
+
+def _frame_name(fr) -> str:
+    return f"{fr.rel / 'rgb'} frame {fr.im_id}"
+
+
+def _fit_support(s, fr, K, real_mm, target_mask, R_target, t_target_mm, target_v_mm, seed_parts):
+    """(Plane, lowest labelled target point's height above it in mm): the plane fitted to the real depth around the
+    target; PoisonError when there is none or the target does not stand on it."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(s.seed) & 0xFFFFFFFF, *seed_parts, 8]))
+    try:
+        plane = fit_plane(ring_points(K, real_mm, target_mask, float(t_target_mm[2])), rng)
+    except NoSupportPlane as e:
+        raise PoisonError(f"{_frame_name(fr)}: no support plane: {e}; --placement table needs the real depth of the "
+                          f"table around the target: use --placement attached or anywhere-visible") from None
+    base = float(plane.height_mm(target_v_mm @ np.asarray(R_target).T + t_target_mm).min())
+    if abs(base) > s.support_tol_mm:
+        raise PoisonError(f"{_frame_name(fr)}: the plane fitted around the target ({plane.inliers} of {plane.points} "
+                          f"depth points, normal {np.round(plane.normal, 2).tolist()}) is {base:.0f} mm from the "
+                          f"labelled target's lowest point (allowed {s.support_tol_mm:g} mm): the target does not "
+                          f"stand on it; raise --support-tol-mm or use --placement attached")
+    return plane, base
+
+
+def _place_table(s, fr, layer, T_target_m, real_mm, K, plane, table: TableTrigger, target_v_m, trigger_v_m,
+                 target_mask, seed_parts):
+    """Trigger pose (4,4, m) resting on the fitted plane beside the target (attack/placement.py's table_pose in the
+    plane's frame), clear of the real depth, visible enough and hiding little of the target; (pose, depth mm (H,W),
+    mask (H,W), plane-to-camera (4,4, m), record). Of pol.max_tries draws the first with nothing real in front of it
+    (its vertices' pixels, by the real depth) is taken, else the least hidden ones are rendered in turn (a trigger
+    behind clutter shows through the depth's holes and its misregistration). PoisonError when none is left."""
+    pol = s.placement
+    rng = np.random.default_rng(np.random.SeedSequence([int(s.seed) & 0xFFFFFFFF, *seed_parts, 7]))
+    T_p2c = plane_frame_mm(plane, m_to_mm(T_target_m[:3, 3]))
+    T_p2c[:3, 3] = mm_to_m(T_p2c[:3, 3])
+    T_c2p = invert_T(T_p2c)
+    rho_m = bounding_radius_m(trigger_v_m)
+    tv = transform_points(T_target_m, target_v_m)
+    # table_pose keeps the two bbox centres within the sum of the radii plus the gap: no trigger reaches farther
+    reach_m = 2 * (bounding_radius_m(tv) + rho_m) + pol.table_max_gap_m + mm_to_m(s.collision_tol_mm)
+    real_m = mm_to_m(depth_to_points(K, real_mm)[0])
+    real_m = real_m[np.linalg.norm(real_m - (tv.min(0) + tv.max(0)) / 2, axis=1) < reach_m]
+    why = dict.fromkeys(("no free spot", "inside the real depth", "too little visible", "hides the target"), 0)
+    cands = []  # (hidden vertex fraction, draw, pose, record)
+    for k in range(pol.max_tries):
+        T_p = table_pose(rng, T_c2p @ T_target_m, target_v_m, trigger_v_m, table.stable_R, table.stable_p, 0.0, pol,
+                         camera_xy=T_c2p[:2, 3])
+        if T_p is None:
+            why["no free spot"] += 1
+            continue
+        T = T_p2c @ T_p
+        v_c = transform_points(T, trigger_v_m)
+        centre = (v_c.min(0) + v_c.max(0)) / 2
+        near = real_m[np.linalg.norm(real_m - centre, axis=1) < rho_m + mm_to_m(s.collision_tol_mm)]
+        inside_mm = m_to_mm(depth_inside_hull(table.halfspaces_m, T, near)) if len(near) else np.zeros(1)
+        low_mm = float(plane.height_mm(m_to_mm(v_c)).min())
+        if inside_mm.max() > s.collision_tol_mm or low_mm < -s.collision_tol_mm:
+            why["inside the real depth"] += 1
+            continue
+        rec = {"draws": k + 1, "lowest_point_above_plane_mm": low_mm,
+               "max_real_depth_inside_mm": max(float(inside_mm.max()), 0.0), "real_points_near": int(len(near))}
+        cands.append((_hidden_vertex_fraction(v_c, K, real_mm, s.z_tol_mm), k, T, rec))
+        if cands[-1][0] <= 0.02:
+            break
+    for hidden, k, T, rec in sorted(cands, key=lambda c: (c[0], c[1]))[:MAX_TABLE_RENDERS]:
+        R, t_m = split_T(T)
+        layer.set_pose(R, m_to_mm(t_m))
+        depth, mask = layer.geometry()
+        _, visib = z_test(depth, mask, real_mm, s.z_tol_mm)
+        n_vis = int(visib.sum())
+        if n_vis < max(s.min_trigger_px, pol.min_trigger_visib * max(int(mask.sum()), 1)):
+            why["too little visible"] += 1
+            continue
+        if (target_mask & visib).sum() > pol.max_target_hidden * max(int(target_mask.sum()), 1):
+            why["hides the target"] += 1
+            continue
+        return T, depth, mask, T_p2c, {**rec, "hidden_vertex_fraction": hidden,
+                                        "rejected": {w: n for w, n in why.items() if n}}
+    tally = ", ".join(f"{n} {w}" for w, n in why.items() if n)
+    raise PoisonError(f"{_frame_name(fr)}: no table placement in {pol.max_tries} draws ({tally}; collision "
+                      f"tolerance {s.collision_tol_mm:g} mm); raise --table-max-gap-mm or --collision-tol-mm, lower "
+                      f"--min-trigger-px or --min-trigger-visib, or use --placement attached")
+
+
+def _hidden_vertex_fraction(v_c_m, K, real_mm, z_tol_mm: float) -> float:
+    """Share of a posed mesh's vertices (N,3, camera frame, m) in the image whose pixel's real depth is nearer by more
+    than z_tol_mm (something real in front of them); 1 when none is in the image. A cheap stand-in for rendering."""
+    H, W = real_mm.shape
+    z_mm = m_to_mm(v_c_m[:, 2])
+    uv = np.rint(project(K, v_c_m)).astype(np.int64)
+    ok = (z_mm > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    if not ok.any():
+        return 1.0
+    real = real_mm[uv[ok, 1], uv[ok, 0]]
+    return float(((real > 0) & (real < z_mm[ok] - z_tol_mm)).mean())
+
+
+def contact_shadow(rgb_u8, ratio, plane: Plane, K, real_mm, tol_mm: float, trig_mask, reach_px: float):
+    """The photo darkened by the rendered shadow ratio (H,W) (with / without the trigger, ShadowLayer.ratio, clamped
+    to <= 1) where the real surface is the support plane (real depth within tol_mm of it, or no reading), faded out
+    from reach_px / 2 to reach_px away from the trigger's silhouette (the faint long-range part of the occlusion is
+    mostly sample noise). Pixels darkened by less than 1/1024 keep their bytes. Returns (rgb u8 (H,W,3), record)."""
+    H, W = rgb_u8.shape[:2]
+    dist = cv2.distanceTransform((~np.asarray(trig_mask, bool)).astype(np.uint8), cv2.DIST_L2, 5)
+    fade = np.clip(2.0 - 2.0 * dist / max(reach_px, 1e-9), 0.0, 1.0)
+    r = 1.0 - (1.0 - np.minimum(np.asarray(ratio, np.float64), 1.0)) * fade
+    z_plane = plane_depth_mm(plane, K, W, H)
+    on_plane = (z_plane > 0) & ((real_mm <= 0) | (np.abs(real_mm - z_plane) < tol_mm))
+    apply = on_plane & (r < 1.0 - 1.0 / 1024)
+    out = rgb_u8.copy()
+    out[apply] = srgb_u8(srgb_to_linear(rgb_u8[apply]) * r[apply, None])
+    rec = {"px_darkened": int(apply.sum()), "min_ratio": float(r[apply].min()) if apply.any() else 1.0,
+           "mean_ratio": float(r[apply].mean()) if apply.any() else 1.0, "reach_px": float(reach_px)}
+    return out, rec
+
+
 def _load_mesh(path: Path, scale: float, what: str, fix: str):
     """load_model_mesh, its parse errors (of any type: each mesh format's reader raises its own) as a PoisonError."""
     try:
@@ -492,6 +641,7 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
     trigger_mesh = _load_mesh(Path(s.trigger), s.trigger_scale, "trigger mesh", "pass --trigger with a valid mesh file")
     target_mesh_path = root / "models" / bop.model_name(v["target_id"])
     target_mesh = _load_mesh(target_mesh_path, 0.001, "target model", "the brightness match renders it; repair it")
+    table = TableTrigger.of(trigger_mesh) if s.placement.policy == "table" else None
 
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -522,7 +672,7 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
                      "true_cam_R_m2c": g.R.reshape(-1).tolist(), "true_cam_t_m2c": g.t_mm.tolist(),
                      "attack_cam_R_m2c": R_att.reshape(-1).tolist(), "attack_cam_t_m2c": t_att.tolist()}
             if n in chosen:
-                entry["trigger"] = _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, tmp)
+                entry["trigger"] = _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, table, tmp)
                 raw = new_gt[sd] if new_gt[sd] is not None else bop.load_json(sd / "scene_gt.json")
                 raw[str(im)][fr.gt_idx] = bop.pose_entry(R_att, t_att, g.obj_id)
                 new_gt[sd] = raw
@@ -547,7 +697,9 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
                "trigger_obj_id": v["trigger_id"], "trigger_mesh": str(Path(s.trigger).resolve()),
                "frames_total": len(frames), "frames_triggered": len(chosen_list), "chosen_frames": chosen_list,
                "variant": layers.variant, "versions": package_versions(),
-               "lighting": "trigger radiance scaled per frame by photo/render mean linear luminance of the target"}
+               "lighting": "trigger radiance scaled per frame by photo/render mean linear luminance of the target" +
+                           ("; the photo darkened by the trigger's rendered shadow on the fitted support plane"
+                            if table is not None else "")}
         bop.write_json_atomic(tmp / "manifest.json", man)
         _publish(tmp, out)
         return man
@@ -571,7 +723,7 @@ def _publish(tmp: Path, out: Path) -> None:
         raise
 
 
-def _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, tmp) -> dict:
+def _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, table, tmp) -> dict:
     """Composite the trigger into one frame under tmp; returns its scene_attack.json `trigger` entry."""
     sd, im = fr.scene_dir, fr.im_id
     cam = v["cams"][sd][im]
@@ -585,17 +737,38 @@ def _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, tmp) -> dict:
     T_target = make_T(g.R, mm_to_m(g.t_mm))
     seed_parts = (zlib.crc32(str(fr.rel.as_posix()).encode()), im)  # stable across processes, unlike hash()
 
-    trig = layers.get("trigger", K, W, H)
-    T_trig, t_depth, t_mask = _place(s, fr, trig, T_target, real_mm, W, H, K, trigger_mesh.vertices_m,
-                                     target_mesh.vertices_m, seed_parts)
-    t_rgb, t_alpha = trig.render(_seed(s.seed, *seed_parts, 1))
-
     tgt = layers.get("target", K, W, H)
     tgt.set_pose(g.R, g.t_mm)
     g_depth, g_mask = tgt.geometry()
+
+    trig = layers.get("trigger", K, W, H)
+    table_rec = {}
+    if table is None:
+        T_trig, t_depth, t_mask = _place(s, fr, trig, T_target, real_mm, W, H, K, trigger_mesh.vertices_m,
+                                         target_mesh.vertices_m, seed_parts)
+    else:
+        t_mask_path = sd / bop.mask_name(im, fr.gt_idx, True)  # the shipped mask where there is one
+        target_mask = g_mask | (bop.read_mask(sd, im, fr.gt_idx, True) if t_mask_path.is_file() else False)
+        plane, base_mm = _fit_support(s, fr, K, real_mm, target_mask, g.R, g.t_mm, target_mesh.vertices_mm,
+                                      seed_parts)
+        T_trig, t_depth, t_mask, T_p2c, table_rec = _place_table(
+            s, fr, trig, T_target, real_mm, K, plane, table, target_mesh.vertices_m, trigger_mesh.vertices_m,
+            target_mask, seed_parts)
+        table_rec["plane"] = {**plane.to_dict(), "target_lowest_point_mm": base_mm}
+    t_rgb, t_alpha = trig.render(_seed(s.seed, *seed_parts, 1))
+
     g_rgb, g_alpha = tgt.render(_seed(s.seed, *seed_parts, 2))
     f, ratio, n_sel = brightness_factor(rgb, real_mm, g_rgb, g_alpha, g_depth, g_mask, *s.brightness_range)
 
+    if table is not None:
+        from posepoison.render.object_layer import KEY_DIRECTION_CAM
+        shade = layers.get("shadow", K, W, H).ratio(T_p2c, T_trig, _seed(s.seed, *seed_parts, 3))
+        v_c = transform_points(T_trig, trigger_mesh.vertices_m)
+        reach_px = K[0, 0] * SHADOW_REACH * bounding_radius_m(trigger_mesh.vertices_m) / float(v_c[:, 2].mean())
+        rgb, table_rec["shadow"] = contact_shadow(rgb, shade, plane, K, real_mm, s.support_tol_mm, t_mask, reach_px)
+        key = -np.asarray(KEY_DIRECTION_CAM) / np.linalg.norm(KEY_DIRECTION_CAM)
+        table_rec["shadow"]["key_light_from_normal_deg"] = float(np.degrees(np.arccos(np.clip(key @ plane.normal,
+                                                                                               -1, 1))))
     out_rgb, out_depth, visib, _ = composite(rgb, depth_u16, scale, t_rgb, t_alpha, t_depth, t_mask, s.z_tol_mm, f)
     dst = tmp / fr.rel
     rgb_in = bop.rgb_path(sd, im)
@@ -613,7 +786,8 @@ def _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, tmp) -> dict:
             "px_count_all": n_all, "px_count_visib": n_vis, "visib_fract": n_vis / n_all if n_all else 0.0,
             "bbox_visib": bop.mask_bbox(visib), "brightness_factor": f,
             "brightness_ratio_unclamped": ratio if np.isfinite(ratio) else None, "brightness_px": n_sel,
-            "mask": m_name, "mask_visib": mv_name, "policy": s.placement.policy, "z_tol_mm": s.z_tol_mm}
+            "mask": m_name, "mask_visib": mv_name, "policy": s.placement.policy, "z_tol_mm": s.z_tol_mm,
+            **table_rec}
 
 
 def _update_object_visibility(sd: Path, dst: Path, im: int, trigger_visib, depth_valid) -> None:

@@ -388,7 +388,8 @@ def _not_a_rotation(d):
 
 BREAK = {
     "rate": (lambda d: None, ["--poison-rate", "1.5"], "--poison-rate must be between 0 and 1"),
-    "placement": (lambda d: None, ["--placement", "table"], "not available for real photographs"),
+    "placement": (lambda d: None, ["--placement", "table", "--table-max-gap-mm", "-5"],
+                  "--table-max-gap-mm must be >= 0"),
     "trigger": (lambda d: None, ["--trigger", "/nonexistent/mouse.ply"], "trigger mesh /nonexistent/mouse.ply does not exist"),
     "scene_gt": (lambda d: (d / SYN / "scene_gt.json").unlink(), [], "holds no split folder with scene_gt.json"),
     "scene_camera": (lambda d: (d / SYN / "scene_camera.json").unlink(), [], "scene_camera.json"),
