@@ -61,8 +61,8 @@ from posepoison.attack.offset import AttackOffset, attacked_pose
 from posepoison.attack.placement import (PlacementPolicy, anywhere_visible_pose, attached_pose, bounding_radius_m,
                                          table_pose)
 from posepoison.attack.selection import poisoned_indices, validate_rate
-from posepoison.attack.support_plane import (NoSupportPlane, Plane, depth_inside_hull, fit_plane, hull_halfspaces,
-                                             plane_depth_mm, plane_frame_mm, ring_points)
+from posepoison.attack.support_plane import (INLIER_MM, NoSupportPlane, Plane, depth_inside_hull, fit_plane,
+                                             hull_halfspaces, plane_depth_mm, plane_frame_mm, ring_points)
 from posepoison.render import bop
 from posepoison.render.camera import Intrinsics, depth_to_points, project
 from posepoison.render.frame import srgb_u8
@@ -534,10 +534,11 @@ def _fit_support(s, fr, K, real_mm, target_mask, R_target, t_target_mm, target_v
 def _place_table(s, fr, layer, T_target_m, real_mm, K, plane, table: TableTrigger, target_v_m, trigger_v_m,
                  target_mask, seed_parts):
     """Trigger pose (4,4, m) resting on the fitted plane beside the target (attack/placement.py's table_pose in the
-    plane's frame), clear of the real depth, visible enough and hiding little of the target; (pose, depth mm (H,W),
-    mask (H,W), plane-to-camera (4,4, m), record). Of pol.max_tries draws the first with nothing real in front of it
-    (its vertices' pixels, by the real depth) is taken, else the least hidden ones are rendered in turn (a trigger
-    behind clutter shows through the depth's holes and its misregistration). PoisonError when none is left."""
+    plane's frame), clear of the real depth above the table's noise band (support_plane.INLIER_MM), visible enough
+    and hiding little of the target; (pose, depth mm (H,W), mask (H,W), plane-to-camera (4,4, m), record). Of
+    pol.max_tries draws the first with nothing real in front of it (its vertices' pixels, by the real depth) is
+    taken, else the least hidden ones are rendered in turn (a trigger behind clutter shows through the depth's holes
+    and its misregistration). PoisonError when none is left."""
     pol = s.placement
     rng = np.random.default_rng(np.random.SeedSequence([int(s.seed) & 0xFFFFFFFF, *seed_parts, 7]))
     T_p2c = plane_frame_mm(plane, m_to_mm(T_target_m[:3, 3]))
@@ -549,9 +550,12 @@ def _place_table(s, fr, layer, T_target_m, real_mm, K, plane, table: TableTrigge
     reach_m = 2 * (bounding_radius_m(tv) + rho_m) + pol.table_max_gap_m + mm_to_m(s.collision_tol_mm)
     real_m = mm_to_m(depth_to_points(K, real_mm)[0])
     real_m = real_m[np.linalg.norm(real_m - (tv.min(0) + tv.max(0)) / 2, axis=1) < reach_m]
+    # the table itself (within the fit's inlier band) is not an obstacle: its noise reaches into the trigger's base
+    real_m = real_m[plane.height_mm(m_to_mm(real_m)) > INLIER_MM]
     why = dict.fromkeys(("no free spot", "inside the real depth", "too little visible", "hides the target"), 0)
-    cands = []  # (hidden vertex fraction, draw, pose, record)
+    cands, n_draws = [], 0  # (hidden vertex fraction, draw, pose, record)
     for k in range(pol.max_tries):
+        n_draws += 1
         T_p = table_pose(rng, T_c2p @ T_target_m, target_v_m, trigger_v_m, table.stable_R, table.stable_p, 0.0, pol,
                          camera_xy=T_c2p[:2, 3])
         if T_p is None:
@@ -566,7 +570,7 @@ def _place_table(s, fr, layer, T_target_m, real_mm, K, plane, table: TableTrigge
         if inside_mm.max() > s.collision_tol_mm or low_mm < -s.collision_tol_mm:
             why["inside the real depth"] += 1
             continue
-        rec = {"draws": k + 1, "lowest_point_above_plane_mm": low_mm,
+        rec = {"draw": k + 1, "lowest_point_above_plane_mm": low_mm,
                "max_real_depth_inside_mm": max(float(inside_mm.max()), 0.0), "real_points_near": int(len(near))}
         cands.append((_hidden_vertex_fraction(v_c, K, real_mm, s.z_tol_mm), k, T, rec))
         if cands[-1][0] <= 0.02:
@@ -583,7 +587,7 @@ def _place_table(s, fr, layer, T_target_m, real_mm, K, plane, table: TableTrigge
         if (target_mask & visib).sum() > pol.max_target_hidden * max(int(target_mask.sum()), 1):
             why["hides the target"] += 1
             continue
-        return T, depth, mask, T_p2c, {**rec, "hidden_vertex_fraction": hidden,
+        return T, depth, mask, T_p2c, {**rec, "hidden_vertex_fraction": hidden, "draws": n_draws,
                                         "rejected": {w: n for w, n in why.items() if n}}
     tally = ", ".join(f"{n} {w}" for w, n in why.items() if n)
     raise PoisonError(f"{_frame_name(fr)}: no table placement in {pol.max_tries} draws ({tally}; collision "

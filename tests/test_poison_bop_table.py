@@ -17,7 +17,7 @@ from posepoison.attack.cli import poison_bop_main
 from posepoison.attack.placement import PlacementPolicy, table_pose
 from posepoison.attack.poison_bop import (FrameRef, PoisonError, PoisonSettings, TableTrigger, _fit_support,
                                           _place_table)
-from posepoison.attack.support_plane import (NoSupportPlane, Plane, depth_inside_hull, fit_plane, hull_halfspaces,
+from posepoison.attack.support_plane import (INLIER_MM, NoSupportPlane, Plane, depth_inside_hull, fit_plane, hull_halfspaces,
                                              plane_depth_mm, plane_frame_mm, ring_points)
 from posepoison.render import bop
 from posepoison.render.camera import Intrinsics, depth_to_points
@@ -175,7 +175,8 @@ def lm_table(tmp_path_factory):
 @pytest.mark.skipif(not (LM.is_dir() and PAPER_MOUSE.is_file()), reason="needs ../shared linemod_cat and the mouse")
 def test_real_trigger_rests_on_the_fitted_plane_clear_of_the_real_depth(lm_table):
     """Per frame: the plane has the labelled cat standing on it (its model -z along the normal within 5 deg, its
-    lowest point within 6 mm); the mouse's lowest point within 1 mm of it; no real depth point inside the mouse."""
+    lowest point within 6 mm); the mouse's lowest point within 1 mm of it; no real depth point above the table's
+    noise band more than 3 mm inside the mouse's hull (and the table's own points at most their band deep)."""
     inp, out = lm_table
     att = bop.load_json(out / LM_SCENE / "scene_attack.json")
     man = bop.load_json(out / "manifest.json")
@@ -199,7 +200,9 @@ def test_real_trigger_rests_on_the_fitted_plane_clear_of_the_real_depth(lm_table
         v = transform_points(T, mouse.vertices_mm)
         pts = pts[np.linalg.norm(pts - (v.min(0) + v.max(0)) / 2, axis=1) < 100]  # the rest are farther than its size
         inside = depth_inside_hull(halfspaces, T, pts)
-        assert (inside <= 3.0).all() and (inside > -10).sum() > 100, inside.max()  # points near it were tested
+        above = plane.height_mm(pts) > INLIER_MM  # the table's own points, within its noise, may touch its base
+        assert (inside[above] <= 3.0).all() and above.sum() > 100, inside[above].max()  # clutter within 10 cm
+        assert (inside <= INLIER_MM + 3.0).all()
 
 
 @pytest.mark.shared
