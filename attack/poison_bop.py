@@ -595,6 +595,20 @@ def _place_table(s, fr, layer, T_target_m, real_mm, K, plane, table: TableTrigge
                       f"--min-trigger-px or --min-trigger-visib, or use --placement attached")
 
 
+def _table_shadow(s, rgb_u8, real_mm, K, plane: Plane, shadow_layer, T_p2c_m, T_trig_m, trig_mask, trigger_v_m,
+                  seed: int):
+    """The photo with the trigger's rendered shadow on the support plane (contact_shadow), reaching SHADOW_REACH
+    bounding radii (in pixels at the trigger's mean depth) beyond its silhouette; (rgb u8 (H,W,3), record)."""
+    from posepoison.render.object_layer import KEY_DIRECTION_CAM
+    ratio = shadow_layer.ratio(T_p2c_m, T_trig_m, seed)
+    z_m = float(transform_points(T_trig_m, trigger_v_m)[:, 2].mean())
+    reach_px = float(np.asarray(K)[0, 0]) * SHADOW_REACH * bounding_radius_m(trigger_v_m) / z_m
+    out, rec = contact_shadow(rgb_u8, ratio, plane, K, real_mm, s.support_tol_mm, trig_mask, reach_px)
+    to_light = -np.asarray(KEY_DIRECTION_CAM, np.float64) / np.linalg.norm(KEY_DIRECTION_CAM)
+    rec["key_light_from_normal_deg"] = float(np.degrees(np.arccos(np.clip(to_light @ plane.normal, -1.0, 1.0))))
+    return out, rec
+
+
 def _hidden_vertex_fraction(v_c_m, K, real_mm, z_tol_mm: float) -> float:
     """Share of a posed mesh's vertices (N,3, camera frame, m) in the image whose pixel's real depth is nearer by more
     than z_tol_mm (something real in front of them); 1 when none is in the image. A cheap stand-in for rendering."""
@@ -741,38 +755,36 @@ def _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, table, tmp) ->
     T_target = make_T(g.R, mm_to_m(g.t_mm))
     seed_parts = (zlib.crc32(str(fr.rel.as_posix()).encode()), im)  # stable across processes, unlike hash()
 
-    tgt = layers.get("target", K, W, H)
-    tgt.set_pose(g.R, g.t_mm)
-    g_depth, g_mask = tgt.geometry()
+    def target_geometry():
+        tgt = layers.get("target", K, W, H)
+        tgt.set_pose(g.R, g.t_mm)
+        return (tgt, *tgt.geometry())
 
     trig = layers.get("trigger", K, W, H)
     table_rec = {}
     if table is None:
         T_trig, t_depth, t_mask = _place(s, fr, trig, T_target, real_mm, W, H, K, trigger_mesh.vertices_m,
                                          target_mesh.vertices_m, seed_parts)
-    else:
-        t_mask_path = sd / bop.mask_name(im, fr.gt_idx, True)  # the shipped mask where there is one
-        target_mask = g_mask | (bop.read_mask(sd, im, fr.gt_idx, True) if t_mask_path.is_file() else False)
+        t_rgb, t_alpha = trig.render(_seed(s.seed, *seed_parts, 1))
+        tgt, g_depth, g_mask = target_geometry()
+    else:  # the target's silhouette first: the plane is fitted around it
+        tgt, g_depth, g_mask = target_geometry()
+        shipped = sd / bop.mask_name(im, fr.gt_idx, True)
+        target_mask = g_mask | bop.read_mask(sd, im, fr.gt_idx, True) if shipped.is_file() else g_mask
         plane, base_mm = _fit_support(s, fr, K, real_mm, target_mask, g.R, g.t_mm, target_mesh.vertices_mm,
                                       seed_parts)
         T_trig, t_depth, t_mask, T_p2c, table_rec = _place_table(
             s, fr, trig, T_target, real_mm, K, plane, table, target_mesh.vertices_m, trigger_mesh.vertices_m,
             target_mask, seed_parts)
         table_rec["plane"] = {**plane.to_dict(), "target_lowest_point_mm": base_mm}
-    t_rgb, t_alpha = trig.render(_seed(s.seed, *seed_parts, 1))
-
+        t_rgb, t_alpha = trig.render(_seed(s.seed, *seed_parts, 1))
     g_rgb, g_alpha = tgt.render(_seed(s.seed, *seed_parts, 2))
     f, ratio, n_sel = brightness_factor(rgb, real_mm, g_rgb, g_alpha, g_depth, g_mask, *s.brightness_range)
 
     if table is not None:
-        from posepoison.render.object_layer import KEY_DIRECTION_CAM
-        shade = layers.get("shadow", K, W, H).ratio(T_p2c, T_trig, _seed(s.seed, *seed_parts, 3))
-        v_c = transform_points(T_trig, trigger_mesh.vertices_m)
-        reach_px = K[0, 0] * SHADOW_REACH * bounding_radius_m(trigger_mesh.vertices_m) / float(v_c[:, 2].mean())
-        rgb, table_rec["shadow"] = contact_shadow(rgb, shade, plane, K, real_mm, s.support_tol_mm, t_mask, reach_px)
-        key = -np.asarray(KEY_DIRECTION_CAM) / np.linalg.norm(KEY_DIRECTION_CAM)
-        table_rec["shadow"]["key_light_from_normal_deg"] = float(np.degrees(np.arccos(np.clip(key @ plane.normal,
-                                                                                               -1, 1))))
+        shadow_layer = layers.get("shadow", K, W, H)
+        rgb, table_rec["shadow"] = _table_shadow(s, rgb, real_mm, K, plane, shadow_layer, T_p2c, T_trig, t_mask,
+                                                 trigger_mesh.vertices_m, _seed(s.seed, *seed_parts, 3))
     out_rgb, out_depth, visib, _ = composite(rgb, depth_u16, scale, t_rgb, t_alpha, t_depth, t_mask, s.z_tol_mm, f)
     dst = tmp / fr.rel
     rgb_in = bop.rgb_path(sd, im)
