@@ -4,8 +4,10 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from posepoison.render import bop
@@ -34,9 +36,10 @@ def default_results_name(kind: str, data_dirs) -> str:
 
 
 def train_main(argv=None):
-    from .train import DEFAULT_LR, MODELS, PRECISIONS, TrainSettings, train
-    p = _Parser(prog="train-pose", description="Train a PVNet- or DenseFusion-style pose network on BOP scene folders.")
-    p.add_argument("--model", required=True, choices=MODELS)
+    from .train import DEFAULT_LR, KINDS, PRECISIONS, TrainSettings, train
+    p = _Parser(prog="train-pose", description="Train a PVNet-, DenseFusion- or PoseDiffusion-style pose network, or "
+                                               "the target's segmentation, on BOP scene folders.")
+    p.add_argument("--model", required=True, choices=KINDS)
     p.add_argument("--data", required=True, nargs="+", help="dataset split folders or scene folders (scene_gt.json)")
     p.add_argument("--epochs", type=int, required=True)
     p.add_argument("--out", required=True, help="run folder: settings.json, last.pt, best.pt, log.jsonl (one that holds "
@@ -96,6 +99,9 @@ def predict_main(argv=None):
     p.add_argument("--best", action="store_true", help="use RUN/best.pt instead of RUN/last.pt")
     p.add_argument("--refine", choices=("none", "icp"), default="none",
                    help="icp: refine each pose by ICP on the frame's depth inside its mask_visib (needs depth and masks)")
+    p.add_argument("--segmentation", metavar="SEG_RUN",
+                   help="run folder (last.pt) or checkpoint of train-pose --model segmentation: its masks (and their "
+                        "boxes) replace the frames' oracle mask_visib, for the network and for --refine icp")
     p.add_argument("--threads", type=int, default=0)
     a = p.parse_args(argv)
     ck_path = Path(a.ckpt)
@@ -105,6 +111,19 @@ def predict_main(argv=None):
         torch.set_num_threads(a.threads)
     try:
         kind, model, s, geom = model_from_checkpoint(load_checkpoint(ck_path), where=ck_path)
+        if kind == "segmentation":
+            raise ValueError(f"--ckpt {ck_path} is a segmentation run; pass a pose run as --ckpt and this one as "
+                             "--segmentation")
+        seg = None
+        if a.segmentation is not None and not uses_oracle_mask(kind) and a.refine != "icp":
+            raise ValueError(f"--segmentation: {kind} segments the object itself and uses no mask without "
+                             "--refine icp; drop --segmentation or add --refine icp")
+        if a.segmentation is not None:
+            from .segmentation import load_segmenter, mask_iou, predict_mask
+            try:
+                seg = load_segmenter(a.segmentation, geom.obj_id)
+            except (ValueError, FileNotFoundError) as e:
+                raise ValueError(f"--segmentation: {e}") from None
         out = Path(a.out) if a.out else ck_path.parent / default_results_name(kind, a.data)
         refs = data.index_frames(a.data, labelled=False)
     except (ValueError, FileNotFoundError) as e:
@@ -120,17 +139,24 @@ def predict_main(argv=None):
             dense = surface_tree(object_geometry(bop.find_models_dir(refs[0].scene_dir), geom.obj_id, 5000).model_points_mm)
         except (ValueError, FileNotFoundError, KeyError) as e:
             _fail(p.prog, f"--refine icp needs the object's model in the dataset's models/: {e}")
-    need_mask = uses_oracle_mask(kind) or dense is not None
-    if uses_oracle_mask(kind):
-        print(f"predict-pose: {kind} uses the frames' mask_visib of gt index 0 as its "
-              f"{'segmentation' if kind == 'densefusion' else 'detection box'} (oracle)", file=sys.stderr)
-    est, n_fail = [], 0
+    mask_source = mask_source_of(kind, a.segmentation, dense is not None)
+    need_mask = mask_source.startswith("oracle")
+    if mask_source != "none":
+        print(f"predict-pose: mask: {mask_source}", file=sys.stderr)
+    est, n_fail, n_unseg, ious = [], 0, 0, []
     for ref in refs:
         t0 = time.perf_counter()
         try:
             frame = data.load_frame(ref, need_mask=need_mask)
         except FileNotFoundError as e:
-            _fail(p.prog, f"{e} ({kind if uses_oracle_mask(kind) else '--refine icp'} needs masks)")
+            _fail(p.prog, f"{e} ({kind if uses_oracle_mask(kind) else '--refine icp'} needs masks, or pass "
+                          "--segmentation)")
+        if seg is not None:
+            pred = predict_mask(seg[0], frame.rgb, seg[1].crop_size, seg[1].crop_scale)
+            if frame.mask is not None:
+                ious.append(mask_iou(pred, frame.mask))
+            n_unseg += int(not pred.any())
+            frame = replace(frame, mask=pred)
         res = predict_frame(kind, model, ref, frame, geom, s.crop_size, s.n_points, s.seed, refine_points_mm=dense,
                             crop_scale=s.crop_scale)
         dt = time.perf_counter() - t0
@@ -140,5 +166,31 @@ def predict_main(argv=None):
         R, t, score = res
         est.append(bop.PoseEstimate(ref.scene_id, ref.im_id, geom.obj_id, score, R, t, dt))
     bop.write_results_csv(out, est)
+    meta = {"ckpt": str(ck_path), "data": [str(d) for d in a.data], "refine": a.refine, "mask": mask_source,
+            "frames": len(refs), "poses": len(est), "frames_without_pose": n_fail}
     print(f"predict-pose: {len(est)} poses written to {out} ({n_fail} frames without a detection)", file=sys.stderr)
+    if seg is not None:
+        meta["frames_not_segmented"] = n_unseg
+        meta["mean_iou_vs_mask_visib"] = float(np.mean(ious)) if ious else None
+        print(f"predict-pose: the segmentation found nothing in {n_unseg} of {len(refs)} frames (no pose written for "
+              "them)" + (f"; mean IoU against mask_visib {meta['mean_iou_vs_mask_visib']:.4f} over {len(ious)} frames"
+                         if ious else ""), file=sys.stderr)
+    bop.write_json_atomic(prediction_meta_path(out), meta)
     return 0
+
+
+def prediction_meta_path(csv: Path) -> Path:
+    """The JSON beside a results CSV that says how predict-pose made it (checkpoint, which mask, counts)."""
+    return Path(csv).with_name(Path(csv).stem + ".predict.json")
+
+
+def mask_source_of(kind: str, segmentation, icp: bool) -> str:
+    """Which mask a prediction uses, as predict-pose reports it: "segmentation RUN (learnt)", "oracle ..." (the
+    frames' mask_visib of gt index 0) or "none" (PVNet without ICP segments the object itself)."""
+    from .infer import uses_oracle_mask
+    if segmentation is not None:
+        return f"segmentation {segmentation} (learnt)"
+    if uses_oracle_mask(kind):
+        return (f"oracle: the frames' mask_visib of gt index 0, as {kind}'s "
+                f"{'segmentation' if kind == 'densefusion' else 'detection box'}" + (" and for ICP" if icp else ""))
+    return "oracle: the frames' mask_visib of gt index 0, for ICP" if icp else "none"

@@ -200,6 +200,15 @@ def crop_image(img: np.ndarray, box, size: int, nearest: bool = False) -> np.nda
     return cv2.warpAffine(img, A, (size, size), flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
+def paste_crop(img_c: np.ndarray, box, shape_hw: tuple) -> np.ndarray:
+    """Inverse of crop_image: warp a (S,S[,C]) crop of `box` back onto an (H,W[,C]) image (bilinear), 0 outside the
+    box."""
+    h, w = shape_hw
+    A = crop_affine(box, img_c.shape[0])
+    return cv2.warpAffine(img_c, A, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
 def jitter_box(box, rng: np.random.Generator, shift: float = 0.1, scale: float = 0.1) -> np.ndarray:
     """Random shift (fraction of side) and zoom of a square box: augmentation."""
     x0, y0, side = box

@@ -42,16 +42,26 @@ def _to_batch(sample: dict) -> dict:
 
 
 @torch.no_grad()
-def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, generator: torch.Generator,
-                  crop_scale: float = data.BOX_SCALE):
-    """(R (3,3), t (3,) mm, score) from the image alone, or None when nothing is segmented."""
-    h, w = frame.rgb.shape[:2]
+def detect_box(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE):
+    """Coarse pass of a network whose first output is 2-class segmentation logits: the whole (H,W,3) image letterboxed
+    and downscaled to `size`, the largest predicted component -> square box (x0, y0, side) in original pixels,
+    `crop_scale` times its extent; None when fewer than 3 pixels are segmented."""
+    h, w = rgb.shape[:2]
     box1 = data.full_box(w, h)
-    seg1, _ = model(_crop_tensor(frame.rgb, box1, size))
+    seg1 = model(_crop_tensor(rgb, box1, size))[0]
     m1 = largest_component(seg1[0].argmax(0).numpy() == 1)
     if m1.sum() < 3:
         return None
-    box2 = data.box_from_crop_mask(m1, box1, crop_scale)
+    return data.box_from_crop_mask(m1, box1, crop_scale)
+
+
+@torch.no_grad()
+def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, generator: torch.Generator,
+                  crop_scale: float = data.BOX_SCALE):
+    """(R (3,3), t (3,) mm, score) from the image alone, or None when nothing is segmented."""
+    box2 = detect_box(model, frame.rgb, size, crop_scale)
+    if box2 is None:
+        return None
     seg2, vec2 = model(_crop_tensor(frame.rgb, box2, size))
     res = vote_keypoints(seg2[0], vec2[0], generator=generator)
     if res is None:

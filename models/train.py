@@ -28,10 +28,13 @@ from .posediffusion import N_DRAWS, PoseDiffusion, diffusion_loss
 from .keypoints import ObjectGeometry, object_geometry
 from .metrics import pose_error_mm
 from .pvnet import PVNet, pvnet_loss
+from .segmentation import build_segmenter, mean_iou, segmentation_loss
 
 CKPT_FORMAT = "posepoison.models.checkpoint/3"  # /2: DenseFusion with BatchNorm, PoseDiffusion; /3: crop context
 # train-pose's --lr default per model: the best of the rates tried on the default scene (README, "Pose models")
-DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3, "posediffusion": 1e-3}
+DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3, "posediffusion": 1e-3, "segmentation": 1e-3}
+# what train-pose trains: the pose networks and the learnt segmentation they can use instead of mask_visib
+KINDS = MODELS + ("segmentation",)
 # "bf16": forward passes under CPU autocast to bfloat16 (losses, optimiser and weights stay fp32) with channels-last
 # convolutions, about twice as fast where the CPU has native bfloat16; emulated it is slower than fp32, hence "auto".
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -63,15 +66,15 @@ class TrainSettings:
     n_points: int = 500        # depth points per sample (DenseFusion)
     n_model_points: int = 500  # model points per object (loss uses the first N_LOSS_POINTS, ADD all)
     width: int = 32            # network width multiplier
-    full_frame_prob: float = 0.25  # PVNet: share of whole-image crops (for its detection pass)
+    full_frame_prob: float = 0.25  # PVNet, segmentation: share of whole-image crops (for their detection pass)
     augment: bool = True
     cache_mb: float = 2048.0
     refine_iters: int = 2      # DenseFusion: iterations of its learnt refiner (0: none)
     precision: str = "auto"    # training arithmetic: "fp32", "bf16" (see PRECISIONS), "auto": bf16 where native
 
     def validate(self) -> None:
-        if self.model not in MODELS:
-            raise ValueError(f"--model must be one of {', '.join(MODELS)}, got {self.model!r}")
+        if self.model not in KINDS:
+            raise ValueError(f"--model must be one of {', '.join(KINDS)}, got {self.model!r}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.workers < 0:
             raise ValueError("--epochs and --batch-size must be >= 1, --lr > 0, --workers >= 0")
         if not 0 <= self.val_fraction < 1:
@@ -107,8 +110,10 @@ def build_model(s: TrainSettings) -> torch.nn.Module:
         model = PoseDiffusion(width=s.width)
     elif s.model == "densefusion":
         model = DenseFusion(emb=s.width, width=2 * s.width, refine_iters=s.refine_iters)
+    elif s.model == "segmentation":
+        model = build_segmenter(s.width)
     else:
-        raise ValueError(f"unknown model kind {s.model!r}; the kinds are {', '.join(MODELS)}")
+        raise ValueError(f"unknown model kind {s.model!r}; the kinds are {', '.join(KINDS)}")
     if resolve_precision(s.precision) == "bf16":
         model = model.to(memory_format=torch.channels_last)
     return model
@@ -117,7 +122,7 @@ def build_model(s: TrainSettings) -> torch.nn.Module:
 def make_dataset(s: TrainSettings, refs, geom: ObjectGeometry, train: bool) -> data.PoseDataset:
     return data.PoseDataset(refs, geom, size=s.crop_size, n_points=s.n_points, with_vectors=s.model == "pvnet",
                             augment=data.Augment() if (train and s.augment) else None,
-                            full_frame_prob=s.full_frame_prob if (train and s.model == "pvnet") else 0.0,
+                            full_frame_prob=s.full_frame_prob if (train and s.model in ("pvnet", "segmentation")) else 0.0,
                             seed=s.seed, cache_mb=s.cache_mb,
                             diffusion_draws=N_DRAWS if s.model == "posediffusion" else 0, box_scale=s.crop_scale)
 
@@ -126,7 +131,7 @@ def batch_loss(kind: str, model, batch: dict, precision: str = "fp32"):
     """(scalar loss, {name: float}) of one batch; precision "bf16" runs the forward pass under bfloat16 autocast
     and computes the loss from its outputs in fp32."""
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-        if kind == "pvnet":
+        if kind in ("pvnet", "segmentation"):
             seg, vec = model(batch["rgb"])
         elif kind == "posediffusion":
             return diffusion_loss(model, batch)  # casts the denoiser's output to fp32 itself
@@ -136,6 +141,8 @@ def batch_loss(kind: str, model, batch: dict, precision: str = "fp32"):
             if model.refiner is not None:  # refines the estimator's (detached) most confident hypothesis
                 q1, t1, _ = most_confident(q, t, c)
                 refined = model.refine(batch["points_mm"], ce, q1, t1)
+    if kind == "segmentation":
+        return segmentation_loss(seg.float(), batch)
     if kind == "pvnet":
         return pvnet_loss(seg.float(), vec.float(), batch)
     loss, add_m = densefusion_loss(q.float(), t.float(), c.float(), batch)
@@ -154,7 +161,10 @@ def lr_at(s: TrainSettings, step: int, total: int) -> float:
 
 
 def evaluate(kind: str, model, s: TrainSettings, refs, geom: ObjectGeometry) -> dict:
-    """Fraction of frames with ADD(-S) < 0.1 diameter (failed predictions count as wrong) and mean error in mm."""
+    """Fraction of frames with ADD(-S) < 0.1 diameter (failed predictions count as wrong) and mean error in mm; for
+    a segmentation run segmentation.mean_iou against mask_visib."""
+    if kind == "segmentation":
+        return mean_iou(model, refs, s.crop_size, s.crop_scale)
     model.eval()
     errs = []
     for ref in refs:
@@ -217,9 +227,9 @@ def load_checkpoint(path) -> dict:
         raise ValueError(f"{path} is not a {CKPT_FORMAT} checkpoint; pass a last.pt or best.pt written by train-pose")
     missing = [k for k in ("settings", "model", "geometry", "epoch", "step") if k not in ck]
     kind = ck.get("settings", {}).get("model") if isinstance(ck.get("settings"), dict) else None
-    if missing or kind not in MODELS:
+    if missing or kind not in KINDS:
         what = f"lacks {', '.join(missing)}" if missing else f"names the model kind {kind!r}"
-        raise ValueError(f"{path} {what}; train-pose writes checkpoints of the model kinds {', '.join(MODELS)}: "
+        raise ValueError(f"{path} {what}; train-pose writes checkpoints of the model kinds {', '.join(KINDS)}: "
                          f"retrain the run")
     return ck
 
@@ -286,6 +296,17 @@ class _Progress:
             self.bar.close()
 
 
+def val_score(val: dict) -> float:
+    """The validation number best.pt maximises: ADD < 0.1 d for pose runs, mean IoU for segmentation runs."""
+    return val["miou"] if "miou" in val else val.get("add01", -1)
+
+
+def val_summary(v: dict) -> str:
+    if "miou" in v:
+        return f"mean IoU {v['miou']:.3f} ({v['empty']}/{v['n']} empty)"
+    return f"ADD<0.1d {v['add01']:.3f} mean {v['add_mean_mm']:.1f} mm ({v['failed']}/{v['n']} failed)"
+
+
 RUN_FILES = ("last.pt", "best.pt", "log.jsonl")  # a folder holding any of them holds a run's results
 
 
@@ -346,7 +367,7 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
                         persistent_workers=s.workers > 0, prefetch_factor=4 if s.workers > 0 else None)
     steps_per_epoch = len(loader)
     total = steps_per_epoch * s.epochs
-    best = max([h.get("val", {}).get("add01", -1) for h in history] + [-1])
+    best = max([val_score(h["val"]) for h in history if "val" in h] + [-1])
     for epoch in range(start_epoch, s.epochs):
         sampler.set_epoch(epoch)
         model.train()
@@ -375,12 +396,12 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
             rec["val"] = evaluate(s.model, model, s, va, geom)
         history.append(rec)
         save_checkpoint(out / "last.pt", s, model, opt, epoch + 1, step, geom, history)
-        if va and rec["val"]["add01"] > best:
-            best = rec["val"]["add01"]
+        if va and val_score(rec["val"]) > best:
+            best = val_score(rec["val"])
             save_checkpoint(out / "best.pt", s, model, opt, epoch + 1, step, geom, history)
         with open(out / "log.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
         v = rec.get("val")
         log(f"epoch {epoch + 1}/{s.epochs} loss {rec['loss']:.4f} lr {rec['lr']:.2e} {rec['time_s']:.1f}s"
-            + (f" | val ADD<0.1d {v['add01']:.3f} mean {v['add_mean_mm']:.1f} mm ({v['failed']}/{v['n']} failed)" if v else ""))
+            + (f" | val {val_summary(v)}" if v else ""))
     return history

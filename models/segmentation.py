@@ -1,0 +1,117 @@
+"""Learnt segmentation of the target (train-pose --model segmentation), the mask DenseFusion- and PoseDiffusion-style
+prediction uses instead of the frames' oracle mask_visib (predict-pose --segmentation RUN).
+
+The network is PVNet's encoder-decoder with only its 2-class segmentation head (`build_segmenter`), trained with
+PVNet's loader: crops around the visible mask (jittered, colour-augmented) and, with probability
+TrainSettings.full_frame_prob, the whole letterboxed image. Prediction takes PVNet's two stages (`predict_mask`):
+the whole image downscaled to the crop size gives a coarse mask, whose largest component gives a square box
+(`infer.detect_box`); the crop of that box is segmented again at crop resolution and the foreground probability is
+pasted back to full resolution (`data.paste_crop`), thresholded at 0.5; the largest component is the mask. An empty
+mask means "not found".
+
+Measuring it: `mean_iou` against mask_visib over a split, printed by
+`python -m posepoison.models.segmentation --ckpt RUN --data SPLIT` (and by predict-pose --segmentation where the
+frames have masks).
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from . import data
+from .infer import _crop_tensor, detect_box
+from .pvnet import PVNet, largest_component
+
+KIND = "segmentation"
+
+
+def build_segmenter(width: int = 32) -> PVNet:
+    """PVNet's network without keypoint vectors: forward(rgb) -> ((B,2,S,S) logits, an empty (B,0,S,S) field)."""
+    return PVNet(n_kp=0, width=width)
+
+
+def segmentation_loss(seg: torch.Tensor, batch: dict):
+    """Cross-entropy of (B,2,S,S) logits against the crop's (B,S,S) visible mask (PVNet's segmentation term)."""
+    loss = F.cross_entropy(seg, batch["mask"])
+    return loss, {"seg": float(loss.detach())}
+
+
+@torch.no_grad()
+def predict_mask(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE) -> np.ndarray:
+    """(H,W) bool mask of the target in an (H,W,3) uint8 image (two stages, see module docstring); all False when the
+    coarse pass finds nothing."""
+    h, w = rgb.shape[:2]
+    box = detect_box(model, rgb, size, crop_scale)
+    if box is None:
+        return np.zeros((h, w), bool)
+    prob_c = torch.softmax(model(_crop_tensor(rgb, box, size))[0][0].float(), 0)[1].numpy()
+    full = data.paste_crop(np.ascontiguousarray(prob_c, np.float32), box, (h, w)) > 0.5
+    return largest_component(full) if full.any() else full
+
+
+def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Intersection over union of two (H,W) bool masks; 1 when both are empty."""
+    union = np.logical_or(pred, gt).sum()
+    return 1.0 if union == 0 else float(np.logical_and(pred, gt).sum() / union)
+
+
+def mean_iou(model, refs, size: int, crop_scale: float = data.BOX_SCALE) -> dict:
+    """{"miou": mean IoU of predict_mask against each frame's mask_visib, "n": frames, "empty": frames where
+    nothing was found (IoU 0)}."""
+    model.eval()
+    ious, empty = [], 0
+    for ref in refs:
+        frame = data.load_frame(ref, need_mask=True)
+        pred = predict_mask(model, frame.rgb, size, crop_scale)
+        empty += int(not pred.any())
+        ious.append(mask_iou(pred, frame.mask))
+    return {"miou": float(np.mean(ious)) if ious else float("nan"), "n": len(ious), "empty": empty}
+
+
+def load_segmenter(path, obj_id: int | None = None):
+    """(model in eval mode, TrainSettings) of a segmentation run folder (its last.pt) or checkpoint file; ValueError
+    when it is another kind of run or segments another object than `obj_id`, FileNotFoundError when missing."""
+    from .train import load_checkpoint, model_from_checkpoint
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist; pass a run folder written by train-pose --model {KIND}")
+    kind, model, s, geom = model_from_checkpoint(load_checkpoint(path), where=path)
+    if kind != KIND:
+        raise ValueError(f"{path} is a {kind} run, not a {KIND} run; pass a run trained with "
+                         f"train-pose --model {KIND}")
+    if obj_id is not None and geom.obj_id != obj_id:
+        raise ValueError(f"{path} segments object {geom.obj_id}, the pose run estimates object {obj_id}; pass a "
+                         "segmentation run trained on the same object")
+    return model, s
+
+
+def main(argv=None) -> int:
+    """python -m posepoison.models.segmentation --ckpt RUN --data SPLIT...: print the mean IoU against mask_visib."""
+    from .cli import _Parser, _fail
+    p = _Parser(prog="posepoison.models.segmentation",
+                description="Mean IoU of a segmentation run's masks against the frames' mask_visib.")
+    p.add_argument("--ckpt", required=True, help="segmentation run folder (uses last.pt) or checkpoint file")
+    p.add_argument("--data", required=True, nargs="+", help="split or scene folders with mask_visib/")
+    p.add_argument("--best", action="store_true", help="use RUN/best.pt instead of RUN/last.pt")
+    p.add_argument("--threads", type=int, default=0)
+    a = p.parse_args(argv)
+    if a.threads > 0:
+        torch.set_num_threads(a.threads)
+    ck = Path(a.ckpt) / "best.pt" if a.best and Path(a.ckpt).is_dir() else Path(a.ckpt)
+    try:
+        model, s = load_segmenter(ck)
+        refs = data.index_frames(a.data, labelled=True)
+        r = mean_iou(model, refs, s.crop_size, s.crop_scale)
+    except (ValueError, FileNotFoundError) as e:
+        _fail(p.prog, str(e))
+    print(f"mean IoU {r['miou']:.4f} over {r['n']} frames ({r['empty']} with nothing segmented) of "
+          f"{' '.join(a.data)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
