@@ -1,0 +1,129 @@
+"""The learnt segmentation (train-pose --model segmentation) and predict-pose --segmentation, on a tiny synthetic
+BOP dataset."""
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+import synthetic_bop  # noqa: E402
+from test_models_train import TINY, _exit_2, _settings  # noqa: E402
+
+from posepoison.models import cli, data, segmentation as S, train as T  # noqa: E402
+from posepoison.render import bop  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return synthetic_bop.build_dataset(tmp_path_factory.mktemp("seg") / "ds", n_frames=16, seed=0)
+
+
+@pytest.fixture(scope="module")
+def seg_run(dataset, tmp_path_factory):
+    """A segmentation run trained on the 16 frames: (run folder, per-epoch history)."""
+    s = _settings(dataset, tmp_path_factory.mktemp("segrun"), "segmentation", epochs=50, batch_size=8, lr=3e-3,
+                  val_fraction=0.0, full_frame_prob=0.5, augment=False)
+    return Path(s.out), T.train(s, progress=False, log=lambda *_: None)
+
+
+@pytest.fixture(scope="module")
+def df_run(dataset, tmp_path_factory):
+    s = _settings(dataset, tmp_path_factory.mktemp("dfrun"), "densefusion", epochs=1)
+    T.train(s, progress=False, log=lambda *_: None)
+    return Path(s.out)
+
+
+def test_paste_crop_undoes_crop_image():
+    mask = np.zeros((48, 64), np.uint8)
+    mask[10:30, 20:44] = 1
+    box = data.box_from_mask(mask > 0, 1.5)
+    back = data.paste_crop(data.crop_image(mask, box, 96, nearest=True).astype(np.float32), box, mask.shape) > 0.5
+    assert S.mask_iou(back, mask > 0) > 0.97
+    assert not back[:, :16].any() and not back[35:].any()  # nothing outside the crop box
+
+
+def test_training_lowers_the_loss_and_segments_well_above_a_trivial_mask(dataset, seg_run):
+    run, hist = seg_run
+    assert hist[-1]["loss"] < 0.5 * hist[0]["loss"], [h["loss"] for h in hist]
+    model, s = S.load_segmenter(run)
+    refs = data.index_frames([dataset / "train"])
+    r = S.mean_iou(model, refs, s.crop_size, s.crop_scale)
+    masks = [data.load_frame(ref).mask for ref in refs]
+    whole = np.mean([S.mask_iou(np.ones_like(m), m) for m in masks])  # the trivial mask: the whole image
+    assert whole < 0.1 and r["n"] == 16
+    assert r["miou"] > 0.5, r  # 0.64 measured; the whole image scores 0.02
+    assert json.loads((run / "settings.json").read_text())["model"] == "segmentation"
+
+
+def test_the_iou_entry_point_prints_the_mean(dataset, seg_run, capsys):
+    run, _ = seg_run
+    model, s = S.load_segmenter(run)
+    want = S.mean_iou(model, data.index_frames([dataset / "train"]), s.crop_size, s.crop_scale)["miou"]
+    assert S.main(["--ckpt", str(run), "--data", str(dataset / "train")]) == 0
+    assert f"mean IoU {want:.4f} over 16 frames" in capsys.readouterr().out
+
+
+def _rgb_key(rgb):
+    return hashlib.sha1(np.ascontiguousarray(rgb).tobytes()).hexdigest()
+
+
+def _rows(csv):
+    """The results without their time column, which differs between runs."""
+    return [(e.scene_id, e.im_id, e.obj_id, e.score, e.R.tolist(), e.t_mm.tolist()) for e in bop.read_results_csv(csv)]
+
+
+@pytest.mark.parametrize("refine", ["none", "icp"])
+def test_predict_with_segmentation_differs_from_oracle_only_through_the_mask(dataset, seg_run, df_run, tmp_path,
+                                                                             monkeypatch, capsys, refine):
+    run, _ = seg_run
+    split = dataset / "train"
+    oracle, learnt, fed = tmp_path / "oracle.csv", tmp_path / "learnt.csv", tmp_path / "fed.csv"
+    base = ["--ckpt", str(df_run), "--data", str(split), "--refine", refine]
+    assert cli.predict_main(base + ["--out", str(oracle)]) == 0
+    assert "mask: oracle" in capsys.readouterr().err
+    assert cli.predict_main(base + ["--out", str(learnt), "--segmentation", str(run)]) == 0
+    err = capsys.readouterr().err
+    assert f"mask: segmentation {run} (learnt)" in err and "the segmentation found nothing in" in err
+    meta = json.loads((tmp_path / "learnt.predict.json").read_text())
+    assert meta["mask"] == f"segmentation {run} (learnt)" and meta["poses"] == len(bop.read_results_csv(learnt)) > 0
+    assert 0.0 < meta["mean_iou_vs_mask_visib"] <= 1.0
+    assert _rows(learnt) != _rows(oracle)
+    # the segmentation's path fed with the oracle masks gives the oracle's results exactly; frames where it finds
+    # nothing get no pose
+    refs = data.index_frames([split])
+    masks = {_rgb_key(data.load_frame(r).rgb): data.load_frame(r).mask for r in refs}
+    dropped = {refs[0].im_id, refs[5].im_id}
+    empty = {_rgb_key(data.load_frame(r).rgb) for r in refs if r.im_id in dropped}
+    monkeypatch.setattr(S, "predict_mask", lambda model, rgb, *_: np.zeros_like(masks[_rgb_key(rgb)])
+                        if _rgb_key(rgb) in empty else masks[_rgb_key(rgb)])
+    assert cli.predict_main(base + ["--out", str(fed), "--segmentation", str(run)]) == 0
+    assert "the segmentation found nothing in 2 of 16 frames" in capsys.readouterr().err
+    assert _rows(fed) == [r for r in _rows(oracle) if r[1] not in dropped]
+    meta = json.loads((tmp_path / "fed.predict.json").read_text())
+    assert meta["frames_not_segmented"] == 2 and meta["frames_without_pose"] == 2 and meta["mean_iou_vs_mask_visib"] == 14 / 16
+
+
+def test_bad_segmentation_runs_exit_2(dataset, seg_run, df_run, tmp_path, capsys):
+    run, _ = seg_run
+    argv = ["--ckpt", df_run, "--data", dataset / "train", "--out", tmp_path / "p.csv", "--segmentation"]
+    _exit_2(cli.predict_main, argv + [tmp_path / "nope"], capsys, "--segmentation", "nope does not exist")
+    _exit_2(cli.predict_main, argv + [df_run], capsys, "is a densefusion run, not a segmentation run",
+            "train-pose --model segmentation")
+    _exit_2(cli.predict_main, ["--ckpt", run, "--data", dataset / "train", "--out", tmp_path / "p.csv"], capsys,
+            "is a segmentation run; pass a pose run as --ckpt")
+    _exit_2(S.main, ["--ckpt", df_run, "--data", dataset / "train"], capsys, "not a segmentation run")
+    assert not (tmp_path / "p.csv").exists() and not (tmp_path / "p.predict.json").exists()
+
+
+def test_train_cli_trains_a_segmentation_run(dataset, tmp_path):
+    out = tmp_path / "run"
+    assert cli.train_main(["--model", "segmentation", "--data", str(dataset / "train"), "--out", str(out), *TINY]) == 0
+    hist = [json.loads(l) for l in (out / "log.jsonl").read_text().splitlines()]
+    assert len(hist) == 1 and "miou" in hist[0]["val"] and (out / "best.pt").exists()
+    assert T.load_checkpoint(out)["settings"]["model"] == "segmentation"
