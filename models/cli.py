@@ -98,7 +98,8 @@ def predict_main(argv=None):
                                  "--data DATASET/test_clean)")
     p.add_argument("--best", action="store_true", help="use RUN/best.pt instead of RUN/last.pt")
     p.add_argument("--refine", choices=("none", "icp"), default="none",
-                   help="icp: refine each pose by ICP on the frame's depth inside its mask_visib (needs depth and masks)")
+                   help="icp: refine each pose by ICP on the frame's depth inside its mask_visib, or the --segmentation "
+                        "mask (needs depth, and masks without --segmentation)")
     p.add_argument("--segmentation", metavar="SEG_RUN",
                    help="run folder (last.pt) or checkpoint of train-pose --model segmentation: its masks (and their "
                         "boxes) replace the frames' oracle mask_visib, for the network and for --refine icp")

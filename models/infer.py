@@ -4,11 +4,12 @@ PVNet: detection-free, two passes of the same network. Pass 1 segments the whole
 crop size; the largest predicted component gives a square box; pass 2 runs on that crop, keypoints are voted with
 RANSAC and the pose solved with PnP using the crop's intrinsics. No ground truth is used.
 DenseFusion: like the original LINEMOD evaluation it needs an object segmentation; it takes the frame's visible mask of
-gt index 0 (mask_visib/IIIIII_000000.png), i.e. oracle segmentation. Its results are therefore upper bounds for the
-segmentation stage.
+gt index 0 (mask_visib/IIIIII_000000.png), i.e. oracle segmentation, unless the caller puts a learnt mask into
+`Frame.mask` (predict-pose --segmentation, models/segmentation.py). With the oracle its results are upper bounds for
+the segmentation stage.
 Optional refinement (`refine_points_mm`, predict-pose --refine icp): trimmed ICP of the frame's depth points inside
 its visible mask onto dense model samples (models/refine.py), after any of the networks.
-PoseDiffusion: crops the box of the frame's visible mask (oracle detection, as DenseFusion's oracle segmentation) and
+PoseDiffusion: crops the box of the frame's mask (oracle detection, or the learnt one, as DenseFusion's) and
 samples the pose with seeded DDIM chains (models/posediffusion.py).
 """
 from __future__ import annotations
