@@ -33,7 +33,7 @@ def uses_oracle_mask(kind: str) -> bool:
     return kind != "pvnet"
 
 
-def _crop_tensor(rgb: np.ndarray, box, size: int) -> torch.Tensor:
+def crop_tensor(rgb: np.ndarray, box, size: int) -> torch.Tensor:
     """(1,3,size,size) uint8 tensor of the `box` crop of an (H,W,3) image."""
     return torch.from_numpy(np.ascontiguousarray(data.crop_image(rgb, box, size).transpose(2, 0, 1)))[None]
 
@@ -49,7 +49,7 @@ def detect_box(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_S
     `crop_scale` times its extent; None when fewer than 3 pixels are segmented."""
     h, w = rgb.shape[:2]
     box1 = data.full_box(w, h)
-    seg1 = model(_crop_tensor(rgb, box1, size))[0]
+    seg1 = model(crop_tensor(rgb, box1, size))[0]
     m1 = largest_component(seg1[0].argmax(0).numpy() == 1)
     if m1.sum() < 3:
         return None
@@ -63,7 +63,7 @@ def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, 
     box2 = detect_box(model, frame.rgb, size, crop_scale)
     if box2 is None:
         return None
-    seg2, vec2 = model(_crop_tensor(frame.rgb, box2, size))
+    seg2, vec2 = model(crop_tensor(frame.rgb, box2, size))
     res = vote_keypoints(seg2[0], vec2[0], generator=generator)
     if res is None:
         return None
@@ -94,7 +94,7 @@ def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: Ob
         return None
     box = data.box_from_mask(frame.mask, crop_scale)
     Kc = torch.as_tensor(data.crop_K(ref.K, box, size))[None]
-    R, t, score = posediffusion.predict(model, _crop_tensor(frame.rgb, box, size), Kc, torch.as_tensor(geom.keypoints_mm[-1]),
+    R, t, score = posediffusion.predict(model, crop_tensor(frame.rgb, box, size), Kc, torch.as_tensor(geom.keypoints_mm[-1]),
                                         torch.tensor([geom.diameter_mm]), generator=generator)
     return R[0].double().numpy(), t[0].double().numpy(), float(score[0])
 

@@ -23,7 +23,7 @@ import torch
 from torch.nn import functional as F
 
 from . import data
-from .infer import _crop_tensor, detect_box
+from .infer import crop_tensor, detect_box
 from .pvnet import PVNet, largest_component
 
 KIND = "segmentation"
@@ -48,7 +48,7 @@ def predict_mask(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX
     box = detect_box(model, rgb, size, crop_scale)
     if box is None:
         return np.zeros((h, w), bool)
-    prob_c = torch.softmax(model(_crop_tensor(rgb, box, size))[0][0].float(), 0)[1].numpy()
+    prob_c = torch.softmax(model(crop_tensor(rgb, box, size))[0][0].float(), 0)[1].numpy()
     full = data.paste_crop(np.ascontiguousarray(prob_c, np.float32), box, (h, w)) > 0.5
     return largest_component(full) if full.any() else full
 
