@@ -4,11 +4,12 @@ PVNet: detection-free, two passes of the same network. Pass 1 segments the whole
 crop size; the largest predicted component gives a square box; pass 2 runs on that crop, keypoints are voted with
 RANSAC and the pose solved with PnP using the crop's intrinsics. No ground truth is used.
 DenseFusion: like the original LINEMOD evaluation it needs an object segmentation; it takes the frame's visible mask of
-gt index 0 (mask_visib/IIIIII_000000.png), i.e. oracle segmentation. Its results are therefore upper bounds for the
-segmentation stage.
+gt index 0 (mask_visib/IIIIII_000000.png), i.e. oracle segmentation, unless the caller puts a learnt mask into
+`Frame.mask` (predict-pose --segmentation, models/segmentation.py). With the oracle its results are upper bounds for
+the segmentation stage.
 Optional refinement (`refine_points_mm`, predict-pose --refine icp): trimmed ICP of the frame's depth points inside
 its visible mask onto dense model samples (models/refine.py), after any of the networks.
-PoseDiffusion: crops the box of the frame's visible mask (oracle detection, as DenseFusion's oracle segmentation) and
+PoseDiffusion: crops the box of the frame's mask (oracle detection, or the learnt one, as DenseFusion's) and
 samples the pose with seeded DDIM chains (models/posediffusion.py).
 """
 from __future__ import annotations
@@ -32,7 +33,7 @@ def uses_oracle_mask(kind: str) -> bool:
     return kind != "pvnet"
 
 
-def _crop_tensor(rgb: np.ndarray, box, size: int) -> torch.Tensor:
+def crop_tensor(rgb: np.ndarray, box, size: int) -> torch.Tensor:
     """(1,3,size,size) uint8 tensor of the `box` crop of an (H,W,3) image."""
     return torch.from_numpy(np.ascontiguousarray(data.crop_image(rgb, box, size).transpose(2, 0, 1)))[None]
 
@@ -42,17 +43,27 @@ def _to_batch(sample: dict) -> dict:
 
 
 @torch.no_grad()
-def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, generator: torch.Generator,
-                  crop_scale: float = data.BOX_SCALE):
-    """(R (3,3), t (3,) mm, score) from the image alone, or None when nothing is segmented."""
-    h, w = frame.rgb.shape[:2]
+def detect_box(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE):
+    """Coarse pass of a network whose first output is 2-class segmentation logits: the whole (H,W,3) image letterboxed
+    and downscaled to `size`, the largest predicted component -> square box (x0, y0, side) in original pixels,
+    `crop_scale` times its extent; None when fewer than 3 pixels are segmented."""
+    h, w = rgb.shape[:2]
     box1 = data.full_box(w, h)
-    seg1, _ = model(_crop_tensor(frame.rgb, box1, size))
+    seg1 = model(crop_tensor(rgb, box1, size))[0]
     m1 = largest_component(seg1[0].argmax(0).numpy() == 1)
     if m1.sum() < 3:
         return None
-    box2 = data.box_from_crop_mask(m1, box1, crop_scale)
-    seg2, vec2 = model(_crop_tensor(frame.rgb, box2, size))
+    return data.box_from_crop_mask(m1, box1, crop_scale)
+
+
+@torch.no_grad()
+def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, generator: torch.Generator,
+                  crop_scale: float = data.BOX_SCALE):
+    """(R (3,3), t (3,) mm, score) from the image alone, or None when nothing is segmented."""
+    box2 = detect_box(model, frame.rgb, size, crop_scale)
+    if box2 is None:
+        return None
+    seg2, vec2 = model(crop_tensor(frame.rgb, box2, size))
     res = vote_keypoints(seg2[0], vec2[0], generator=generator)
     if res is None:
         return None
@@ -83,7 +94,7 @@ def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: Ob
         return None
     box = data.box_from_mask(frame.mask, crop_scale)
     Kc = torch.as_tensor(data.crop_K(ref.K, box, size))[None]
-    R, t, score = posediffusion.predict(model, _crop_tensor(frame.rgb, box, size), Kc, torch.as_tensor(geom.keypoints_mm[-1]),
+    R, t, score = posediffusion.predict(model, crop_tensor(frame.rgb, box, size), Kc, torch.as_tensor(geom.keypoints_mm[-1]),
                                         torch.tensor([geom.diameter_mm]), generator=generator)
     return R[0].double().numpy(), t[0].double().numpy(), float(score[0])
 
