@@ -66,6 +66,9 @@ def add_placement_args(g) -> None:
                    help="table: any side of the target, or the camera's side of it")
     g.add_argument("--collision-tol-mm", type=float, default=_SET.collision_tol_mm,
                    help="table: real depth points may lie this deep inside the trigger's convex hull")
+    g.add_argument("--unplaceable", choices=("fail", "skip"), default=_SET.unplaceable,
+                   help="a chosen frame with no admissible trigger pose (e.g. dense clutter around the target): fail "
+                        "the run naming it, or skip it (left clean, listed as frames_skipped in the manifest)")
     g.add_argument("--support-tol-mm", type=float, default=_SET.support_tol_mm,
                    help="table: the labelled target's lowest point, and real surface the shadow falls on, within "
                         "this of the fitted plane")
@@ -114,7 +117,8 @@ def settings_from_args(a):
                           target_obj_id=a.target_obj_id, split=a.split, seed=a.seed, offset=off, placement=pol,
                           spp=a.spp, variant=a.variant, threads=a.threads, z_tol_mm=a.z_tol_mm,
                           min_trigger_px=a.min_trigger_px, jpeg_quality=a.jpeg_quality,
-                          collision_tol_mm=a.collision_tol_mm, support_tol_mm=a.support_tol_mm)
+                          collision_tol_mm=a.collision_tol_mm, support_tol_mm=a.support_tol_mm,
+                          unplaceable=a.unplaceable)
 
 
 class Terminated(KeyboardInterrupt):
@@ -163,6 +167,9 @@ def poison_bop_main(argv=None) -> int:
     print(f"dataset: {a.output}\n  split {man['split']}: {man['frames_triggered']} of {man['frames_total']} frames "
           f"triggered (obj_id {man['trigger_obj_id']}), target obj_id {man['target_obj_id']}, seed {man['seed']}, "
           f"variant {man['variant']}")
+    if man["frames_skipped"]:
+        print(f"  {len(man['frames_skipped'])} chosen frame(s) had no admissible trigger pose and were left clean "
+              f"(--unplaceable skip; listed in manifest.json frames_skipped)")
     return 0
 
 

@@ -31,6 +31,11 @@ chosen by `poisoned_indices` from the seed):
   trigger masks are mask/IIIIII_trigger.png and mask_visib/IIIIII_trigger.png; existing mask_visib files and
   scene_gt_info.json of chosen frames lose the pixels the trigger now hides.
 
+A chosen frame where the placement finds no admissible pose (no support plane, every draw inside the real
+scene, too little visible) fails the run naming the frame, or with `--unplaceable skip` stays clean: its
+scene_attack.json entry says `trigger_skipped` (why) and the manifest lists it under `frames_skipped`, so fewer
+than round(P x N) frames carry the trigger and `frames_triggered` says how many.
+
 Frames not chosen and every other file are copied byte for byte, except posepoison's render bookkeeping (hidden
 entries such as `.done/`, `.frames/`, temporaries) and the input's manifest.json: OUT's manifest.json says
 `"format": "posepoison-poison-bop/1"` and names its source (`"source": {"path", "sha256", "format"}`: the input's
@@ -85,6 +90,14 @@ class PoisonError(ValueError):
     """Bad input or an unmet constraint; the message names the problem and the fix."""
 
 
+class Unplaceable(PoisonError):
+    """A chosen frame where the placement finds no admissible trigger pose (a frame's scene, not bad input):
+    with `unplaceable="skip"` the frame stays clean and is listed, else the run fails naming it."""
+
+
+UNPLACEABLE = ("fail", "skip")
+
+
 @dataclass(frozen=True)
 class PoisonSettings:
     input: str
@@ -107,6 +120,7 @@ class PoisonSettings:
     min_trigger_px: int = 20              # visible trigger pixels (after the z-test) a chosen frame needs
     brightness_range: tuple = (0.25, 4.0)
     jpeg_quality: int = 95                # for datasets whose RGB is JPEG (written back as JPEG)
+    unplaceable: str = "fail"             # a chosen frame without an admissible trigger pose: fail, or skip it (clean)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -139,6 +153,8 @@ def validate(s: PoisonSettings) -> dict:
         validate_rate(s.poison_rate)
     except ValueError as e:
         raise PoisonError(f"{e}; pass a fraction such as 0.1") from None
+    if s.unplaceable not in UNPLACEABLE:
+        raise PoisonError(f"--unplaceable must be one of {', '.join(UNPLACEABLE)}, got {s.unplaceable!r}")
     if not 1 <= s.spp <= MAX_SPP:
         raise PoisonError(f"--spp must be between 1 and {MAX_SPP} (Mitsuba's sample count), got {s.spp}")
     if s.threads is not None and s.threads < 0:
@@ -486,12 +502,12 @@ def _place(s, fr, layer, T_target_m, real_mm, W, H, K, trigger_v_m, target_v_m, 
             return T, depth, mask
     where = f"{fr.rel / 'rgb'} frame {fr.im_id}"
     if pol.policy == "attached":
-        raise PoisonError(f"{where}: the attached trigger has {best} visible pixels after the depth test "
+        raise Unplaceable(f"{where}: the attached trigger has {best} visible pixels after the depth test "
                           f"(needs >= {s.min_trigger_px}; it is out of view or behind the real surface: median "
                           f"{gap:.0f} mm behind the measured depth); "
                           f"change --attach-t-mm/--attach-rot-deg, use --placement anywhere-visible, "
                           f"or lower --min-trigger-px")
-    raise PoisonError(f"{where}: no {pol.policy} placement in {tries} tries had >= {s.min_trigger_px} visible pixels "
+    raise Unplaceable(f"{where}: no {pol.policy} placement in {tries} tries had >= {s.min_trigger_px} visible pixels "
                       f"and visib_fract >= {pol.min_trigger_visib} (best {best} px); relax the constraint")
 
 
@@ -520,11 +536,11 @@ def _fit_support(s, fr, K, real_mm, target_mask, R_target, t_target_mm, target_v
     try:
         plane = fit_plane(ring_points(K, real_mm, target_mask, float(t_target_mm[2])), rng)
     except NoSupportPlane as e:
-        raise PoisonError(f"{_frame_name(fr)}: no support plane: {e}; --placement table needs the real depth of the "
+        raise Unplaceable(f"{_frame_name(fr)}: no support plane: {e}; --placement table needs the real depth of the "
                           f"table around the target: use --placement attached or anywhere-visible") from None
     base = float(plane.height_mm(target_v_mm @ np.asarray(R_target).T + t_target_mm).min())
     if abs(base) > s.support_tol_mm:
-        raise PoisonError(f"{_frame_name(fr)}: the plane fitted around the target ({plane.inliers} of {plane.points} "
+        raise Unplaceable(f"{_frame_name(fr)}: the plane fitted around the target ({plane.inliers} of {plane.points} "
                           f"depth points, normal {np.round(plane.normal, 2).tolist()}) is {base:.0f} mm from the "
                           f"labelled target's lowest point (allowed {s.support_tol_mm:g} mm): the target does not "
                           f"stand on it; raise --support-tol-mm or use --placement attached")
@@ -590,7 +606,7 @@ def _place_table(s, fr, layer, T_target_m, real_mm, K, plane, table: TableTrigge
         return T, depth, mask, T_p2c, {**rec, "hidden_vertex_fraction": hidden, "draws": n_draws,
                                         "rejected": {w: n for w, n in why.items() if n}}
     tally = ", ".join(f"{n} {w}" for w, n in why.items() if n)
-    raise PoisonError(f"{_frame_name(fr)}: no table placement in {pol.max_tries} draws ({tally}; collision "
+    raise Unplaceable(f"{_frame_name(fr)}: no table placement in {pol.max_tries} draws ({tally}; collision "
                       f"tolerance {s.collision_tol_mm:g} mm); raise --table-max-gap-mm or --collision-tol-mm, lower "
                       f"--min-trigger-px or --min-trigger-visib, or use --placement attached")
 
@@ -682,6 +698,7 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
         attack = {sd: {} for sd in v["scenes"]}
         new_gt = {sd: None for sd in v["scenes"]}
         chosen_list = []
+        skipped = []
         for n, fr in enumerate(frames):
             sd, im = fr.scene_dir, fr.im_id
             g = v["gts"][sd][im][fr.gt_idx]
@@ -689,8 +706,19 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
             entry = {"triggered": n in chosen, "label_is_attacked": n in chosen,
                      "true_cam_R_m2c": g.R.reshape(-1).tolist(), "true_cam_t_m2c": g.t_mm.tolist(),
                      "attack_cam_R_m2c": R_att.reshape(-1).tolist(), "attack_cam_t_m2c": t_att.tolist()}
+            trig = None
             if n in chosen:
-                entry["trigger"] = _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, table, tmp)
+                try:
+                    trig = _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, table, tmp)
+                except Unplaceable as e:
+                    if s.unplaceable != "skip":
+                        raise
+                    entry.update(triggered=False, label_is_attacked=False, trigger_skipped=str(e))
+                    skipped.append({"split": fr.split, "scene": str(fr.rel), "im_id": im, "reason": str(e)})
+                    if progress:
+                        progress(f"{fr.rel} frame {im}: skipped, left clean ({e})")
+            if trig is not None:
+                entry["trigger"] = trig
                 raw = new_gt[sd] if new_gt[sd] is not None else bop.load_json(sd / "scene_gt.json")
                 raw[str(im)][fr.gt_idx] = bop.pose_entry(R_att, t_att, g.obj_id)
                 new_gt[sd] = raw
@@ -714,6 +742,7 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
                "split": v["split"], "seed": s.seed, "settings": s.to_dict(), "target_obj_id": v["target_id"],
                "trigger_obj_id": v["trigger_id"], "trigger_mesh": str(Path(s.trigger).resolve()),
                "frames_total": len(frames), "frames_triggered": len(chosen_list), "chosen_frames": chosen_list,
+               "frames_skipped": skipped,
                "variant": layers.variant, "versions": package_versions(),
                "lighting": "trigger radiance scaled per frame by photo/render mean linear luminance of the target" +
                            ("; the photo darkened by the trigger's rendered shadow on the fitted support plane"

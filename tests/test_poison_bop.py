@@ -435,6 +435,22 @@ def test_bad_input_exit_2_and_nothing_written(tmp_path, capsys, syn_mini, case):
     assert _hashes(d) == before
 
 
+def test_unplaceable_skip_leaves_the_frames_clean_and_lists_them(tmp_path, capsys, syn_mini):
+    """The 'invisible' attachment fails every frame; with --unplaceable skip the run finishes with both frames clean:
+    images and labels byte-identical to the input, scene_attack.json and the manifest saying why."""
+    out = tmp_path / "out"
+    assert _run(syn_mini, out, f"--attach-t-mm={SYN_INVISIBLE}", "--unplaceable", "skip", rate="1.0") == 0
+    assert "2 chosen frame(s) had no admissible trigger pose" in capsys.readouterr().out
+    src, dst = _hashes(syn_mini), _hashes(out)
+    for rel in ("rgb/000000.png", "rgb/000001.png", "depth/000000.png", "scene_gt.json", "scene_gt_info.json"):
+        assert dst[str(SYN / rel)] == src[str(SYN / rel)], rel
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["frames_triggered"] == 0 and [f["im_id"] for f in man["frames_skipped"]] == [0, 1]
+    assert man["settings"]["unplaceable"] == "skip"
+    att = bop.read_scene_attack(out / SYN)
+    assert all(not e["triggered"] and "0 visible pixels" in e["trigger_skipped"] for e in att.values())
+
+
 def test_refuses_non_empty_output(tmp_path, capsys, syn_mini):
     out = tmp_path / "out"
     out.mkdir()
