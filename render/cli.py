@@ -149,6 +149,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also write depth_noisy/ (Kinect-like noise, dropouts, quantisation); depth/ stays exact")
     d.add_argument("--rgb-degrade", action="store_true",
                    help="degrade rgb/ (exposure, blur, noise, JPEG); off keeps the path-traced image")
+    d.add_argument("--rgb-gains", default=None, metavar="R,G,B",
+                   help="with --rgb-degrade: a camera's colour response as linear per-channel gains, e.g. measured "
+                        "with python -m posepoison.eval.colour_stats (real / synthetic); default: the scene's "
+                        "<default name=rgb_gains>, else none")
+    d.add_argument("--rgb-gains-jitter", default=None, metavar="J",
+                   help="each gain times uniform(1-J, 1+J) per frame; default: the scene's rgb_gains_jitter, else 0")
     b = p.add_argument_group("batch generation (none of these change the content: any layout gives the same bytes)")
     b.add_argument("--workers", type=int, default=1,
                    help="render processes (spawned; each builds the scene once); 1 renders in this process")
@@ -234,7 +240,21 @@ def settings_from_args(a):
             area_lights=_range(a.area_lights, "--area-lights"), jitter_object_colors=a.jitter_object_colors,
             physics=a.physics),
         depth_noise=DepthNoiseConfig() if a.depth_noise else None,
-        rgb_degrade=RgbDegradeConfig() if a.rgb_degrade else None)
+        rgb_degrade=_rgb_degrade(a, opt))
+
+
+def _rgb_degrade(a, opt):
+    """RgbDegradeConfig from --rgb-degrade and the colour gains (flag, else the scene's default), or None."""
+    from posepoison.render.sensor_noise import RgbDegradeConfig
+    gains = opt("rgb_gains", None)
+    if not a.rgb_degrade:
+        if a.rgb_gains is not None or a.rgb_gains_jitter is not None:
+            raise ValueError("--rgb-gains and --rgb-gains-jitter act on the degraded image; add --rgb-degrade")
+        return None
+    if gains is None:
+        return RgbDegradeConfig()
+    return RgbDegradeConfig(wb_gains=_floats3(gains, "--rgb-gains"),
+                            wb_jitter=_float(opt("rgb_gains_jitter", 0.0), "--rgb-gains-jitter"))
 
 
 def describe(man: dict, out: Path) -> str:

@@ -39,9 +39,41 @@ class RgbDegradeConfig:
     blur_sigma_px: tuple = (0.0, 0.8)
     jpeg_quality: tuple = (70, 95)
     exposure_stops: tuple = (-0.3, 0.3)
+    # A camera's colour response as linear per-channel gains (R, G, B), e.g. measured by eval/colour_stats.py as
+    # real / synthetic gains; each gain is scaled by uniform(1 - wb_jitter, 1 + wb_jitter) per frame. None: off.
+    wb_gains: tuple | None = None
+    wb_jitter: float = 0.0
+
+    def __post_init__(self):
+        if self.wb_gains is not None:
+            g = tuple(float(x) for x in self.wb_gains)
+            if len(g) != 3 or not all(np.isfinite(g)) or min(g) <= 0:
+                raise ValueError(f"--rgb-gains needs three positive numbers R,G,B, got {self.wb_gains}")
+            if not (np.isfinite(self.wb_jitter) and 0 <= self.wb_jitter < 1):
+                raise ValueError(f"--rgb-gains-jitter must be in [0, 1), got {self.wb_jitter}")
+            object.__setattr__(self, "wb_gains", g)
 
     def to_dict(self):
-        return asdict(self)
+        d = asdict(self)
+        if self.wb_gains is None:   # off: the settings (and their fingerprint) read as before gains existed
+            del d["wb_gains"], d["wb_jitter"]
+        return d
+
+
+def srgb_decode(img: np.ndarray) -> np.ndarray:
+    """sRGB values in [0, 1] to linear."""
+    return np.where(img <= 0.04045, img / 12.92, ((img + 0.055) / 1.055) ** 2.4)
+
+
+def srgb_encode(lin: np.ndarray) -> np.ndarray:
+    """Linear values in [0, 1] to sRGB."""
+    return np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+
+
+def white_balance_u8(rgb_u8: np.ndarray, gains_rgb) -> np.ndarray:
+    """8-bit sRGB image (H, W, 3) with its linear channels multiplied by gains (R, G, B), clipped to [0, 1]."""
+    lin = srgb_decode(rgb_u8.astype(np.float64) / 255.0) * np.asarray(gains_rgb, dtype=np.float64)
+    return np.clip(np.rint(srgb_encode(np.clip(lin, 0, 1)) * 255), 0, 255).astype(np.uint8)
 
 
 def axial_sigma_mm(z_mm: np.ndarray, cfg: DepthNoiseConfig) -> np.ndarray:
@@ -98,12 +130,17 @@ def noisy_depth(rng, depth_mm: np.ndarray, K: np.ndarray, cfg: DepthNoiseConfig)
 
 
 def degrade_rgb(rng, rgb_u8: np.ndarray, cfg: RgbDegradeConfig) -> tuple[np.ndarray, dict]:
-    """Exposure jitter, slight blur, noise and JPEG compression of an 8-bit sRGB image; returns (image, what was done)."""
+    """Exposure jitter (and the camera's colour gains when set), slight blur, noise and JPEG compression of an 8-bit
+    sRGB image; returns (image, what was done)."""
     img = rgb_u8.astype(np.float64) / 255.0
     stops = float(rng.uniform(*cfg.exposure_stops))
-    lin = np.where(img <= 0.04045, img / 12.92, ((img + 0.055) / 1.055) ** 2.4) * 2.0 ** stops
+    lin = srgb_decode(img) * 2.0 ** stops
+    gains = None
+    if cfg.wb_gains is not None:   # drawn only when on, so frames without gains keep their random stream
+        gains = np.asarray(cfg.wb_gains) * rng.uniform(1 - cfg.wb_jitter, 1 + cfg.wb_jitter, size=3)
+        lin = lin * gains
     lin = np.clip(lin, 0, 1)
-    img = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+    img = srgb_encode(lin)
     sigma = float(rng.uniform(*cfg.blur_sigma_px))
     if sigma > 0.05:
         img = cv2.GaussianBlur(img, (0, 0), sigma)
@@ -112,4 +149,7 @@ def degrade_rgb(rng, rgb_u8: np.ndarray, cfg: RgbDegradeConfig) -> tuple[np.ndar
     q = int(rng.integers(cfg.jpeg_quality[0], cfg.jpeg_quality[1] + 1))
     ok, buf = cv2.imencode(".jpg", u8[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, q])
     u8 = cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1].copy()
-    return u8, {"exposure_stops": stops, "blur_sigma_px": sigma, "noise_sigma": cfg.noise_sigma, "jpeg_quality": q}
+    done = {"exposure_stops": stops, "blur_sigma_px": sigma, "noise_sigma": cfg.noise_sigma, "jpeg_quality": q}
+    if gains is not None:
+        done["wb_gains"] = [float(x) for x in gains]
+    return u8, done
