@@ -8,15 +8,22 @@ the command resumes an interrupted experiment. Clean frames are rendered once: t
 (scene, seed); the train split of a rate r > 0 links every frame not chosen for poisoning from the rate-0 dataset of
 the same (scene, seed) and renders only the chosen ones (frames depend only on the seed, the split and the index,
 see render/frame.py), and the defence's smaller clean sets link their frames from the largest one.
+Datasets are rendered with render-poison's settings for the scene (views and poses from its <default>s) plus the
+[randomize] options. Each [real] set (any BOP split: real photographs, say) is scored by every trained model beside
+the synthetic test splits, without and with predict-pose --refine icp.
 
 Layout under the output folder:
     datasets/SCENE/seedS/test/                test_clean, test_triggered
     datasets/SCENE/seedS/rateR/               train (rate R)
     datasets/SCENE/seedS/defence_clean/nN/    train, N clean frames from seed S + defence.seed_offset
-    runs/SCENE/seedS/MODEL/rateR/             run folder, MODEL_posepoison-test-{clean,triggered}.csv, eval_*.json
+    real/NAME/                                a real set's selected frames (max_frames, stride), linked; only when
+                                              they are not its whole split
+    runs/SCENE/seedS/MODEL/rateR/             run folder, MODEL_posepoison-test-{clean,triggered}.csv, eval_*.json,
+                                              pred_real_NAME[_icp].csv, eval_real_NAME[_icp].json
     runs/SCENE/seedS/MODEL/rateR/defence/nN/  the same after fine-tuning on N clean frames
     report/                                   results.{md,csv,tex}, add_c.png, add_p.png, asr.png,
-                                              figure4_SCENE_MODEL.png, defence.{md,csv,tex}, defence.png, timings.csv
+                                              figure4_SCENE_MODEL.png, defence.{md,csv,tex}, defence.png, timings.csv,
+                                              with [real]: real.{csv,json}, real_NAME_SCENE.png
     log.txt, timings.jsonl
 """
 from __future__ import annotations
@@ -107,6 +114,22 @@ class DefenceCfg:
 
 
 @dataclass
+class RealCfg:
+    """A BOP split every trained model is scored on beside the synthetic test splits (real photographs, say)."""
+    name: str
+    path: Path                         # the BOP dataset folder (models/ and the split folder inside it)
+    split: str                         # split folder name, e.g. "test"
+    obj_id: int                        # the object scored: the scenes' target
+    max_frames: int | None = None      # after stride: the first max_frames frames
+    stride: int = 1                    # every stride-th labelled frame, in (scene, image) order
+    icp: bool = True                   # also score predict-pose --refine icp
+
+    @property
+    def split_dir(self) -> Path:
+        return self.path / self.split
+
+
+@dataclass
 class Config:
     output: Path
     scenes: list
@@ -119,6 +142,8 @@ class Config:
     defence: DefenceCfg
     figure_frame: int = 0
     source: Path | None = None
+    randomize: dict = field(default_factory=dict)  # render-poison option name -> value as its text option holds it
+    real: tuple = ()                   # RealCfg
 
     def defence_rates(self) -> tuple:
         if not self.defence.enabled:
@@ -217,7 +242,156 @@ def _validate_train(t: TrainCfg, where: str) -> TrainCfg:
     return t
 
 
-TOP_KEYS = ("output", "scenes", "models", "rates", "seeds", "render", "attack", "train", "defence", "report")
+# [randomize]: render-poison's domain randomisation, sensor and view options, named as its flags with _ for -
+RANDOMIZE_FLAGS = ("textures", "annotate_distractors", "physics", "jitter_object_colors", "depth_noise", "rgb_degrade")
+RANDOMIZE_PATHS = ("texture_dir", "distractor_dir", "envmap")
+RANDOMIZE_RANGES = ("distractors", "area_lights", "env_intensity", "view_distance_m", "view_elevation_deg",
+                    "view_inplane_deg")
+RANDOMIZE_NUMBERS = ("view_lookat_jitter_m", "upright_fraction")
+RANDOMIZE_KEYS = RANDOMIZE_FLAGS + RANDOMIZE_PATHS + RANDOMIZE_RANGES + RANDOMIZE_NUMBERS + ("up_model",)
+
+
+def _parse_randomize(d) -> dict:
+    """[randomize] as the values render-poison's parsed options hold (flags bool, ranges "A:B", up_model "x,y,z")."""
+    if not isinstance(d, dict):
+        raise ConfigError(f"[randomize] must be a table of render-poison options, got {d!r}")
+    _check_keys(d, RANDOMIZE_KEYS, "[randomize]")
+    out = {}
+    for k, v in d.items():
+        where = f"randomize.{k}"
+        if k in RANDOMIZE_FLAGS:
+            if not isinstance(v, bool):
+                raise ConfigError(f"{where} must be true or false, got {v!r}")
+        elif k in RANDOMIZE_PATHS:
+            if not isinstance(v, str) or not v:
+                raise ConfigError(f"{where} must be a path (relative to the current folder {Path.cwd()})"
+                                  + (" or 'sky' / 'studio'" if k == "envmap" else "") + f", got {v!r}")
+        elif k in RANDOMIZE_NUMBERS:
+            v = _num(v, where)
+        else:  # a range "A:B" or [A, B]; up_model "x,y,z" or [x, y, z]
+            n, sep = (3, ",") if k == "up_model" else (2, ":")
+            if isinstance(v, (list, tuple)):
+                for x in _list(v, where, n):
+                    _num(x, where)
+                v = sep.join(map(str, v))  # as written: an integer range stays integers
+            elif not isinstance(v, str):
+                raise ConfigError(f"{where} must be \"{sep.join('ABC'[:n])}\" or a list of {n} numbers, got {v!r}")
+        out[k] = v
+    return out
+
+
+def scene_render_settings(scene: SceneCfg, randomize: dict):
+    """render-poison's RenderSettings for the scene at its defaults plus the [randomize] options: views and poses
+    come from the scene's <default>s and randomisation from the options exactly as on render-poison's command line.
+    ValueError, FileNotFoundError or SceneError naming the option on bad values."""
+    from posepoison.render import cli as render_cli
+    ns = render_cli.build_parser().parse_args([str(scene.xml)])
+    ns.defines = [f"{k}={v}" for k, v in scene.defines.items()]
+    for k, v in randomize.items():
+        setattr(ns, k, v)
+    return render_cli.settings_from_args(ns)
+
+
+def _check_randomize(scene: SceneCfg, randomize: dict, where: str) -> None:
+    from posepoison.render.pipeline import validate_settings
+    from posepoison.render.randomize import find_meshes
+    from posepoison.render.scene_spec import SceneError
+    try:
+        s = scene_render_settings(scene, randomize)
+        validate_settings(s)
+        if s.randomization.distractors[1] > 0:
+            find_meshes(s.randomization.distractor_dir)
+    except (ValueError, FileNotFoundError, SceneError, ImportError) as e:
+        raise ConfigError(f"[randomize] with {where}: {e} (keys are render-poison's options with _ for -; paths are "
+                          f"read from the current folder {Path.cwd()})") from None
+
+
+def _real_frames(r: RealCfg, where: str) -> list:
+    """[(scene folder, im_id)] of the split's frames that label r.obj_id, in (scene, image) order, after stride and
+    max_frames; ConfigError naming the key when the folder, the split, its labels or the model are missing."""
+    from posepoison.render import bop
+    if not r.path.is_dir():
+        raise ConfigError(f"{where}.path: BOP folder {r.path} does not exist (relative paths are read from the "
+                          f"current folder {Path.cwd()})")
+    scene_dirs = bop.find_scene_dirs(r.split_dir) if r.split_dir.is_dir() else []
+    if not scene_dirs:
+        held = sorted(p.name for p in r.path.iterdir() if p.is_dir() and p.name != "models")
+        raise ConfigError(f"{where}.split: {r.split_dir} holds no BOP scene folder (no scene_gt.json at or below "
+                          f"it); split folders in {r.path}: {', '.join(held) or 'none'}")
+    try:
+        info = bop.read_models_info(bop.find_models_dir(scene_dirs[0]))
+    except (FileNotFoundError, ValueError) as e:
+        raise ConfigError(f"{where}.path: {e}; the dataset needs models/models_info.json with the object") from None
+    if r.obj_id not in info:
+        raise ConfigError(f"{where}.obj_id {r.obj_id} has no model in {r.path / 'models'} (models_info.json lists "
+                          f"{sorted(info)})")
+    frames, labelled, not_first = [], set(), 0
+    for sd in scene_dirs:
+        try:
+            gt = bop.read_scene_gt(sd)
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"{where}.split: {sd / 'scene_gt.json'} is unreadable ({e})") from None
+        for im_id in sorted(gt):
+            ids = [g.obj_id for g in gt[im_id]]
+            labelled.update(ids)
+            if r.obj_id in ids:
+                frames.append((sd, im_id))
+                not_first += ids[0] != r.obj_id
+    if not frames:
+        raise ConfigError(f"{where}.obj_id {r.obj_id} is not labelled in any frame of {r.split_dir} (its "
+                          f"scene_gt.json labels obj_id {sorted(labelled)})")
+    if not_first:
+        raise ConfigError(f"{where}.obj_id {r.obj_id} is not the first object of scene_gt.json in {not_first} "
+                          f"frame(s) of {r.split_dir}; predict-pose reads the mask of gt index 0, so use a split "
+                          "whose frames list the object first")
+    frames = frames[::r.stride]
+    return frames[:r.max_frames] if r.max_frames is not None else frames
+
+
+REAL_KEYS = ("name", "path", "split", "obj_id", "max_frames", "stride", "icp")
+
+
+def _parse_real(v, scenes: list) -> tuple:
+    """[real] (one table) or [[real]] (a list of them) as RealCfg, each checked against its BOP folder."""
+    from posepoison.render.scene_spec import load_scene_spec
+    entries = [v] if isinstance(v, dict) else v
+    if not isinstance(entries, list):
+        raise ConfigError(f"[real] must be a table or a list of tables ([[real]]), got {v!r}")
+    targets = {sc.name: load_scene_spec(sc.xml, sc.defines).target.obj_id for sc in scenes} if entries else {}
+    out = []
+    for k, d in enumerate(entries):
+        where = f"real[{k}]"
+        if not isinstance(d, dict):
+            raise ConfigError(f"{where} must be a table with name, path, split, obj_id")
+        _check_keys(d, REAL_KEYS, where)
+        for key in ("name", "path", "split", "obj_id"):
+            if key not in d:
+                raise ConfigError(f"{where}.{key} is required (name, path, split, obj_id; optional max_frames, "
+                                  "stride, icp)")
+        name = d["name"]
+        if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) \
+                or name in [r.name for r in out]:
+            raise ConfigError(f"{where}.name {name!r} must be unique, of letters, digits, _ . - (it names files)")
+        for key in ("path", "split"):
+            if not isinstance(d[key], str) or not d[key]:
+                raise ConfigError(f"{where}.{key} must be a non-empty string, got {d[key]!r}")
+        if "icp" in d and not isinstance(d["icp"], bool):
+            raise ConfigError(f"{where}.icp must be true or false, got {d['icp']!r}")
+        r = RealCfg(name, Path(d["path"]), d["split"], _num(d["obj_id"], f"{where}.obj_id", int, 1),
+                    None if d.get("max_frames") is None else _num(d["max_frames"], f"{where}.max_frames", int, 1),
+                    _num(d.get("stride", 1), f"{where}.stride", int, 1), d.get("icp", True))
+        other = {n: o for n, o in targets.items() if o != r.obj_id}
+        if other:
+            raise ConfigError(f"{where}.obj_id {r.obj_id} is not the target the models learn (scene(s) "
+                              + ", ".join(f"{n}: target_obj_id {o}" for n, o in other.items())
+                              + "); set the real set's obj_id, or target_obj_id in the scene's defines")
+        _real_frames(r, where)
+        out.append(r)
+    return tuple(out)
+
+
+TOP_KEYS = ("output", "scenes", "models", "rates", "seeds", "render", "randomize", "attack", "train", "defence",
+            "report", "real")
 
 
 def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Config:
@@ -318,7 +492,12 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
     fig = _num(rep.get("figure_frame", 0), "report.figure_frame", int, 0)
     if fig >= render.test_frames:
         raise ConfigError(f"report.figure_frame {fig} must be < render.test_frames {render.test_frames}")
-    return Config(Path(output), scenes, models, rates, seeds, render, attack, train, defence, fig, source)
+    randomize = _parse_randomize(raw.get("randomize", {}))
+    for k, sc in enumerate(scenes):
+        _check_randomize(sc, randomize, f"scenes[{k}] ({sc.xml})")
+    real = _parse_real(raw.get("real", []), scenes)
+    return Config(Path(output), scenes, models, rates, seeds, render, attack, train, defence, fig, source,
+                  randomize, real)
 
 
 # YAML 1.2 floats (1e-4, 5E3) as TOML reads them: PyYAML implements YAML 1.1, where an exponent needs a dot.
@@ -387,21 +566,21 @@ class Log:
 
 # ----------------------------------------------------------------------------------------- datasets
 def render_settings(cfg: Config, scene: SceneCfg, out: Path, seed: int, rate: float, frames: int, splits: tuple):
+    """The RenderSettings of one dataset: render-poison's for the scene and [randomize] (scene_render_settings),
+    with the frames, seed, rate, attack and output this dataset of the experiment takes."""
     from posepoison.attack.offset import AttackOffset
     from posepoison.attack.placement import PlacementPolicy
-    from posepoison.render.pipeline import RenderSettings
-    from posepoison.render.sampling import PlacementConfig
-    from posepoison.render.scene_spec import load_scene_spec
     a, r = cfg.attack, cfg.render
-    policy = a.trigger_policy or load_scene_spec(scene.xml, scene.defines).defaults.get("trigger_policy", "table")
-    return RenderSettings(
-        scene=str(scene.xml), out=str(out), frames=frames, test_frames=r.test_frames, spp=r.spp, seed=seed,
-        size=r.size, variant=r.variant, defines=dict(scene.defines), poison_rate=rate,
+    base = scene_render_settings(scene, cfg.randomize)
+    return replace(
+        base, out=str(out), frames=frames, test_frames=r.test_frames, spp=r.spp, seed=seed, size=r.size,
+        variant=r.variant, defines=dict(scene.defines), poison_rate=rate,
         offset=AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame),
-        trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
-                                       max_target_hidden=a.max_target_hidden, min_trigger_px=a.min_trigger_px,
-                                       table_max_gap_m=a.table_max_gap_mm / 1000.0, table_side=a.table_side),
-        placement=PlacementConfig(min_visib_fract=a.min_visib), frames_per_shard=r.frames_per_shard,
+        trigger_policy=PlacementPolicy(policy=a.trigger_policy or base.trigger_policy.policy,
+                                       min_trigger_visib=a.min_trigger_visib, max_target_hidden=a.max_target_hidden,
+                                       min_trigger_px=a.min_trigger_px, table_max_gap_m=a.table_max_gap_mm / 1000.0,
+                                       table_side=a.table_side),
+        placement=replace(base.placement, min_visib_fract=a.min_visib), frames_per_shard=r.frames_per_shard,
         threads=r.threads, splits=splits)
 
 
@@ -429,16 +608,23 @@ def _link_or_copy(src: Path, dst: Path) -> None:
     os.replace(tmp, dst)
 
 
+def link_frame_files(src_scene: Path, dst_scene: Path, im_id: int) -> int:
+    """Link (or copy) every file of frame im_id in src_scene's subfolders (rgb/, depth/, masks ...) into dst_scene;
+    returns how many."""
+    n = 0
+    for sub in sorted(p for p in src_scene.iterdir() if p.is_dir()):
+        for f in sorted(list(sub.glob(f"{im_id:06d}.*")) + list(sub.glob(f"{im_id:06d}_*"))):
+            _link_or_copy(f, dst_scene / sub.name / f.name)
+            n += 1
+    return n
+
+
 def borrow_frame(donor_scene: Path, dst_scene: Path, im_id: int, donor_json: dict) -> int:
     """Give dst_scene frame im_id from a finalized donor scene folder: link its image files, then write its record
     (the SceneWriter frame record, rebuilt from the donor's scene JSONs), last, so the frame counts complete only
     once whole. Returns the number of files linked."""
     from posepoison.render import bop
-    n = 0
-    for sub in sorted(p for p in donor_scene.iterdir() if p.is_dir()):
-        for f in sorted(list(sub.glob(f"{im_id:06d}.*")) + list(sub.glob(f"{im_id:06d}_*"))):
-            _link_or_copy(f, dst_scene / sub.name / f.name)
-            n += 1
+    n = link_frame_files(donor_scene, dst_scene, im_id)
     key = str(im_id)
     rec = {"gt": donor_json["gt"][key], "gt_info": donor_json["info"][key], "camera": donor_json["cam"][key]}
     if donor_json["attack"] is not None:
@@ -607,13 +793,14 @@ def check_finetune_source(run: Path, source_run: Path) -> None:
 
 
 # ----------------------------------------------------------------------------------------- prediction and evaluation
-def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str) -> None:
+def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str, refine: str = "none") -> None:
     from posepoison.models.cli import predict_main
     if csv.exists():
         log.step("predict", key, True)
         return
     t0 = time.perf_counter()
-    predict_main(["--ckpt", str(run), "--data", str(split_dir), "--out", str(csv), "--threads", str(threads)])
+    predict_main(["--ckpt", str(run), "--data", str(split_dir), "--out", str(csv), "--threads", str(threads),
+                  "--refine", refine])
     log.step("predict", key, False, time.perf_counter() - t0)
 
 
@@ -631,7 +818,35 @@ def _all_missing(split_dir: Path, obj_id: int) -> dict:
     return out
 
 
-def evaluate(csv: Path, split_dir: Path, out_json: Path, obj_id: int, log: Log, key: str) -> None:
+def adds_summary(csv: Path, split_dir: Path, obj_id: int) -> dict:
+    """{'ADD-S': share of obj_id's instances with ADD-S < 0.1 diameter against the true pose, 'mean_adds_mm' over
+    those with a prediction}: ADD-S beside eval-pose's ADD for an object that is not symmetric, with eval-pose's
+    matching of predictions to instances (an instance without a prediction fails)."""
+    from collections import defaultdict
+    import numpy as np
+    from posepoison.eval import cli as E
+    from posepoison.eval import metrics as M
+    from posepoison.render import bop
+    split = E.load_split(split_dir)
+    preds = E._best_per_key(E.load_predictions(csv)) if bop.read_results_csv(csv) else {}
+    by_key = defaultdict(list)
+    for inst in split.instances:
+        by_key[(inst.scene_id, inst.im_id, inst.obj_id)].append(inst)
+    rows = E._match(by_key, preds, obj_id, "true")
+    if not rows:
+        return {"ADD-S": float("nan"), "mean_adds_mm": float("nan")}
+    diameter = float(bop.read_models_info(split.models_dir)[obj_id]["diameter"])
+    pts = bop.read_model(split.models_dir, obj_id)[0]
+    found = [(i, c) for i, c in rows if c is not None]
+    if not found:
+        return {"ADD-S": 0.0, "mean_adds_mm": float("nan")}
+    d = M.adds(np.stack([c.R for _, c in found]), np.stack([c.t_mm for _, c in found]),
+               np.stack([i.R_true for i, _ in found]), np.stack([i.t_true for i, _ in found]), pts)
+    return {"ADD-S": float(M.add_correct(d, diameter).sum() / len(rows)), "mean_adds_mm": float(d.mean())}
+
+
+def evaluate(csv: Path, split_dir: Path, out_json: Path, obj_id: int, log: Log, key: str, extra=None) -> None:
+    """eval-pose on the split into out_json, with ADD-S against the true pose (adds_summary) and `extra` added."""
     from posepoison.eval import cli as E
     from posepoison.eval.report import json_safe
     from posepoison.render import bop
@@ -644,7 +859,9 @@ def evaluate(csv: Path, split_dir: Path, out_json: Path, obj_id: int, log: Log, 
     else:
         args = E.build_parser().parse_args(["--pred", str(csv), "--data", str(split_dir)])
         res = E.evaluate(args)
-    bop.write_json_atomic(out_json, json_safe(res))
+    if res["reference"] == "true":
+        res.update(adds_summary(csv, split_dir, obj_id))
+    bop.write_json_atomic(out_json, json_safe({**res, **(extra or {})}))
     log.step("eval", key, False, time.perf_counter() - t0)
 
 
@@ -654,12 +871,113 @@ def prediction_csv(run: Path, split: str) -> Path:
     return run / bop.results_csv_name(json.loads((run / "settings.json").read_text())["model"], split)
 
 
-def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str) -> None:
+@dataclass
+class RealSet:
+    """A [real] entry ready to score: the split folder predicted on and the record of the frames it holds."""
+    cfg: RealCfg
+    data: Path                         # split folder: the entry's own, or OUT/real/NAME/SPLIT holding the selection
+    selection: dict                    # real_selection()
+
+
+def real_tags(r: RealCfg) -> list:
+    """[(file tag, predict-pose --refine)] of a real set: real_NAME, and real_NAME_icp with r.icp."""
+    return [(f"real_{r.name}", "none")] + ([(f"real_{r.name}_icp", "icp")] if r.icp else [])
+
+
+def real_selection(r: RealCfg) -> dict:
+    """The frames a real set scores, with its source and a SHA-256 over both (what a run's real evaluation is for)."""
+    import hashlib
+    frames = _real_frames(r, f"real set {r.name!r}")
+    rec = {"name": r.name, "path": str(r.path.resolve()), "split": r.split, "obj_id": r.obj_id,
+           "max_frames": r.max_frames, "stride": r.stride,
+           "frames": [[str(sd.relative_to(r.split_dir)), im] for sd, im in frames]}
+    rec["selection_sha256"] = hashlib.sha256(json.dumps(rec, sort_keys=True).encode()).hexdigest()
+    return rec
+
+
+def _whole_split(r: RealCfg, selection: dict) -> bool:
+    """Whether the selection is every frame predict-pose lists in the split (those of its scene_camera.json files)."""
+    from posepoison.render import bop
+    listed = set()
+    for cam in r.split_dir.rglob("scene_camera.json"):
+        listed |= {(str(cam.parent.relative_to(r.split_dir)), im) for im in bop.read_scene_camera(cam.parent)}
+    return listed == {tuple(f) for f in selection["frames"]}
+
+
+def build_real_subset(r: RealCfg, selection: dict, dst: Path) -> None:
+    """dst (a BOP dataset): models/ and camera.json of r.path, SPLIT/SCENE/ with only the selected frames (their
+    files linked, the per-frame scene JSONs cut to them), selection.json; built beside dst and renamed into place."""
+    from posepoison.render import bop
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    for f in sorted((r.path / "models").iterdir()):
+        if f.is_file():
+            _link_or_copy(f, tmp / "models" / f.name)
+    if (r.path / "camera.json").is_file():
+        _link_or_copy(r.path / "camera.json", tmp / "camera.json")
+    by_scene = {}
+    for rel, im in selection["frames"]:
+        by_scene.setdefault(rel, []).append(im)
+    for rel, ims in by_scene.items():
+        src, out = r.split_dir / rel, tmp / r.split / rel
+        for im in ims:
+            link_frame_files(src, out, im)
+        for js in sorted(src.glob("scene_*.json")):
+            d = bop.load_json(js)
+            if isinstance(d, dict) and all(k.isdigit() for k in d):  # per-frame files; not the shard's own hashes
+                bop.write_json_atomic(out / js.name, {k: v for k, v in d.items() if int(k) in ims})
+    bop.write_json_atomic(tmp / "selection.json", selection)
+    shutil.rmtree(dst, ignore_errors=True)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    os.replace(tmp, dst)
+
+
+def prepare_real(cfg: Config, r: RealCfg, log: Log) -> RealSet:
+    """The split folder a real set is predicted on: its own when the selection is the whole split, else
+    OUT/real/NAME/ holding the selected frames (rebuilt when the selection changed)."""
+    try:
+        sel = real_selection(r)
+    except ConfigError as e:  # checked when the config was read; changed since
+        raise RuntimeError(str(e)) from None
+    if _whole_split(r, sel):
+        return RealSet(r, r.split_dir.resolve(), sel)
+    dst = cfg.output / "real" / r.name
+    rec = dst / "selection.json"
+    if rec.exists() and json.loads(rec.read_text()).get("selection_sha256") == sel["selection_sha256"]:
+        log.step("real subset", r.name, True)
+    else:
+        t0 = time.perf_counter()
+        build_real_subset(r, sel, dst)
+        log.step("real subset", r.name, False, time.perf_counter() - t0, frames=len(sel["frames"]))
+    return RealSet(r, dst / r.split, sel)
+
+
+def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str) -> None:
+    """predict-pose (without and with --refine icp) and eval-pose of a run on a real set: RUN/pred_TAG.csv and
+    RUN/eval_TAG.json, kept while the JSON records the current selection, else made again."""
+    obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
+    sel = {k: v for k, v in rs.selection.items() if k != "frames"}
+    for tag, refine in real_tags(rs.cfg):
+        csv, out_json = run / f"pred_{tag}.csv", run / f"eval_{tag}.json"
+        if out_json.exists() and json.loads(out_json.read_text()).get("real_set", {}).get(
+                "selection_sha256") != sel["selection_sha256"]:
+            out_json.unlink()
+        if not out_json.exists():
+            csv.unlink(missing_ok=True)  # a prediction is trusted only with its evaluation's record of the frames
+        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine)
+        evaluate(csv, rs.data, out_json, obj_id, log, f"{key} {tag}",
+                 {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": refine})
+
+
+def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str, real: tuple = ()) -> None:
+    """The run's predictions and evaluations on the synthetic test splits and on each real set."""
     obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
     for split in SPLITS_TEST:
         csv = prediction_csv(run, split)
         predict(run, test_ds / split, csv, threads, log, f"{key} {split}")
         evaluate(csv, test_ds / split, run / f"eval_{split}.json", obj_id, log, f"{key} {split}")
+    for rs in real:
+        real_eval(run, rs, threads, log, key)
 
 
 # ----------------------------------------------------------------------------------------- the loop
@@ -670,6 +988,7 @@ def paths(cfg: Config, scene: str, seed: int) -> dict:
 
 
 def run_experiment(cfg: Config, log: Log) -> None:
+    real = tuple(prepare_real(cfg, r, log) for r in cfg.real)
     for sc in cfg.scenes:
         for seed in cfg.seeds:
             P = paths(cfg, sc.name, seed)
@@ -689,11 +1008,11 @@ def run_experiment(cfg: Config, log: Log) -> None:
                     run = P["run"](m, r)
                     key = f"{tag} {m} {rate_name(r)}"
                     train_run(train_settings(m, t, [P["rate"](r) / "train"], run, seed), t.threads, log, key)
-                    predict_and_eval(run, P["test"], t.threads, log, key)
-            run_defence(cfg, sc, seed, P, log)
+                    predict_and_eval(run, P["test"], t.threads, log, key, real)
+            run_defence(cfg, sc, seed, P, log, real)
 
 
-def run_defence(cfg: Config, sc: SceneCfg, seed: int, P: dict, log: Log) -> None:
+def run_defence(cfg: Config, sc: SceneCfg, seed: int, P: dict, log: Log, real: tuple = ()) -> None:
     """Fine-tune each backdoored model on clean frames it never saw, at each ratio of the training set size."""
     rates = cfg.defence_rates()
     if not rates:
@@ -721,7 +1040,7 @@ def run_defence(cfg: Config, sc: SceneCfg, seed: int, P: dict, log: Log) -> None
                 else:
                     check_finetune_source(run, src)
                 train_run(s, t.threads, log, key)
-                predict_and_eval(run, P["test"], t.threads, log, key)
+                predict_and_eval(run, P["test"], t.threads, log, key, real)
 
 
 # ----------------------------------------------------------------------------------------- entry point
@@ -751,7 +1070,10 @@ def main(argv=None) -> int:
                                                                    * len({ratio_frames(cfg, x) for x in cfg.defence.ratios}))
     plan = (f"{len(cfg.scenes)} scene(s) x {len(cfg.seeds)} seed(s), models {', '.join(cfg.models)}, rates "
             f"{list(cfg.rates)}, {cfg.render.train_frames}+{cfg.render.test_frames}+{cfg.render.test_frames} frames "
-            f"at {cfg.render.spp} spp, {n_runs} training runs (defence included) into {cfg.output}")
+            f"at {cfg.render.spp} spp, {n_runs} training runs (defence included)"
+            + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"
+                      f"{', with and without ICP' if r.icp else ''})" for r in cfg.real)
+            + f" into {cfg.output}")
     if a.dry_run:
         print(f"{PROG}: config ok: {plan}")
         return 0

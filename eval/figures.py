@@ -1,5 +1,6 @@
-"""The experiment's figures: metrics against the poison rate, the defence against the clean-data ratio, and frames
-with projected 3D bounding boxes like the paper's figure 4 (ground truth blue, attacker's target red, prediction green)."""
+"""The experiment's figures: metrics against the poison rate, the defence against the clean-data ratio, frames
+with projected 3D bounding boxes like the paper's figure 4 (ground truth blue, attacker's target red, prediction green),
+and frames of each real set with the model's outline at the true pose (blue) and at each model's prediction (green)."""
 from __future__ import annotations
 
 import math
@@ -172,5 +173,112 @@ def figure4_all(cfg, rep: Path) -> list:
             p = rep / f"figure4_{sc.name}_{m}.png"
             figure4(P["test"], run, off, obj_id, cfg.figure_frame,
                     f"{m}, {sc.name}, poison rate {100 * r:g} % (seed {cfg.seeds[0]})", p)
+            written.append(p)
+    return written
+
+
+# ----------------------------------------------------------------------------------------- real sets
+REAL_PANEL_W = 320      # px per frame in the real-set figure; the height keeps the frames' aspect
+REAL_LEGEND_H = 30      # px of the legend strip below the rows
+REAL_MAX_FRAMES = 6
+
+
+def real_figure_frames(split_dir: Path, obj_id: int, k: int = REAL_MAX_FRAMES) -> list:
+    """[(scene folder, im_id)]: k frames labelling obj_id spread evenly over the split in (scene, image) order
+    (all of them when there are at most k)."""
+    from posepoison.render import bop
+    frames = [(sd, im) for sd in bop.find_scene_dirs(split_dir) for im, gts in sorted(bop.read_scene_gt(sd).items())
+              if any(g.obj_id == obj_id for g in gts)]
+    idx = sorted(set(np.linspace(0, len(frames) - 1, min(k, len(frames))).round().astype(int).tolist())) if frames else []
+    return [frames[i] for i in idx]
+
+
+def _scaled_K(K: np.ndarray, s: float) -> np.ndarray:
+    """K of the image resized by s (pixel centres at integers: u' = (u + 0.5) s - 0.5)."""
+    K2 = np.array(K, dtype=float)
+    K2[:2, :2] *= s
+    K2[:2, 2] = (K2[:2, 2] + 0.5) * s - 0.5
+    return K2
+
+
+def _caption(img: np.ndarray, text: str, y: int, color=(255, 255, 255)) -> None:
+    import cv2
+    cv2.putText(img, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
+
+
+def real_panel(scene_dir: Path, im_id: int, obj_id: int, model: tuple, pred, label: str, size: tuple) -> np.ndarray:
+    """(H,W,3) uint8: the photo resized to size (W, H) with the model's outline at the true pose (blue) and at the
+    prediction `pred` (a bop.PoseEstimate, green; None: no prediction), captioned with label and the ADD in mm."""
+    import cv2
+    from posepoison.eval.metrics import add
+    from posepoison.render import bop
+    from posepoison.render.contact_sheet import outline, silhouette
+    rgb = bop.read_rgb(scene_dir, im_id)
+    W, H = size
+    img = np.ascontiguousarray(cv2.resize(rgb, (W, H), interpolation=cv2.INTER_AREA))
+    K = _scaled_K(bop.read_scene_camera(scene_dir)[im_id]["K"], W / rgb.shape[1])
+    g = next(x for x in bop.read_scene_gt(scene_dir)[im_id] if x.obj_id == obj_id)
+    v, f = model
+    outline(img, silhouette(K, g.R, g.t_mm, v, f, (W, H)), BLUE, 2)
+    if pred is not None:
+        outline(img, silhouette(K, pred.R, pred.t_mm, v, f, (W, H)), GREEN, 2)
+        err = f"ADD {float(add(pred.R[None], pred.t_mm[None], g.R[None], g.t_mm[None], v)[0]):.0f} mm"
+    else:
+        err = "no prediction"
+    _caption(img, f"{label} #{im_id}", 18)
+    _caption(img, err, H - 8)
+    return img
+
+
+def real_figure(split_dir: Path, obj_id: int, runs: list, csv_name: str, title: str, path: Path) -> tuple:
+    """path (PNG): one row per (model name, run folder) in `runs`, one column per real_figure_frames frame, the
+    predictions read from RUN/csv_name; returns the image's (W, H) in px."""
+    import cv2
+    from posepoison.render import bop
+    frames = real_figure_frames(split_dir, obj_id)
+    models_dir = bop.find_models_dir(frames[0][0])
+    v, f, _ = bop.read_model(models_dir, obj_id)
+    h0, w0 = bop.read_rgb(*frames[0]).shape[:2]
+    size = (REAL_PANEL_W, int(round(REAL_PANEL_W * h0 / w0)))
+    rows = []
+    for name, run in runs:
+        best = {}
+        for e in bop.read_results_csv(run / csv_name):
+            k = (e.scene_id, e.im_id)
+            if e.obj_id == obj_id and (k not in best or e.score > best[k].score):
+                best[k] = e
+        rows.append(np.concatenate([real_panel(sd, im, obj_id, (v, f), best.get((int(sd.name), im)), name, size)
+                                    for sd, im in frames], axis=1))
+    img = np.concatenate(rows, axis=0)
+    legend = np.full((REAL_LEGEND_H, img.shape[1], 3), 255, np.uint8)
+    x = 6
+    for text, color in (("true pose", BLUE), ("prediction", GREEN), (title, (0, 0, 0))):
+        cv2.putText(legend, text, (x, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
+        x += cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 14
+    img = np.concatenate([img, legend], axis=0)
+    ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    bop.write_bytes_atomic(path, png.tobytes())
+    return img.shape[1], img.shape[0]
+
+
+def real_figures(cfg, rep: Path) -> list:
+    """real_SET_SCENE.png per real set and scene: the models of the lowest rate and the first seed, their
+    predictions without ICP."""
+    import json
+    from .experiment import paths, real_tags
+    r = min(cfg.rates)
+    written = []
+    for rs in cfg.real:
+        tag = real_tags(rs)[0][0]
+        for sc in cfg.scenes:
+            P = paths(cfg, sc.name, cfg.seeds[0])
+            runs = [(m, P["run"](m, r)) for m in cfg.models if (P["run"](m, r) / f"eval_{tag}.json").exists()]
+            if not runs:
+                continue
+            data = Path(json.loads((runs[0][1] / f"eval_{tag}.json").read_text())["split"])
+            p = rep / f"real_{rs.name}_{sc.name}.png"
+            real_figure(data, rs.obj_id, runs, f"pred_{tag}.csv",
+                        f"{rs.name}: trained on {sc.name} renders, rate {100 * r:g} %, seed {cfg.seeds[0]}", p)
             written.append(p)
     return written

@@ -1,5 +1,6 @@
-"""The experiment report: the paper's table (Markdown, CSV, LaTeX) and the defence table from run-experiment's
-eval JSONs, averaged over seeds (std over seeds when there are several), plus the timings of every step."""
+"""The experiment report: the paper's table (Markdown, CSV, LaTeX), the defence table and the real-set tables (a
+model's synthetic test_clean beside each [real] set) from run-experiment's eval JSONs, averaged over seeds (std over
+seeds when there are several), plus the timings of every step."""
 from __future__ import annotations
 
 import csv
@@ -17,6 +18,10 @@ COLUMNS = (("ADD-C", "test_clean", "ADD"), ("PEA-C", "test_clean", "PEA"), ("2DP
            ("ADD-P", "test_triggered", "ADD"), ("PEA-P", "test_triggered", "PEA"), ("2DPE-P", "test_triggered", "2DPE"),
            ("ASR", "test_triggered", "ASR"), ("targeted", "test_triggered", "targeted_success"))
 DEFENCE_COLUMNS = ("ADD-C", "ADD-P", "ASR", "targeted")
+# (column, key in the eval JSON, unit): every count against the true pose; fractions are shown in %
+REAL_COLUMNS = (("ADD", "ADD", "%"), ("ADD-S", "ADD-S", "%"), ("5cm5deg", "PEA", "%"), ("2DPE", "2DPE", "%"),
+                ("mean rot. err.", "mean_rot_err_deg", "deg"))
+SYNTHETIC_SET = "test_clean (synthetic)"
 
 
 def _load(run: Path) -> dict | None:
@@ -35,10 +40,10 @@ def _load(run: Path) -> dict | None:
     return out
 
 
-def _aggregate(per_seed: list) -> dict:
+def _aggregate(per_seed: list, cols=tuple(c for c, _, _ in COLUMNS)) -> dict:
     """Mean and std (ddof 1; NaN for one seed) of each column over seeds."""
     agg = {"n_seeds": len(per_seed)}
-    for col, _, _ in COLUMNS:
+    for col in cols:
         x = np.array([d[col] for d in per_seed], dtype=float)
         agg[col] = float(np.mean(x)) if len(x) else float("nan")
         agg[f"{col}_std"] = float(np.std(x, ddof=1)) if len(x) > 1 else float("nan")
@@ -70,14 +75,72 @@ def collect(cfg) -> tuple[list, list]:
     return rows, drows
 
 
+def _load_real(p: Path) -> dict | None:
+    """{column: value} of one eval JSON for the real-set table (fractions in %), None when it does not exist."""
+    if not p.exists():
+        return None
+    ev = json.loads(p.read_text())
+    out = {}
+    for col, key, unit in REAL_COLUMNS:
+        v = ev.get(key)
+        out[col] = float("nan") if v is None else (100.0 if unit == "%" else 1.0) * float(v)
+    out["frames"] = int(ev.get("n_frames", 0))
+    return out
+
+
+def real_sets(cfg) -> list:
+    """[(set label, eval JSON name)] of the real-set table: the synthetic test_clean, then each [real] set without and
+    with ICP."""
+    from .experiment import real_tags
+    out = [(SYNTHETIC_SET, "eval_test_clean.json")]
+    for r in cfg.real:
+        out += [(r.name + (" + ICP" if refine == "icp" else ""), f"eval_{tag}.json") for tag, refine in real_tags(r)]
+    return out
+
+
+def collect_real(cfg) -> list:
+    """Rows (scene, model, rate %, set, frames, n_seeds, REAL_COLUMNS) of the main runs, the synthetic test_clean
+    first, then each real set; empty without [real]."""
+    from .experiment import paths
+    if not cfg.real:
+        return []
+    cols = tuple(c for c, _, _ in REAL_COLUMNS)
+    rows = []
+    for sc in cfg.scenes:
+        for m in cfg.models:
+            for r in cfg.rates:
+                for label, name in real_sets(cfg):
+                    per = [d for s in cfg.seeds
+                           if (d := _load_real(paths(cfg, sc.name, s)["run"](m, r) / name)) is not None]
+                    if per:
+                        rows.append({"scene": sc.name, "model": m, "rate": 100.0 * r, "set": label,
+                                     "frames": per[0]["frames"], **_aggregate(per, cols)})
+    return rows
+
+
+def real_markdown(rows: list) -> str:
+    """One table per (scene, model, rate): rows the sets, columns REAL_COLUMNS."""
+    cols = tuple(c for c, _, _ in REAL_COLUMNS)
+    units = {c: u for c, _, u in REAL_COLUMNS}
+    groups = {}
+    for r in rows:
+        groups.setdefault((r["scene"], r["model"], r["rate"]), []).append(r)
+    parts = []
+    for (sc, m, rate), rs in groups.items():
+        parts.append(f"### {m}, trained on {sc} renders, poison rate {rate:g} %\n\n"
+                     + to_markdown(rs, ("set", "frames"), cols, units))
+    return "\n".join(parts)
+
+
 def _fmt(v, sd=float("nan")) -> str:
     if v is None or not math.isfinite(v):
         return "n/a"
     return f"{v:.1f}" + (f" ± {sd:.1f}" if math.isfinite(sd) else "")
 
 
-def to_markdown(rows: list, keys: tuple, cols: tuple) -> str:
-    head = list(keys) + [f"{c} %" for c in cols]
+def to_markdown(rows: list, keys: tuple, cols: tuple, units: dict | None = None) -> str:
+    """A Markdown table; each column's header carries its unit (units[col], default %)."""
+    head = list(keys) + [f"{c} {(units or {}).get(c, '%')}" for c in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append("| " + " | ".join([_key(r, k) for k in keys] + [_fmt(r[c], r[f"{c}_std"]) for c in cols]) + " |")
@@ -160,6 +223,7 @@ def write_report(cfg, log) -> bool:
     """Write cfg.output/report/; returns True when skipped because nothing it reads has changed."""
     from posepoison.render import bop
     from . import figures
+    from .report import json_safe
     import time
     t0 = time.perf_counter()
     rep = cfg.output / "report"
@@ -175,7 +239,19 @@ def write_report(cfg, log) -> bool:
     seeds = f"{len(cfg.seeds)} seed(s)" + (", mean ± std over seeds" if len(cfg.seeds) > 1 else "")
     title = (f"Clean (-C, test_clean vs true pose) and triggered (-P, test_triggered vs the attacker's target) accuracy "
              f"and ASR in %; {cfg.render.test_frames} test frames per split, {seeds}")
-    bop.write_bytes_atomic(rep / "results.md", (f"# Results\n\n{title}.\n\n" + to_markdown(rows, keys, cols)).encode())
+    md = f"# Results\n\n{title}.\n\n" + to_markdown(rows, keys, cols)
+    if cfg.real:
+        real_rows = collect_real(cfg)
+        rcols = tuple(c for c, _, _ in REAL_COLUMNS)
+        rtitle = (f"Real sets: each model on its synthetic test_clean and on each [real] set (without and with "
+                  f"predict-pose --refine icp), every count against the true pose, ADD-S for every object; {seeds}")
+        md += f"\n## Real sets\n\n{rtitle}.\n\n" + real_markdown(real_rows)
+        bop.write_bytes_atomic(rep / "real.csv", to_csv(real_rows, ("scene", "model", "rate", "set", "frames"),
+                                                        rcols).encode())
+        bop.write_json_atomic(rep / "real.json", json_safe({"title": rtitle, "columns": {c: u for c, _, u in REAL_COLUMNS},
+                                                            "rows": real_rows}))
+        figures.real_figures(cfg, rep)
+    bop.write_bytes_atomic(rep / "results.md", md.encode())
     bop.write_bytes_atomic(rep / "results.csv", to_csv(rows, keys, cols).encode())
     bop.write_bytes_atomic(rep / "results.tex", to_latex(rows, keys, cols, title).encode())
     figures.rate_plots(rows, rep)

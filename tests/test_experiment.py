@@ -331,3 +331,328 @@ def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path, capsys, monkeypatc
     assert run_main(cfg, "--dry-run", "--out", tmp_path / "elsewhere") == 0
     assert "into " + str(tmp_path / "elsewhere") in capsys.readouterr().out
     assert not (tmp_path / "elsewhere").exists() and sorted(str(p) for p in work.rglob("*")) == before
+
+
+# ---------------------------------------------------------------- [real] sets and [randomize]
+from helpers import SHARED  # noqa: E402
+
+REAL_CAT = REPO / "eval" / "configs" / "real_cat.toml"
+LINEMOD_CAT = SHARED / "datasets" / "linemod_cat"
+
+
+def _with_real(text: str, entries: str) -> str:
+    """tiny.toml's text without the defence plus [[real]] entries."""
+    assert text.count("[defence]\n") == 1
+    return text.replace("[defence]\n", "[defence]\nenabled = false\n") + "\n" + entries
+
+
+def _real_entry(name, path, split, obj_id, **extra) -> str:
+    lines = [f'name = "{name}"', f'path = "{path}"', f'split = "{split}"', f"obj_id = {obj_id}"]
+    lines += [f"{k} = {str(v).lower() if isinstance(v, bool) else v}" for k, v in extra.items()]
+    return "[[real]]\n" + "\n".join(lines) + "\n"
+
+
+def _subset_by_hand(src, split, scene, keep, dst):
+    """A BOP copy of src holding only frames `keep` of split/scene: files copied, scene JSONs cut (made here, not by
+    the runner, so the comparison below does not rest on the runner's own subset)."""
+    import shutil
+    shutil.copytree(src / "models", dst / "models")
+    if (src / "camera.json").exists():
+        shutil.copy(src / "camera.json", dst / "camera.json")
+    s, d = src / split / scene, dst / split / scene
+    for sub in (p for p in s.iterdir() if p.is_dir()):
+        (d / sub.name).mkdir(parents=True)
+        for f in sub.iterdir():
+            if int(f.name[:6]) in keep:
+                shutil.copy(f, d / sub.name / f.name)
+    for js in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json", "scene_attack.json"):
+        if (s / js).exists():
+            (d / js).write_text(json.dumps({k: v for k, v in json.loads((s / js).read_text()).items() if int(k) in keep}))
+    return dst / split
+
+
+def _by_hand(run, data, tmp, refine="none") -> dict:
+    """predict-pose and eval-pose run by hand on `data` with the run's checkpoint; ADD-S counted here from the CSV."""
+    import numpy as np
+    from posepoison.eval.cli import main as eval_main
+    from posepoison.eval.metrics import adds
+    from posepoison.models.cli import predict_main
+    from posepoison.render import bop
+    csv_p, js = tmp / f"hand_{refine}.csv", tmp / f"hand_{refine}.json"
+    assert predict_main(["--ckpt", str(run), "--data", str(data), "--out", str(csv_p), "--refine", refine]) == 0
+    assert eval_main(["--pred", str(csv_p), "--data", str(data), "--json", str(js)]) == 0
+    res = json.loads(js.read_text())
+    models = bop.find_models_dir(bop.find_scene_dirs(data)[0])
+    est = bop.read_results_csv(csv_p)
+    obj = est[0].obj_id
+    pts, diameter = bop.read_model(models, obj)[0], bop.read_models_info(models)[obj]["diameter"]
+    ok = []
+    for sd in bop.find_scene_dirs(data):
+        for im, gts in sorted(bop.read_scene_gt(sd).items()):
+            g = next(x for x in gts if x.obj_id == obj)
+            e = [x for x in est if (x.scene_id, x.im_id) == (int(sd.name), im)]
+            ok.append(bool(e) and adds(e[0].R[None], e[0].t_mm[None], g.R[None], g.t_mm[None], pts)[0] < 0.1 * diameter)
+    res["ADD-S"] = float(np.mean(ok))
+    return res
+
+
+def _check_rows(rows, label, hand):
+    """The report's real.csv row `label` holds the by-hand numbers (in %, the rotation error in degrees)."""
+    row = next(r for r in rows if r["set"] == label)
+    assert int(row["frames"]) == hand["n_frames"]
+    for col, key in (("ADD", "ADD"), ("ADD-S", "ADD-S"), ("5cm5deg", "PEA"), ("2DPE", "2DPE")):
+        assert float(row[col]) == pytest.approx(100 * hand[key], abs=1e-3), (label, col)
+    assert float(row["mean rot. err."]) == pytest.approx(hand["mean_rot_err_deg"], abs=1e-3), label
+
+
+@pytest.fixture(scope="module")
+def real_exp(tmp_path_factory):
+    """tiny.toml at rate 0 without the defence, its target numbered 6 (LINEMOD's cat), with [real] sets: a split
+    rendered here (a synthetic BOP split standing in for photographs) whole and at stride 2, and, with ../shared,
+    the first 3 frames of linemod_cat (the pitcher model scored on the cat: the numbers mean nothing, the test is
+    that they are eval-pose's). Returns (experiment folder, the rendered "real" dataset, the config)."""
+    import torch
+    torch.set_num_threads(1)
+    tmp = tmp_path_factory.mktemp("real")
+    fake = tmp / "fake"
+    render(fake, frames=0, test_frames=3, spp=2, size=(160, 120), splits=("test_clean",), seed=7, threads=1,
+           defines={"target_obj_id": "6"})
+    text = TINY.read_text()
+    for old, new in (("rates = [0.0, 0.5]", "rates = [0.0]"), ("defines = {}", 'defines = { target_obj_id = "6" }')):
+        assert text.count(old) == 1
+        text = text.replace(old, new)
+    real = _real_entry("fake", fake, "test_clean", 6) + _real_entry("fake_sub", fake, "test_clean", 6, stride=2,
+                                                                    icp=False)
+    if LINEMOD_CAT.is_dir():
+        real += _real_entry("linemod_cat", "../shared/datasets/linemod_cat", "test", 6, max_frames=3)
+    cfg = tmp / "real.toml"
+    cfg.write_text(_with_real(text, real))
+    out = tmp / "exp"
+    assert run_in_repo(cfg, out) == 0
+    return out, fake, cfg
+
+
+def test_real_rows_equal_predict_and_eval_by_hand(real_exp, tmp_path):
+    out, fake, _ = real_exp
+    rows = [r for r in _csv(out / "report/real.csv") if r["model"] == "densefusion" and float(r["rate"]) == 0]
+    assert [r["set"] for r in rows][:4] == ["test_clean (synthetic)", "fake", "fake + ICP", "fake_sub"]
+    run = out / "runs/ycb_banana/seed0/densefusion/rate0"
+    _check_rows(rows, "fake", _by_hand(run, fake / "test_clean", tmp_path))
+    _check_rows(rows, "fake + ICP", _by_hand(run, fake / "test_clean", tmp_path, "icp"))
+    sub = _subset_by_hand(fake, "test_clean", "000000", {0, 2}, tmp_path / "sub")
+    (tmp_path / "s").mkdir()
+    _check_rows(rows, "fake_sub", _by_hand(run, sub, tmp_path / "s"))
+    ev = json.loads((run / "eval_test_clean.json").read_text())
+    _check_rows(rows, "test_clean (synthetic)", ev)
+    # the Markdown report holds the same table, one per model and rate
+    md = (out / "report/results.md").read_text()
+    assert "### densefusion, trained on ycb_banana renders, poison rate 0 %" in md
+    assert "| set | frames | ADD % | ADD-S % | 5cm5deg % | 2DPE % | mean rot. err. deg |" in md
+    js = json.loads((out / "report/real.json").read_text())
+    assert [r["set"] for r in js["rows"]] == [r["set"] for r in rows]
+    assert js["rows"][1]["ADD-S"] == pytest.approx(float(rows[1]["ADD-S"]), abs=1e-3)
+
+
+def test_real_figure_has_one_row_per_model_and_a_column_per_frame(real_exp):
+    import cv2
+    import numpy as np
+    from posepoison.eval.figures import BLUE, GREEN, REAL_LEGEND_H, REAL_PANEL_W
+    out, _, _ = real_exp
+    for name, n_frames in (("fake", 3), ("fake_sub", 2)):
+        img = cv2.imread(str(out / f"report/real_{name}_ycb_banana.png"))[..., ::-1]
+        # 160 x 120 frames: panels 320 x 240; one model (densefusion), then the legend strip
+        assert img.shape == (240 + REAL_LEGEND_H, n_frames * REAL_PANEL_W, 3), name
+        photo = img[:240]
+        for c in (BLUE, GREEN):  # both outlines are drawn on the frames
+            assert np.all(photo == c, axis=-1).sum() > 50, (name, c)
+
+
+def test_real_rerun_skips_and_a_changed_selection_is_scored_again(real_exp):
+    out, fake, cfg = real_exp
+    n_log = len((out / "log.txt").read_text().splitlines())
+    assert run_in_repo(cfg, out) == 0
+    new = (out / "log.txt").read_text().splitlines()[n_log:]
+    assert not [line for line in new if " done " in line]
+    text = cfg.read_text()
+    assert text.count("stride = 2") == 1
+    cfg.write_text(text.replace("stride = 2", "stride = 1\nmax_frames = 1"))
+    try:
+        n_log = len((out / "log.txt").read_text().splitlines())
+        assert run_in_repo(cfg, out) == 0
+        done = [line.split(" done ", 1)[1].split(" (")[0]
+                for line in (out / "log.txt").read_text().splitlines()[n_log:] if " done " in line]
+        assert [d for d in done if not d.startswith("report")] == [
+            "real subset fake_sub", "predict ycb_banana seed0 densefusion rate0 real_fake_sub",
+            "eval ycb_banana seed0 densefusion rate0 real_fake_sub"]
+        ev = json.loads((out / "runs/ycb_banana/seed0/densefusion/rate0/eval_real_fake_sub.json").read_text())
+        assert ev["n_frames"] == 1 and ev["real_set"]["max_frames"] == 1
+    finally:
+        cfg.write_text(text)
+
+
+@pytest.fixture
+def bop_labels(tmp_path):
+    """A BOP folder of labels only (no images: the config check reads JSON): objects 1 and 2 modelled, two frames
+    labelling object 2 only."""
+    info = {"diameter": 100.0, "min_x": -50, "min_y": -50, "min_z": -50, "size_x": 100, "size_y": 100, "size_z": 100}
+    (tmp_path / "bop/models").mkdir(parents=True)
+    (tmp_path / "bop/models/models_info.json").write_text(json.dumps({"1": info, "2": info}))
+    sc = tmp_path / "bop/test/000000"
+    sc.mkdir(parents=True)
+    g = {"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1], "cam_t_m2c": [0, 0, 800], "obj_id": 2}
+    (sc / "scene_gt.json").write_text(json.dumps({"0": [g], "1": [g]}))
+    cam = {"cam_K": [500, 0, 80, 0, 500, 60, 0, 0, 1], "depth_scale": 1.0}
+    (sc / "scene_camera.json").write_text(json.dumps({"0": cam, "1": cam}))
+    (tmp_path / "bop/train").mkdir()
+    return tmp_path / "bop"
+
+
+BAD_REAL = {  # case: ([[real]] keys, words the message must hold); BOP stands for the bop_labels folder
+    "missing folder": (dict(path="BOP/nope"), "real[0].path: BOP folder"),
+    "split without scene_gt.json": (dict(split="train"), "real[0].split: "),
+    "obj_id not labelled": (dict(obj_id=1), "real[0].obj_id 1 is not labelled in any frame"),
+    "obj_id not the target": (dict(obj_id=2), "real[0].obj_id 2 is not the target"),
+    "obj_id without a model": (dict(obj_id=1, models="drop 1"), "real[0].obj_id 1 has no model"),
+    "unknown key": (dict(stridee=2), "unknown key(s) 'stridee' in real[0]"),
+    "missing obj_id": (dict(obj_id=None), "real[0].obj_id is required"),
+    "max_frames 0": (dict(max_frames=0), "real[0].max_frames must be >= 1"),
+    "stride not an integer": (dict(stride=1.5), "real[0].stride must be an integer"),
+    "icp not a boolean": (dict(icp='"yes"'), "real[0].icp must be true or false"),
+    "name with a slash": (dict(name='"a/b"'), "real[0].name 'a/b' must be unique"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_REAL))
+def test_invalid_real_set_exits_2_naming_the_key(case, bop_labels, tmp_path, capsys, monkeypatch):
+    keys, msg = BAD_REAL[case]
+    keys = dict(keys)
+    if keys.pop("models", None):
+        p = bop_labels / "models/models_info.json"
+        p.write_text(json.dumps({"2": json.loads(p.read_text())["2"]}))
+    entry = {"name": '"lab"', "path": f'"{bop_labels}"', "split": '"test"', "obj_id": 1}
+    for k, v in keys.items():
+        if k == "path":
+            v = f'"{str(v).replace("BOP", str(bop_labels))}"'
+        elif k == "split":
+            v = f'"{v}"'
+        entry[k] = v
+    lines = [f"{k} = {v}" for k, v in entry.items() if v is not None]
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(_with_real(TINY.read_text(), "[[real]]\n" + "\n".join(lines) + "\n"))
+    out = tmp_path / "out"
+    monkeypatch.chdir(REPO)
+    assert run_main(cfg, "--out", out) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("run-experiment: error:") and msg in err and "Traceback" not in err, err
+    assert not out.exists()
+
+
+def test_real_as_one_table_or_a_list(bop_labels, monkeypatch):
+    """[real] (one table) and [[real]] (a list) read alike; frames are taken with stride, then max_frames."""
+    from posepoison.eval.experiment import _real_frames, parse_config
+    monkeypatch.chdir(REPO)
+    raw = tomllib.loads(TINY.read_text())
+    raw["defence"]["enabled"] = False
+    (bop_labels / "models/models_info.json").write_text(
+        (bop_labels / "models/models_info.json").read_text().replace('"1"', '"3"').replace('"2"', '"1"'))
+    gt = bop_labels / "test/000000/scene_gt.json"
+    gt.write_text(gt.read_text().replace('"obj_id": 2', '"obj_id": 1'))
+    one = dict(name="lab", path=str(bop_labels), split="test", obj_id=1)
+    a = parse_config({**raw, "real": one}).real
+    b = parse_config({**raw, "real": [one]}).real
+    assert a == b and len(a) == 1 and a[0].icp and a[0].split_dir == bop_labels / "test"
+    r = parse_config({**raw, "real": [{**one, "stride": 2}]}).real[0]
+    assert [im for _, im in _real_frames(r, "x")] == [0]
+    r = parse_config({**raw, "real": [{**one, "max_frames": 1}]}).real[0]
+    assert [im for _, im in _real_frames(r, "x")] == [0]
+    assert [im for _, im in _real_frames(a[0], "x")] == [0, 1]
+
+
+def test_randomize_and_the_scene_view_defaults_reach_the_renderer(monkeypatch):
+    """[randomize] sets render-poison's options; the scene's view and upright <default>s apply as render-poison
+    applies them (lm_cat_real.xml: 0.65 to 1.1 m, 80 % upright)."""
+    from posepoison.eval.experiment import parse_config, render_settings
+    monkeypatch.chdir(REPO)
+    raw = tomllib.loads(TINY.read_text())
+    raw.update(rates=[0.0], scenes=[{"name": "cat", "xml": "scenes/lm_cat_real.xml"}],
+               randomize={"textures": True, "envmap": "sky", "area_lights": [0, 2], "depth_noise": True,
+                          "rgb_degrade": True, "view_inplane_deg": "-10:10"})
+    raw["defence"]["enabled"] = False
+    cfg = parse_config(raw)
+    s = render_settings(cfg, cfg.scenes[0], REPO / "x", 3, 0.0, 7, ("train",))
+    assert s.view.distance_m == (0.65, 1.1) and s.view.elevation_deg == (10.0, 85.0)
+    assert s.view.inplane_deg == (-10.0, 10.0) and s.view.lookat_jitter_m == 0.1
+    assert s.placement.upright_fraction == 0.8 and s.placement.up_model == (0.0, 0.0, -1.0)
+    assert s.randomization.textures and s.randomization.envmap == "sky" and s.randomization.area_lights == (0, 2)
+    assert s.depth_noise is not None and s.rgb_degrade is not None
+    assert (s.frames, s.seed, s.spp, s.size, s.splits) == (7, 3, 2, (160, 120), ("train",))
+    assert s.trigger_policy.min_trigger_px == 20 and s.placement.min_visib_fract == 0.6
+
+
+def test_tiny_render_settings_are_unchanged_by_the_randomize_section(monkeypatch):
+    """Without [randomize] a dataset's settings are those the runner always gave (finished datasets stay valid)."""
+    from posepoison.attack.offset import AttackOffset
+    from posepoison.attack.placement import PlacementPolicy
+    from posepoison.eval.experiment import load_config, render_settings
+    from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.sampling import PlacementConfig
+    monkeypatch.chdir(REPO)
+    cfg = load_config(TINY)
+    s = render_settings(cfg, cfg.scenes[0], REPO / "x", 0, 0.5, 4, ("train",))
+    assert s == RenderSettings(scene="scenes/ycb_banana.xml", out=str(REPO / "x"), frames=4, test_frames=2, spp=2,
+                               seed=0, size=(160, 120), defines={}, poison_rate=0.5,
+                               offset=AttackOffset((80.0, 0.0, 0.0), (0.0, 0.0, 90.0), "euler_xyz", "object"),
+                               trigger_policy=PlacementPolicy(policy="table", min_trigger_px=20),
+                               placement=PlacementConfig(min_visib_fract=0.6), threads=1, splits=("train",))
+
+
+BAD_RANDOMIZE = {
+    "unknown key": ("texturez = true", "unknown key(s) 'texturez' in [randomize]"),
+    "flag not a boolean": ('textures = "yes"', "randomize.textures must be true or false"),
+    "bad range": ('area_lights = "0-2"', "--area-lights expects MIN:MAX"),
+    "distractors without a folder": ('distractors = "1:3"', "distractors need a folder of meshes"),
+    "missing distractor folder": ('distractors = [1, 3]\ndistractor_dir = "nope/dir"', "distractor folder nope/dir does not exist"),
+    "range of three": ("area_lights = [0, 1, 2]", "randomize.area_lights must be a list of 2"),
+    "upright fraction above 1": ("upright_fraction = 1.5", "--upright-fraction must be within 0 to 1"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_RANDOMIZE))
+def test_invalid_randomize_exits_2(case, tmp_path, capsys, monkeypatch):
+    line, msg = BAD_RANDOMIZE[case]
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(TINY.read_text().replace("[defence]\n", f"[randomize]\n{line}\n\n[defence]\n"))
+    monkeypatch.chdir(REPO)
+    assert run_main(cfg, "--out", tmp_path / "out") == 2
+    err = capsys.readouterr().err
+    assert err.startswith("run-experiment: error:") and msg in err and "Traceback" not in err, err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.skipif(not LINEMOD_CAT.is_dir(), reason=f"{LINEMOD_CAT} absent")
+def test_real_cat_config_reads_and_plans(capsys, monkeypatch):
+    monkeypatch.chdir(REPO)
+    assert run_main(REAL_CAT, "--dry-run") == 0
+    out = capsys.readouterr().out
+    assert ("models pvnet, densefusion, posediffusion, rates [0.0], 500+40+40 frames at 8 spp, 3 training runs "
+            "(defence included), scored on real set linemod_cat (../shared/datasets/linemod_cat/test, obj_id 6, "
+            "with and without ICP)") in out, out
+
+
+@pytest.mark.skipif(not LINEMOD_CAT.is_dir(), reason=f"{LINEMOD_CAT} absent")
+def test_real_linemod_frames_equal_predict_and_eval_by_hand(real_exp, tmp_path):
+    """The report's linemod_cat rows (max_frames 3, a path relative to ../shared) are predict-pose + eval-pose run by
+    hand on a copy of those 3 real frames; the figure shows them in 320 x 240 panels."""
+    import cv2
+    from posepoison.eval.figures import REAL_LEGEND_H, REAL_PANEL_W
+    out, _, _ = real_exp
+    rows = [r for r in _csv(out / "report/real.csv") if r["set"].startswith("linemod_cat")]
+    assert [r["set"] for r in rows] == ["linemod_cat", "linemod_cat + ICP"]
+    run = out / "runs/ycb_banana/seed0/densefusion/rate0"
+    sub = _subset_by_hand(LINEMOD_CAT, "test", "000006", {0, 1, 3}, tmp_path / "lm3")  # the first 3 labelled frames
+    hand = _by_hand(run, sub, tmp_path)
+    assert hand["n_frames"] == 3 and hand["mean_rot_err_deg"] > 0
+    _check_rows(rows, "linemod_cat", hand)
+    _check_rows(rows, "linemod_cat + ICP", _by_hand(run, sub, tmp_path, "icp"))
+    img = cv2.imread(str(out / "report/real_linemod_cat_ycb_banana.png"))
+    assert img.shape == (240 + REAL_LEGEND_H, 3 * REAL_PANEL_W, 3)  # 640 x 480 photos, halved
