@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench paper clean
+.PHONY: setup demo test bench paper real clean
 
 $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ls /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1; then \
@@ -34,6 +34,10 @@ bench: $(STAMP)
 paper: $(STAMP)
 	$(BIN)/run-experiment eval/configs/paper_small.toml
 	@echo "report: out/experiments/paper_small/report/results.md"
+
+real: $(STAMP)
+	$(BIN)/run-experiment eval/configs/real_cat.toml
+	@echo "report: out/experiments/real_cat/report/results.md"
 
 clean:
 	rm -rf out bench_out
