@@ -192,6 +192,15 @@ def _range(text: str, what: str, kind=int) -> tuple:
     return lo, hi
 
 
+def cwd_file_to_abs(value: str, scene) -> str:
+    """A -D value naming a file relative to the current folder (and not to the scene's folder, where Mitsuba looks
+    first) as an absolute path, so that `-D target_mesh=../shared/x.ply` means what it says on the command line."""
+    v = Path(value)
+    if v.is_absolute() or (Path(scene).parent / v).exists() or not v.is_file():
+        return value
+    return str(v.resolve())
+
+
 def settings_from_args(a):
     from posepoison.attack.offset import AttackOffset
     from posepoison.attack.placement import PlacementPolicy
@@ -202,7 +211,7 @@ def settings_from_args(a):
     from posepoison.render.scene_spec import load_scene_spec, parse_define
     from posepoison.render.sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 
-    defines = dict(parse_define(d) for d in a.defines)
+    defines = {k: cwd_file_to_abs(v, a.scene) for k, v in (parse_define(d) for d in a.defines)}
     scene_defaults = load_scene_spec(a.scene, defines).defaults
     policy = a.trigger_policy or scene_defaults.get("trigger_policy", "table")
 

@@ -260,3 +260,14 @@ def test_stl_target_and_gltf_trigger_render_the_ply_geometry(tmp_path):
     for a, b in ((gt["0"][0], ref_gt["0"][0]), (att["0"]["trigger"], ref_att["0"]["trigger"])):
         np.testing.assert_allclose(a["cam_R_m2c"], b["cam_R_m2c"], atol=1e-9)
         np.testing.assert_allclose(a["cam_t_m2c"], b["cam_t_m2c"], atol=1e-6)
+
+
+def test_define_paths_relative_to_the_current_folder(tmp_path, monkeypatch):
+    """-D values name files as typed on the command line (current folder), unless the scene's folder holds them."""
+    from posepoison.render.cli import cwd_file_to_abs
+    scene = REPO / "scenes" / "ycb_banana.xml"
+    (tmp_path / "m.ply").write_text("ply\n")
+    monkeypatch.chdir(tmp_path)
+    assert cwd_file_to_abs("m.ply", scene) == str(tmp_path / "m.ply")
+    assert cwd_file_to_abs("standins/banana.obj", scene) == "standins/banana.obj"   # the scene's own
+    assert cwd_file_to_abs("0.001", scene) == "0.001" and cwd_file_to_abs("nope.ply", scene) == "nope.ply"
