@@ -132,7 +132,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="random procedural textures, roughness and specular on the table and walls")
     d.add_argument("--texture-dir", default=None, help="also draw scenery textures from the images in this folder")
     d.add_argument("--distractor-dir", default=None,
-                   help="folder of meshes to place on the table as distractors (searched recursively)")
+                   help="folder of meshes to place on the table as distractors (searched recursively), or 'builtin': "
+                        "the project's 24 procedural household meshes (boxes, cans, cups, bottles, balls, cones, "
+                        "rings, toys; 2 to 20 cm), written once into $POSEPOISON_CACHE/clutter-v1 (default "
+                        "~/.cache/posepoison)")
     d.add_argument("--distractors", default="0:0", metavar="MIN:MAX", help="number of distractors per frame")
     d.add_argument("--annotate-distractors", action="store_true",
                    help="write distractors into scene_gt.json (own obj_id, models in models/)")

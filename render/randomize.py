@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .clutter import BUILTIN, builtin_dir
 from .pose import make_T, rot_x, rot_z
 from .textures import KINDS, files_below, list_images, load_texture, procedural_texture
 
@@ -25,7 +26,7 @@ class RandomizationConfig:
     textures: bool = False                 # random table/wall textures and roughness/specular
     texture_dir: str | None = None         # user images beside the procedural set
     texture_kinds: tuple = KINDS
-    distractor_dir: str | None = None      # folder of meshes (searched recursively)
+    distractor_dir: str | None = None      # folder of meshes (searched recursively), or 'builtin' (render/clutter.py)
     distractors: tuple = (0, 0)            # (min, max) count per frame
     annotate_distractors: bool = False     # write them into scene_gt.json with their own obj_id and models/
     envmap: str | None = None              # None, 'sky', 'studio', or a path to an HDR/EXR image
@@ -49,7 +50,12 @@ class RandomizationConfig:
             if lo < 0 or hi < lo:
                 raise ValueError(f"{name} range must be 0 <= min <= max, got {lo}..{hi}")
         if self.distractors[1] > 0 and not self.distractor_dir:
-            raise ValueError("distractors need a folder of meshes: pass --distractor-dir DIR")
+            raise ValueError("distractors need a folder of meshes: pass --distractor-dir DIR (or builtin)")
+        if self.distractors[1] > 0 and self.distractor_dir == BUILTIN:
+            try:
+                builtin_dir()
+            except OSError as e:
+                raise ValueError(str(e)) from None
         if self.texture_dir:
             list_images(self.texture_dir)
         if self.physics:
@@ -60,8 +66,11 @@ class RandomizationConfig:
 
 
 def find_meshes(folder, exclude=()) -> list[Path]:
-    """Mesh files under folder (sorted, recursively), minus the files in `exclude` (the target's and trigger's)."""
-    folder = Path(folder)
+    """Mesh files under folder (sorted, recursively), minus the files in `exclude` (the target's and trigger's).
+
+    The folder 'builtin' is the project's own set, written on first use (render/clutter.py); a folder of that name
+    is reached as ./builtin."""
+    folder = builtin_dir() if str(folder) == BUILTIN else Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"distractor folder {folder} does not exist")
     skip = {Path(e).resolve() for e in exclude}
