@@ -106,6 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--threads", type=int, default=None,
                    help="render threads per worker process or Ray task (default: cores // workers, at least 1)")
     r.add_argument("--exr", action="store_true", help="also write linear RGB as EXR beside the PNG")
+    from posepoison.render.denoise import DENOISERS, QUALITIES, DenoiseConfig
+    r.add_argument("--denoise", nargs="?", const=DENOISERS[0], default=None, choices=DENOISERS,
+                   help="denoise rgb/ with Intel Open Image Denoise, fed albedo and normals of the same pass "
+                        "(pip install 'posepoison[denoise]'); depth and masks are unchanged")
+    r.add_argument("--denoise-quality", default=None, choices=QUALITIES,
+                   help=f"OIDN filter quality with --denoise; else {DenoiseConfig.quality}")
+    r.add_argument("--keep-noisy", action="store_true",
+                   help="with --denoise: also write the image before denoising to rgb_noisy/ (8-bit sRGB)")
     r.add_argument("--splits", default=None, help="comma-separated subset of train,test_clean,test_triggered")
     r.add_argument("--no-contact-sheet", action="store_true", help="skip contact_sheet.png")
     r.add_argument("--quiet", action="store_true", help="no progress output")
@@ -186,6 +194,17 @@ def _range(text: str, what: str, kind=int) -> tuple:
     return lo, hi
 
 
+def denoise_from_args(a):
+    """The DenoiseConfig of --denoise, --denoise-quality, --keep-noisy (None without --denoise)."""
+    from posepoison.render.denoise import DenoiseConfig
+    if a.denoise is None:
+        given = [f for f, v in (("--denoise-quality", a.denoise_quality), ("--keep-noisy", a.keep_noisy)) if v]
+        if given:
+            raise ValueError(f"{' and '.join(given)} apply to a denoised image; add --denoise")
+        return None
+    return DenoiseConfig(a.denoise, a.denoise_quality or DenoiseConfig.quality, a.keep_noisy)
+
+
 def settings_from_args(a):
     from posepoison.attack.offset import AttackOffset
     from posepoison.attack.placement import PlacementPolicy
@@ -234,7 +253,8 @@ def settings_from_args(a):
             area_lights=_range(a.area_lights, "--area-lights"), jitter_object_colors=a.jitter_object_colors,
             physics=a.physics),
         depth_noise=DepthNoiseConfig() if a.depth_noise else None,
-        rgb_degrade=RgbDegradeConfig() if a.rgb_degrade else None)
+        rgb_degrade=RgbDegradeConfig() if a.rgb_degrade else None,
+        denoise=denoise_from_args(a))
 
 
 def describe(man: dict, out: Path) -> str:
@@ -247,6 +267,10 @@ def describe(man: dict, out: Path) -> str:
                  f"K fx={man['intrinsics']['fx']:.3f} fy={man['intrinsics']['fy']:.3f} "
                  f"cx={man['intrinsics']['cx']:.3f} cy={man['intrinsics']['cy']:.3f}, "
                  f"{man['intrinsics']['width']}x{man['intrinsics']['height']}")
+    dn = man["settings"].get("denoise")
+    if dn:
+        lines.append(f"  rgb/ denoised: {dn['denoiser']} {dn['version']}, quality {dn['quality']}"
+                     f"{', noisy images in rgb_noisy/' if dn['keep_noisy'] else ''}")
     standin = [r for r, o in man["objects"].items() if o["standin"]]
     if standin:
         lines.append(f"  note: {' and '.join(standin)} use posepoison's stand-in models, not the real scans "

@@ -23,6 +23,7 @@ from .sampling import (LightConfig, PlacementConfig, ViewConfig, frame_rng, rend
 from .units import m_to_mm
 
 if TYPE_CHECKING:
+    from .denoise import DenoiseConfig
     from .randomize import RandomizationConfig
     from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 
@@ -64,6 +65,7 @@ class FrameConfig:
     rand: "RandomizationConfig | None" = None
     depth_noise: "DepthNoiseConfig | None" = None   # render/sensor_noise.py; writes depth_noisy/
     rgb_degrade: "RgbDegradeConfig | None" = None   # replaces rgb/ by a degraded copy, recorded
+    denoise: "DenoiseConfig | None" = None          # render/denoise.py; rgb/ denoised, rgb_noisy/ on request
 
 
 @dataclass
@@ -97,8 +99,10 @@ def projected_box(T_m2c: np.ndarray, vertices_m: np.ndarray, intr: Intrinsics):
 
 
 class FrameRenderer:
-    def __init__(self, mscene, meshes: dict, obj_ids: dict, spec, cfg: FrameConfig, distractors=(), user_textures=()):
+    def __init__(self, mscene, meshes: dict, obj_ids: dict, spec, cfg: FrameConfig, distractors=(), user_textures=(),
+                 denoiser=None):
         self.ms, self.meshes, self.obj_ids, self.spec, self.cfg = mscene, meshes, obj_ids, spec, cfg
+        self.denoiser = denoiser  # (rgb_linear, albedo, normal) -> rgb_linear, from denoise.make_denoiser
         self.distractors, self.user_textures = list(distractors), list(user_textures)
         for d in self.distractors:
             self.meshes[d.role] = d.mesh
@@ -243,10 +247,19 @@ class FrameRenderer:
             worst = max(failures, key=failures.get) if failures else "unknown"
             raise PlacementError(f"{split} frame {index}: no placement met the constraints in {cfg.place.max_tries} "
                                  f"tries; most often failed: {worst} (counts {failures}); {placement_fix(worst)}")
-        rgb_lin = self.ms.render_rgb(render_seed(cfg.seed, split, index))
+        rgb_lin, noisy_lin = self._shade(render_seed(cfg.seed, split, index))
         rec = self._record(split, triggered, T_c2w, T_target, T_trig if triggered else None, geo, rgb_lin, scenery)
+        if noisy_lin is not None and cfg.denoise.keep_noisy:
+            rec.extra_images["rgb_noisy"] = srgb_u8(noisy_lin)
         self._sensor(rec, frame_rng(cfg.seed, split, index, "sensor"))
         return rec
+
+    def _shade(self, seed: int):
+        """(linear RGB (H,W,3), the noisy RGB before denoising or None): path traced, denoised when configured."""
+        if self.denoiser is None:
+            return self.ms.render_rgb(seed), None
+        noisy, albedo, normal = self.ms.render_rgb_aux(seed)
+        return self.denoiser(noisy, albedo, normal), noisy
 
     def _sensor(self, rec, rng) -> None:
         """Optional sensor realism: noisy depth beside the exact one, degraded RGB in place (both recorded)."""
@@ -439,7 +452,8 @@ def load_distractors(spec, rand, obj_ids: dict, with_stable: bool = True) -> lis
 
 def make_frame_renderer(spec, variant: str, intr: Intrinsics, spp: int, cache_dir, cfg: FrameConfig,
                         sampler: str = "multijitter", threads: int | None = None, meshes: dict | None = None):
-    """Load the meshes and the distractor pool, build the Mitsuba scene once, and wrap it in a FrameRenderer."""
+    """Load the meshes and the distractor pool, build the Mitsuba scene (and the denoiser) once, and wrap them in a
+    FrameRenderer."""
     from .meshes import load_model_mesh
     from .mitsuba_adapter import MitsubaScene
     if meshes is None:
@@ -456,8 +470,12 @@ def make_frame_renderer(spec, variant: str, intr: Intrinsics, spp: int, cache_di
         if rand.envmap:
             env_image = build_env_image(rand, cfg.seed)
     distractors = load_distractors(spec, rand, obj_ids)
+    denoiser = None
+    if cfg.denoise is not None:  # before the scene: a missing pyoidn fails without loading Mitsuba
+        from .denoise import make_denoiser
+        denoiser = make_denoiser(cfg.denoise, threads)
     ms = MitsubaScene(spec, variant, intr, spp, cache_dir, sampler, threads, rand=rand,
                       distractors=[(d.mesh_path, d.unit_scale) for d in distractors], env_image=env_image)
     for d in distractors:
         ms.set_object_pose(d.role, None)
-    return FrameRenderer(ms, meshes, obj_ids, spec, cfg, distractors, user_textures)
+    return FrameRenderer(ms, meshes, obj_ids, spec, cfg, distractors, user_textures, denoiser)

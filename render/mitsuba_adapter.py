@@ -29,6 +29,7 @@ HIDDEN_POINT_M = (0.0, 0.0, 0.0)
 PEEL_EPS_M = 1e-5
 MAX_PEEL_LAYERS = 64
 MI_FROM_CV = np.diag([-1.0, -1.0, 1.0, 1.0])  # Mitsuba camera axes: x left, y up, z forward
+AUX_AOVS = "albedo:albedo,nn:sh_normal"  # the film's last 6 channels in render_rgb_aux: albedo RGB, normal XYZ
 
 
 def aligned_f32(a: np.ndarray, align: int = 64) -> np.ndarray:
@@ -406,6 +407,21 @@ class MitsubaScene:
             raise ValueError("render_rgba needs a MitsubaScene built with alpha=True")
         img = mi.render(self.scene, sensor=self.sensor, spp=self.spp, seed=int(seed) & 0xFFFFFFFF)
         return np.array(img, dtype=np.float32)[..., :4]
+
+    def _aux_integrator(self):
+        """Mitsuba's `aov` integrator around the scene's own: the same radiance samples (bit for bit, measured) plus
+        first-hit albedo and world-space shading normals, box-filtered into the same film."""
+        if getattr(self, "_aux", None) is None:
+            self._aux = mi.load_dict({"type": "aov", "aovs": AUX_AOVS, "integrator": self.scene.integrator()})
+        return self._aux
+
+    def render_rgb_aux(self, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Linear RGB, albedo and world-space shading normal, each (H,W,3) float32, from one pass at self.spp (the
+        denoiser's inputs; 0 albedo and normal where no surface was hit). The RGB equals render_rgb's."""
+        img = mi.render(self.scene, sensor=self.sensor, integrator=self._aux_integrator(), spp=self.spp,
+                        seed=int(seed) & 0xFFFFFFFF)
+        img = np.array(img, dtype=np.float32)
+        return img[..., :3], img[..., -6:-3], img[..., -3:]
 
     # ---- exact geometry
     def cast(self, origins: np.ndarray, dirs: np.ndarray):

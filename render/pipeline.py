@@ -26,6 +26,7 @@ from posepoison.attack.selection import poisoned_indices, validate_rate
 
 from . import bop
 from .camera import Intrinsics
+from .denoise import DenoiseConfig
 from .randomize import RandomizationConfig
 from .sampling import LightConfig, PlacementConfig, ViewConfig
 from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
@@ -66,6 +67,7 @@ class RenderSettings:
     randomization: RandomizationConfig = field(default_factory=RandomizationConfig)
     depth_noise: DepthNoiseConfig | None = None    # depth_noisy/ beside the exact depth/
     rgb_degrade: RgbDegradeConfig | None = None    # degraded rgb/
+    denoise: DenoiseConfig | None = None            # rgb/ denoised (render/denoise.py)
 
     def fingerprint_dict(self) -> dict:
         """Settings that decide the content (not where it goes or how fast)."""
@@ -76,6 +78,10 @@ class RenderSettings:
         if self.placement.upright_fraction == 0:  # off: the fingerprint of datasets made without the option
             for k in ("upright_fraction", "up_model"):
                 d["placement"].pop(k)
+        if self.denoise is None:  # likewise
+            d.pop("denoise")
+        else:  # the OIDN version too: another release gives other pixels
+            d["denoise"] = self.denoise.record()
         return d
 
 
@@ -89,6 +95,8 @@ def validate_settings(s: RenderSettings) -> None:
     if s.frames_per_shard <= 0:
         raise ValueError(f"--frames-per-shard must be positive, got {s.frames_per_shard}")
     s.randomization.validate()
+    if s.denoise is not None:
+        s.denoise.validate()
     s.view.validate()
     s.placement.validate()
     validate_rate(s.poison_rate)
@@ -310,7 +318,8 @@ class Job:
             from .frame import FrameConfig, make_frame_renderer
             cache = Path(os.environ.get("POSEPOISON_CACHE", Path.home() / ".cache" / "posepoison"))
             cfg = FrameConfig(self.intr, self.s.seed, self.s.view, self.s.placement, self.s.lights, self.s.offset,
-                              self.s.trigger_policy, self.s.randomization, self.s.depth_noise, self.s.rgb_degrade)
+                              self.s.trigger_policy, self.s.randomization, self.s.depth_noise, self.s.rgb_degrade,
+                              self.s.denoise)
             self._frame_renderer = make_frame_renderer(self.spec, self.variant, self.intr, self.s.spp, cache, cfg,
                                                        self.s.sampler, self.s.threads, self.model_meshes())
         return self._frame_renderer
