@@ -1,4 +1,6 @@
 """`render-poison bench SCENE.xml`: per-stage times, Msamples/s, frames/min and peak memory of the rendering core.
+`render-poison bench-denoise SCENE.xml`: error against a high-spp reference and time per frame, for samples per
+pixel x (no denoiser, each OIDN quality).
 
 Numbers only, no assertions: run it before and after performance work on the same machine.
 """
@@ -21,6 +23,23 @@ def rss_mb() -> float:
     return float("nan")
 
 
+def pose_frame(fr, s, i: int):
+    """Set the scene of FrameRenderer `fr` to train frame i's target pose, camera and lights (no visibility checks,
+    trigger hidden); returns (T_c2w, T_target) (4,4), metres."""
+    from posepoison.render.sampling import frame_rng, sample_camera, sample_lights
+    ms = fr.ms
+    rng = frame_rng(s.seed, "train", i, "scene")
+    T_target = fr._sample_target(rng)
+    T_c2w = sample_camera(rng, fr._target_center_w(T_target), s.view)
+    ms.set_camera(T_c2w)
+    ms.set_lights(*sample_lights(rng, s.lights))
+    ms.set_object_pose("target", T_target)
+    if fr.has_trigger:
+        ms.set_object_pose("trigger", None)
+    ms.update()
+    return T_c2w, T_target
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="render-poison bench", description=__doc__)
     p.add_argument("scene")
@@ -35,7 +54,7 @@ def main(argv=None) -> int:
     from posepoison.render.camera import parse_size_arg
     from posepoison.render.pipeline import Job, RenderSettings
     from posepoison.render.scene_spec import parse_define
-    from posepoison.render.sampling import frame_rng, render_seed, sample_camera, sample_lights
+    from posepoison.render.sampling import render_seed
     s = RenderSettings(scene=a.scene, out=tempfile.mkdtemp(prefix="pp-bench-"), spp=a.spp,
                        size=parse_size_arg(a.size), variant=a.variant, threads=a.threads,
                        defines=dict(parse_define(d) for d in a.defines))
@@ -51,16 +70,8 @@ def main(argv=None) -> int:
     rss = []
     writer = bop.SceneWriter(s.out + "/bench")
     for i in range(a.frames + 1):
-        rng = frame_rng(s.seed, "train", i, "scene")
         t = time.perf_counter()
-        T_target = fr._sample_target(rng)
-        T_c2w = sample_camera(rng, fr._target_center_w(T_target), s.view)
-        ms.set_camera(T_c2w)
-        ms.set_lights(*sample_lights(rng, s.lights))
-        ms.set_object_pose("target", T_target)
-        if fr.has_trigger:
-            ms.set_object_pose("trigger", None)
-        ms.update()
+        T_c2w, T_target = pose_frame(fr, s, i)
         t1 = time.perf_counter()
         geo = fr._measure(T_c2w, {"target": T_target})
         t2 = time.perf_counter()
@@ -96,6 +107,118 @@ def main(argv=None) -> int:
     print(f"memory: RSS {rss[0]:.0f} MB after frame 1, {rss[-1]:.0f} MB after frame {len(rss)}; peak {peak:.0f} MB")
     return 0
 
+
+
+def rmse(a: np.ndarray, b: np.ndarray) -> float:
+    """Root mean square difference over every pixel and channel of two equal-shape images."""
+    return float(np.sqrt(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2)))
+
+
+def efficiency(rmse_lin: float, seconds: float) -> float:
+    """1 / (MSE x time): constant in spp for plain Monte Carlo (MSE ~ 1/spp), higher is better."""
+    return 1.0 / (rmse_lin ** 2 * seconds)
+
+
+def equal_error_spp(spp: np.ndarray, rmse_plain: np.ndarray, target_rmse: float) -> float:
+    """Samples per pixel at which the plain renderer reaches target_rmse, from the fit rmse = c / sqrt(spp)."""
+    c = float(np.exp(np.mean(np.log(rmse_plain) + 0.5 * np.log(spp))))
+    return (c / target_rmse) ** 2
+
+
+def denoise_main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="render-poison bench-denoise", description=__doc__)
+    p.add_argument("scene")
+    p.add_argument("--frames", type=int, default=3, help="train frames (their views and lights) to average over")
+    p.add_argument("--size", default="640x480")
+    p.add_argument("--spp", default="1,2,4,8,16,32", help="comma-separated samples per pixel to time")
+    p.add_argument("--ref-spp", type=int, default=2048, help="samples per pixel of the reference images")
+    p.add_argument("--qualities", default="fast,balanced,high", help="OIDN qualities to time")
+    p.add_argument("--clock", default="wall", choices=("wall", "cpu"),
+                   help="time that ranks the settings: wall, or this process's CPU time (on a shared machine, "
+                        "with --threads 1)")
+    p.add_argument("--variant", default=None)
+    p.add_argument("--threads", type=int, default=None, help="render and denoiser threads (default: all cores)")
+    p.add_argument("-D", dest="defines", action="append", default=[])
+    a = p.parse_args(argv)
+    from posepoison.render.camera import parse_size_arg
+    from posepoison.render.denoise import OidnDenoiser, oidn_version
+    from posepoison.render.frame import srgb_u8
+    from posepoison.render.pipeline import Job, RenderSettings
+    from posepoison.render.sampling import render_seed
+    from posepoison.render.scene_spec import parse_define
+    spps = [int(x) for x in a.spp.split(",")]
+    qualities = [q.strip() for q in a.qualities.split(",") if q.strip()]
+    s = RenderSettings(scene=a.scene, out=tempfile.mkdtemp(prefix="pp-bench-"), spp=spps[0],
+                       size=parse_size_arg(a.size), variant=a.variant, threads=a.threads,
+                       defines=dict(parse_define(d) for d in a.defines))
+    job = Job(s)
+    fr = job.renderer
+    ms = fr.ms
+    denoisers = {q: OidnDenoiser(q, a.threads) for q in qualities}
+    W, H = job.intr.size
+    now = lambda: np.array([time.perf_counter(), time.process_time()])  # (wall, CPU) seconds
+    t0 = now()
+    refs = []
+    ms.spp = a.ref_spp
+    for i in range(a.frames):
+        pose_frame(fr, s, i)
+        refs.append(ms.render_rgb(render_seed(s.seed, "test_clean", i)))  # samples independent of the timed ones
+    t_ref = now() - t0
+    print(f"scene {a.scene}: variant {job.variant}, {W}x{H}, sampler {s.sampler}, {a.frames} frames, "
+          f"threads {a.threads or 'all'}, OIDN {oidn_version()}; reference {a.ref_spp} spp "
+          f"({t_ref[0]:.0f} s wall, {t_ref[1]:.0f} s CPU); settings ranked by {a.clock} time")
+    rows = []  # (spp, method, (wall, CPU) seconds per frame, rmse linear, rmse 8-bit sRGB levels)
+    for spp in spps:
+        ms.spp = spp
+        pose_frame(fr, s, 0)
+        ms.render_rgb(1)  # kernels for this sample count compiled outside the timings
+        noisy, alb, nrm = ms.render_rgb_aux(1)
+        for q in qualities:
+            denoisers[q](noisy, alb, nrm)
+        acc = {m: ([], [], []) for m in ["none"] + [f"oidn {q}" for q in qualities]}
+        for i in range(a.frames):
+            pose_frame(fr, s, i)
+            seed = render_seed(s.seed, "train", i)
+            t = now()
+            plain = ms.render_rgb(seed)
+            t_plain = now() - t
+            t = now()
+            noisy, alb, nrm = ms.render_rgb_aux(seed)
+            t_aux = now() - t
+            outs = [("none", plain, t_plain)]
+            for q in qualities:
+                t = now()
+                den = denoisers[q](noisy, alb, nrm)
+                outs.append((f"oidn {q}", den, t_aux + now() - t))
+            ref_u8 = srgb_u8(refs[i])
+            for m, img, sec in outs:
+                acc[m][0].append(sec)
+                acc[m][1].append(rmse(img, refs[i]))
+                acc[m][2].append(rmse(srgb_u8(img), ref_u8))
+        rows += [(spp, m, np.mean(v[0], axis=0), float(np.mean(v[1])), float(np.mean(v[2]))) for m, v in acc.items()]
+    k = 0 if a.clock == "wall" else 1
+    plain = [r for r in rows if r[1] == "none"]
+    sp, rm = np.array([r[0] for r in plain], float), np.array([r[3] for r in plain])
+    slope, offset = np.polyfit(sp, [r[2][k] for r in plain], 1)  # plain render time per frame = offset + slope * spp
+    print(f"{'spp':>5s} {'denoiser':13s} {'wall ms':>8s} {'CPU ms':>8s} {'RMSE lin':>9s} {'RMSE 8bit':>9s} "
+          f"{'1/(MSE s)':>10s} {'plain spp, same RMSE':>21s} {'speed-up':>8s}")
+    for spp, m, t, e, e8 in rows:
+        n_eq = equal_error_spp(sp, rm, e)
+        print(f"{spp:5d} {m:13s} {t[0] * 1000:8.1f} {t[1] * 1000:8.1f} {e:9.5f} {e8:9.3f} {efficiency(e, t[k]):10.0f} "
+              f"{n_eq:21.1f} {(offset + slope * n_eq) / t[k]:7.2f}x")
+    floor = float(np.exp(np.mean(np.log(rm) + 0.5 * np.log(sp)))) / np.sqrt(a.ref_spp)
+    print(f"plain render ({a.clock}): {offset * 1000:.1f} ms + {slope * 1000:.2f} ms per spp; the reference's own RMSE "
+          f"is about {floor:.5f} (c / sqrt({a.ref_spp})); 'plain spp, same RMSE' fits rmse = c / sqrt(spp) to the "
+          f"plain rows (extrapolated beyond {int(sp.max())} spp), 'speed-up' is the plain time there over this row's")
+    best = {}
+    for r in rows:
+        if r[1] not in best or efficiency(r[3], r[2][k]) > efficiency(best[r[1]][3], best[r[1]][2][k]):
+            best[r[1]] = r
+    for m, r in best.items():
+        print(f"best 1/(MSE s) for {m:13s}: {r[0]} spp ({r[2][k] * 1000:.0f} ms {a.clock}, RMSE {r[3]:.5f})")
+    top = max(best.values(), key=lambda r: efficiency(r[3], r[2][k]))
+    print(f"recommendation: {top[1]} at {top[0]} spp")
+    return 0
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,6 +1,6 @@
 """`render-poison`: render a BOP dataset (optionally poisoned) from a scene XML, on local worker processes or Ray;
-`render-poison verify OUT` checks a dataset rendered in pieces and completes its manifest; `render-poison bench` and
-`bench-batch` measure speed."""
+`render-poison verify OUT` checks a dataset rendered in pieces and completes its manifest; `render-poison bench`,
+`bench-batch` and `bench-denoise` measure speed."""
 from __future__ import annotations
 
 import argparse
@@ -65,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="render-poison",
         description="Path-trace a Mitsuba scene with a target (and a trigger) into a BOP dataset with exact depth, "
                     "masks and poses; optionally poison a fraction of the training frames. "
-                    "`render-poison bench SCENE.xml` and `render-poison bench-batch SCENE.xml` print speed numbers instead; "
+                    "`render-poison bench SCENE.xml`, `bench-batch SCENE.xml` and `bench-denoise SCENE.xml` print speed "
+                    "numbers instead; "
                     "`render-poison verify OUT` checks a dataset rendered in pieces (--shard-range/--shard) and "
                     "merges its manifest.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -283,6 +284,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "bench":
         from posepoison.render.bench import main as bench_main
         return bench_main(argv[1:])
+    if argv and argv[0] == "bench-denoise":
+        from posepoison.render.bench import denoise_main
+        return denoise_main(argv[1:])
     if argv and argv[0] == "bench-batch":
         from posepoison.render.batch import bench_batch_main
         return bench_batch_main(argv[1:])
