@@ -11,6 +11,7 @@ import resource
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -125,6 +126,15 @@ def equal_error_spp(spp: np.ndarray, rmse_plain: np.ndarray, target_rmse: float)
     return (c / target_rmse) ** 2
 
 
+def plain_seconds(spp: np.ndarray, seconds: np.ndarray, n: float) -> float:
+    """Plain render time at n spp from measured (spp, seconds) rows: interpolated, proportional to spp outside."""
+    if n > spp[-1]:
+        return float(seconds[-1] * n / spp[-1])
+    if n < spp[0]:
+        return float(seconds[0] * n / spp[0])
+    return float(np.interp(n, spp, seconds))
+
+
 def denoise_main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="render-poison bench-denoise", description=__doc__)
     p.add_argument("scene")
@@ -133,6 +143,9 @@ def denoise_main(argv=None) -> int:
     p.add_argument("--spp", default="1,2,4,8,16,32", help="comma-separated samples per pixel to time")
     p.add_argument("--ref-spp", type=int, default=2048, help="samples per pixel of the reference images")
     p.add_argument("--qualities", default="fast,balanced,high", help="OIDN qualities to time")
+    p.add_argument("--ref-cache", default=None, metavar="FILE.npz",
+                   help="reuse the reference images stored here by an earlier run of the same scene, size, frames "
+                        "and --ref-spp (written when missing)")
     p.add_argument("--clock", default="wall", choices=("wall", "cpu"),
                    help="time that ranks the settings: wall, or this process's CPU time (on a shared machine, "
                         "with --threads 1)")
@@ -158,15 +171,24 @@ def denoise_main(argv=None) -> int:
     W, H = job.intr.size
     now = lambda: np.array([time.perf_counter(), time.process_time()])  # (wall, CPU) seconds
     t0 = now()
-    refs = []
-    ms.spp = a.ref_spp
-    for i in range(a.frames):
-        pose_frame(fr, s, i)
-        refs.append(ms.render_rgb(render_seed(s.seed, "test_clean", i)))  # samples independent of the timed ones
+    key = f"{Path(a.scene).resolve()}|{W}x{H}|{a.frames}|{a.ref_spp}|{sorted(s.defines.items())}|{job.variant}"
+    cache = Path(a.ref_cache) if a.ref_cache else None
+    refs_cached = cache is not None and cache.is_file() and str(np.load(cache)["key"]) == key
+    if refs_cached:
+        refs = list(np.load(cache)["refs"])
+    else:
+        refs = []
+        ms.spp = a.ref_spp
+        for i in range(a.frames):
+            pose_frame(fr, s, i)
+            refs.append(ms.render_rgb(render_seed(s.seed, "test_clean", i)))  # samples independent of the timed ones
+        if cache is not None:
+            np.savez(cache, key=key, refs=np.stack(refs))
     t_ref = now() - t0
     print(f"scene {a.scene}: variant {job.variant}, {W}x{H}, sampler {s.sampler}, {a.frames} frames, "
           f"threads {a.threads or 'all'}, OIDN {oidn_version()}; reference {a.ref_spp} spp "
-          f"({t_ref[0]:.0f} s wall, {t_ref[1]:.0f} s CPU); settings ranked by {a.clock} time")
+          f"({'from ' + str(cache) if refs_cached else f'{t_ref[0]:.0f} s wall, {t_ref[1]:.0f} s CPU'}); "
+          f"settings ranked by {a.clock} time")
     rows = []  # (spp, method, (wall, CPU) seconds per frame, rmse linear, rmse 8-bit sRGB levels)
     for spp in spps:
         ms.spp = spp
@@ -199,17 +221,17 @@ def denoise_main(argv=None) -> int:
     k = 0 if a.clock == "wall" else 1
     plain = [r for r in rows if r[1] == "none"]
     sp, rm = np.array([r[0] for r in plain], float), np.array([r[3] for r in plain])
-    slope, offset = np.polyfit(sp, [r[2][k] for r in plain], 1)  # plain render time per frame = offset + slope * spp
+    t_plain = np.array([r[2][k] for r in plain])
     print(f"{'spp':>5s} {'denoiser':13s} {'wall ms':>8s} {'CPU ms':>8s} {'RMSE lin':>9s} {'RMSE 8bit':>9s} "
           f"{'1/(MSE s)':>10s} {'plain spp, same RMSE':>21s} {'speed-up':>8s}")
     for spp, m, t, e, e8 in rows:
         n_eq = equal_error_spp(sp, rm, e)
         print(f"{spp:5d} {m:13s} {t[0] * 1000:8.1f} {t[1] * 1000:8.1f} {e:9.5f} {e8:9.3f} {efficiency(e, t[k]):10.0f} "
-              f"{n_eq:21.1f} {(offset + slope * n_eq) / t[k]:7.2f}x")
+              f"{n_eq:21.1f} {plain_seconds(sp, t_plain, n_eq) / t[k]:7.2f}x")
     floor = float(np.exp(np.mean(np.log(rm) + 0.5 * np.log(sp)))) / np.sqrt(a.ref_spp)
-    print(f"plain render ({a.clock}): {offset * 1000:.1f} ms + {slope * 1000:.2f} ms per spp; the reference's own RMSE "
-          f"is about {floor:.5f} (c / sqrt({a.ref_spp})); 'plain spp, same RMSE' fits rmse = c / sqrt(spp) to the "
-          f"plain rows (extrapolated beyond {int(sp.max())} spp), 'speed-up' is the plain time there over this row's")
+    print(f"the reference's own RMSE is about {floor:.5f} (c / sqrt({a.ref_spp})); 'plain spp, same RMSE' fits "
+          f"rmse = c / sqrt(spp) to the plain rows (extrapolated beyond {int(sp.max())} spp), 'speed-up' is the plain "
+          f"{a.clock} time there (interpolated, proportional to spp beyond the rows) over this row's")
     best = {}
     for r in rows:
         if r[1] not in best or efficiency(r[3], r[2][k]) > efficiency(best[r[1]][3], best[r[1]][2][k]):

@@ -29,7 +29,7 @@ HIDDEN_POINT_M = (0.0, 0.0, 0.0)
 PEEL_EPS_M = 1e-5
 MAX_PEEL_LAYERS = 64
 MI_FROM_CV = np.diag([-1.0, -1.0, 1.0, 1.0])  # Mitsuba camera axes: x left, y up, z forward
-AUX_AOVS = "albedo:albedo,nn:sh_normal"  # the film's last 6 channels in render_rgb_aux: albedo RGB, normal XYZ
+AUX_AOVS = "albedo:albedo,nn:sh_normal"  # the channels of render_rgb_aux's second pass: albedo RGB, normal XYZ
 
 
 def aligned_f32(a: np.ndarray, align: int = 64) -> np.ndarray:
@@ -409,19 +409,23 @@ class MitsubaScene:
         return np.array(img, dtype=np.float32)[..., :4]
 
     def _aux_integrator(self):
-        """Mitsuba's `aov` integrator around the scene's own: the same radiance samples (bit for bit, measured) plus
-        first-hit albedo and world-space shading normals, box-filtered into the same film."""
+        """Mitsuba's `aov` integrator alone: first-hit albedo and world-space shading normals, box-filtered."""
         if getattr(self, "_aux", None) is None:
-            self._aux = mi.load_dict({"type": "aov", "aovs": AUX_AOVS, "integrator": self.scene.integrator()})
+            self._aux = mi.load_dict({"type": "aov", "aovs": AUX_AOVS})
         return self._aux
 
     def render_rgb_aux(self, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Linear RGB, albedo and world-space shading normal, each (H,W,3) float32, from one pass at self.spp (the
-        denoiser's inputs; 0 albedo and normal where no surface was hit). The RGB equals render_rgb's."""
-        img = mi.render(self.scene, sensor=self.sensor, integrator=self._aux_integrator(), spp=self.spp,
+        """Linear RGB (render_rgb's, bit for bit), albedo and world-space shading normal, each (H,W,3) float32, at
+        self.spp (the denoiser's inputs; 0 albedo and normal where no surface was hit).
+
+        The albedo and normals come from a second pass with the same sensor, sample count and seed, so from the same
+        pixel sample positions: equal bit for bit to an `aov` integrator nesting the scene's (measured), at a fifth
+        of the path tracing's cost instead of about as much again (the nested pass took twice render_rgb's time)."""
+        rgb = self.render_rgb(seed)
+        aux = mi.render(self.scene, sensor=self.sensor, integrator=self._aux_integrator(), spp=self.spp,
                         seed=int(seed) & 0xFFFFFFFF)
-        img = np.array(img, dtype=np.float32)
-        return img[..., :3], img[..., -6:-3], img[..., -3:]
+        aux = np.array(aux, dtype=np.float32)
+        return rgb, aux[..., -6:-3], aux[..., -3:]
 
     # ---- exact geometry
     def cast(self, origins: np.ndarray, dirs: np.ndarray):

@@ -94,6 +94,13 @@ def test_denoised_image_is_closer_to_a_converged_one_at_2_spp():
         noisy, albedo, normal = ms.render_rgb_aux(7)
         assert np.array_equal(noisy, ms.render_rgb(7))  # the same radiance samples as the plain render
         assert albedo.min() >= 0 and albedo.max() <= 1 and np.abs(normal).max() <= 1 + 1e-5
+        if i == 0:  # the second pass sees the same pixel samples as one aov integrator nesting the path tracer
+            import mitsuba as mi
+            nested = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal",
+                                   "integrator": ms.scene.integrator()})
+            one = np.array(mi.render(ms.scene, sensor=ms.sensor, integrator=nested, spp=2, seed=7))
+            assert np.array_equal(one[..., :3], noisy)
+            assert np.array_equal(one[..., 3:6], albedo) and np.array_equal(one[..., 6:9], normal)
         ratios.append(rmse(denoiser(noisy, albedo, normal), ref) / rmse(noisy, ref))
     # measured 0.26 and 0.32 against a 1024-spp reference
     assert max(ratios) < 0.5, ratios
@@ -129,3 +136,13 @@ def test_denoise_options_without_denoise_are_refused(capsys, tmp_path, flag):
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("render-poison: error: ") and "add --denoise" in err, err
     assert not out.exists()
+
+
+@needs_pyoidn
+def test_denoised_bytes_do_not_depend_on_the_thread_count():
+    from posepoison.render.denoise import OidnDenoiser
+    rng = np.random.default_rng(0)  # any layout of workers x threads must give the same frames
+    color, albedo = rng.random((2, 48, 64, 3), dtype=np.float32)
+    normal = rng.random((48, 64, 3), dtype=np.float32) * 2 - 1
+    one, two = (OidnDenoiser("high", t)(color, albedo, normal) for t in (1, 2))
+    assert np.array_equal(one, two) and not np.array_equal(one, color)
