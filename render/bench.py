@@ -121,9 +121,13 @@ def efficiency(rmse_lin: float, seconds: float) -> float:
 
 
 def equal_error_spp(spp: np.ndarray, rmse_plain: np.ndarray, target_rmse: float) -> float:
-    """Samples per pixel at which the plain renderer reaches target_rmse, from the fit rmse = c / sqrt(spp)."""
-    c = float(np.exp(np.mean(np.log(rmse_plain) + 0.5 * np.log(spp))))
-    return (c / target_rmse) ** 2
+    """Samples per pixel at which the plain renderer reaches target_rmse: interpolated in log-log between the plain
+    rows (spp ascending), beyond them rmse ~ 1/sqrt(spp) from the last row (Monte Carlo's asymptotic rate)."""
+    if target_rmse < rmse_plain[-1]:
+        return float(spp[-1] * (rmse_plain[-1] / target_rmse) ** 2)
+    if target_rmse > rmse_plain[0]:
+        return float(spp[0] * (rmse_plain[0] / target_rmse) ** 2)
+    return float(np.exp(np.interp(-np.log(target_rmse), -np.log(rmse_plain), np.log(spp))))
 
 
 def plain_seconds(spp: np.ndarray, seconds: np.ndarray, n: float) -> float:
@@ -228,10 +232,11 @@ def denoise_main(argv=None) -> int:
         n_eq = equal_error_spp(sp, rm, e)
         print(f"{spp:5d} {m:13s} {t[0] * 1000:8.1f} {t[1] * 1000:8.1f} {e:9.5f} {e8:9.3f} {efficiency(e, t[k]):10.0f} "
               f"{n_eq:21.1f} {plain_seconds(sp, t_plain, n_eq) / t[k]:7.2f}x")
-    floor = float(np.exp(np.mean(np.log(rm) + 0.5 * np.log(sp)))) / np.sqrt(a.ref_spp)
-    print(f"the reference's own RMSE is about {floor:.5f} (c / sqrt({a.ref_spp})); 'plain spp, same RMSE' fits "
-          f"rmse = c / sqrt(spp) to the plain rows (extrapolated beyond {int(sp.max())} spp), 'speed-up' is the plain "
-          f"{a.clock} time there (interpolated, proportional to spp beyond the rows) over this row's")
+    floor = rm[-1] * np.sqrt(sp[-1] / a.ref_spp)
+    print(f"the reference's own RMSE is about {floor:.5f} (the {int(sp[-1])}-spp row's x sqrt({int(sp[-1])} / "
+          f"{a.ref_spp})); 'plain spp, same RMSE' interpolates the plain rows, beyond {int(sp[-1])} spp as "
+          f"1/sqrt(spp); 'speed-up' is the plain {a.clock} time there (interpolated, proportional to spp beyond the "
+          f"rows) over this row's")
     best = {}
     for r in rows:
         if r[1] not in best or efficiency(r[3], r[2][k]) > efficiency(best[r[1]][3], best[r[1]][2][k]):
