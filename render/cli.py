@@ -232,7 +232,7 @@ def settings_from_args(a):
     from posepoison.render.randomize import RandomizationConfig
     from posepoison.render.sampling import PlacementConfig, ViewConfig
     from posepoison.render.scene_spec import load_scene_spec, parse_define
-    from posepoison.render.sensor_noise import DepthNoiseConfig, RgbDegradeConfig
+    from posepoison.render.sensor_noise import DepthNoiseConfig
 
     defines = {k: cwd_file_to_abs(v, a.scene) for k, v in (parse_define(d) for d in a.defines)}
     scene_defaults = load_scene_spec(a.scene, defines).defaults
