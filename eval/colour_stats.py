@@ -21,7 +21,9 @@ import cv2
 import numpy as np
 
 from posepoison.render import bop
+from posepoison.render.camera import project
 from posepoison.render.meshes import srgb_to_linear
+from posepoison.render.pose import make_T, transform_points
 
 PERCENTILES = (5, 25, 50, 75, 95)
 MIN_CHANNEL = 0.02   # linear; darker vertices or pixels give unstable ratios
@@ -29,9 +31,8 @@ MIN_CHANNEL = 0.02   # linear; darker vertices or pixels give unstable ratios
 
 def project_px(points_mm: np.ndarray, R: np.ndarray, t_mm: np.ndarray, K: np.ndarray):
     """(uv (N, 2) px, z (N,) mm) of model points (N, 3) mm in the camera (OpenCV convention)."""
-    pc = points_mm @ R.T + t_mm
-    uv = pc[:, :2] / pc[:, 2:3] * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
-    return uv, pc[:, 2]
+    pc = transform_points(make_T(R, t_mm), points_mm)
+    return project(K, pc), pc[:, 2]
 
 
 def visible_vertex_colours(photo_lin, depth_mm, mask, uv, z_mm, colours_lin, depth_tol_mm: float):

@@ -21,19 +21,21 @@ from .scene_spec import load_scene_spec
 from .units import mm_to_m
 
 KEY_DIRECTION_CAM = (0.3, 1.0, 0.6)  # the key light travels this way (camera frame): from above, behind the camera
-_XML = """<scene version="3.0.0">
-    <integrator type="path"><integer name="max_depth" value="6"/><boolean name="hide_emitters" value="true"/></integrator>
-    <shape type="{kind}" id="target">
+# The layers' scenes: a path tracer, the object(s), a constant environment and a directional key light.
+_INTEGRATOR = """    <integrator type="path"><integer name="max_depth" value="6"/><boolean name="hide_emitters" value="true"/></integrator>
+"""
+_MESH = """    <shape type="{kind}" id="ROLE">
         <string name="filename" value="{mesh}"/>
         <transform name="to_world"><scale value="{scale!r}"/></transform>
     </shape>
-    <emitter type="constant"><rgb name="radiance" value="{env!r}"/></emitter>
+"""
+_LIGHTS = """    <emitter type="constant"><rgb name="radiance" value="{env!r}"/></emitter>
     <emitter type="directional">
         <vector name="direction" value="{key_dir}"/>
         <rgb name="irradiance" value="{key!r}"/>
     </emitter>
-</scene>
 """
+_XML = '<scene version="3.0.0">\n' + _INTEGRATOR + _MESH.replace("ROLE", "target") + _LIGHTS + "</scene>\n"
 
 
 def layer_xml_name(mesh_path, unit_scale: float, env_radiance: float, key_irradiance: float) -> str:
@@ -86,20 +88,9 @@ class ObjectLayer:
 
 
 # ----------------------------------------------------------------------------------------- contact shadows
-_SHADOW_XML = """<scene version="3.0.0">
-    <integrator type="path"><integer name="max_depth" value="6"/><boolean name="hide_emitters" value="true"/></integrator>
-    <shape type="ply" id="target"><string name="filename" value="{plane}"/></shape>
-    <shape type="{kind}" id="trigger">
-        <string name="filename" value="{mesh}"/>
-        <transform name="to_world"><scale value="{scale!r}"/></transform>
-    </shape>
-    <emitter type="constant"><rgb name="radiance" value="{env!r}"/></emitter>
-    <emitter type="directional">
-        <vector name="direction" value="{key_dir}"/>
-        <rgb name="irradiance" value="{key!r}"/>
-    </emitter>
-</scene>
-"""
+_SHADOW_XML = ('<scene version="3.0.0">\n' + _INTEGRATOR
+               + '    <shape type="ply" id="target"><string name="filename" value="{plane}"/></shape>\n'
+               + _MESH.replace("ROLE", "trigger") + _LIGHTS + "</scene>\n")
 PLANE_HALF_M = 1.5                    # the support plane is drawn as a square this far out from its origin
 SHADOW_SCALE = 0.5                    # the shadow is rendered at this fraction of the image size
 
