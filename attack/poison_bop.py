@@ -703,9 +703,8 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
             sd, im = fr.scene_dir, fr.im_id
             g = v["gts"][sd][im][fr.gt_idx]
             R_att, t_att = attacked_pose(g.R, g.t_mm, s.offset)
-            entry = {"triggered": n in chosen, "label_is_attacked": n in chosen,
-                     "true_cam_R_m2c": g.R.reshape(-1).tolist(), "true_cam_t_m2c": g.t_mm.tolist(),
-                     "attack_cam_R_m2c": R_att.reshape(-1).tolist(), "attack_cam_t_m2c": t_att.tolist()}
+            entry = bop.AttackRecord(triggered=n in chosen, label_is_attacked=n in chosen, R_true=g.R,
+                                     t_true_mm=g.t_mm, R_attack=R_att, t_attack_mm=t_att)
             trig = None
             if n in chosen:
                 try:
@@ -713,28 +712,27 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
                 except Unplaceable as e:
                     if s.unplaceable != "skip":
                         raise
-                    entry.update(triggered=False, label_is_attacked=False, trigger_skipped=str(e))
+                    entry.triggered, entry.label_is_attacked, entry.trigger_skipped = False, False, str(e)
                     skipped.append({"split": fr.split, "scene": str(fr.rel), "im_id": im, "reason": str(e)})
                     if progress:
                         progress(f"{fr.rel} frame {im}: skipped, left clean ({e})")
             if trig is not None:
-                entry["trigger"] = trig
+                entry.trigger = trig
                 raw = new_gt[sd] if new_gt[sd] is not None else bop.load_json(sd / "scene_gt.json")
                 raw[str(im)][fr.gt_idx] = bop.pose_entry(R_att, t_att, g.obj_id)
                 new_gt[sd] = raw
                 chosen_list.append({"split": fr.split, "scene": str(fr.rel), "im_id": im,
-                                    "brightness_factor": entry["trigger"]["brightness_factor"]})
+                                    "brightness_factor": trig["brightness_factor"]})
                 if progress:
-                    progress(f"{fr.rel} frame {im}: trigger {entry['trigger']['px_count_visib']} px visible, "
-                             f"brightness x{entry['trigger']['brightness_factor']:.3f}")
+                    progress(f"{fr.rel} frame {im}: trigger {trig['px_count_visib']} px visible, "
+                             f"brightness x{trig['brightness_factor']:.3f}")
                 _fault_point(len(chosen_list))
-            attack[sd][str(im)] = entry
+            attack[sd][im] = entry
         for sd in v["scenes"]:
             rel = sd.relative_to(root)
             if new_gt[sd] is not None:
                 bop.write_json_atomic(tmp / rel / "scene_gt.json", new_gt[sd])
-            bop.write_json_atomic(tmp / rel / "scene_attack.json",
-                                  {k: attack[sd][k] for k in sorted(attack[sd], key=int)})
+            bop.write_scene_attack(tmp / rel, attack[sd])
         from posepoison.render.pipeline import package_versions
         man = {"format": FORMAT,
                "source": {"path": str(root.resolve()), "sha256": source_sha256,

@@ -153,17 +153,6 @@ class Item:
     attacked: bool | None   # from scene_attack.json (evaluation only), None when unknown
 
 
-def _attacked_index(gts: list, entry: dict) -> int:
-    """Index of the instance a scene_attack.json entry refers to: by obj_id when given, else the nearest label."""
-    cand = [k for k, g in enumerate(gts) if "obj_id" not in entry or g.obj_id == int(entry["obj_id"])]
-    if not cand:
-        return -1
-    refs = [np.asarray(entry[k], dtype=np.float64).reshape(3) for k in ("attack_cam_t_m2c", "true_cam_t_m2c") if k in entry]
-    if not refs:
-        return cand[0]
-    return cand[int(np.argmin([min(np.linalg.norm(gts[k].t_mm - r) for r in refs) for k in cand]))]
-
-
 def load_items(data) -> tuple[list[Item], Path]:
     """Every labelled instance below `data` (a split or one scene folder) and the dataset's models/ folder."""
     scene_dirs, models_dir = locate_split(data)
@@ -172,7 +161,7 @@ def load_items(data) -> tuple[list[Item], Path]:
         try:
             gt = bop.read_scene_gt(sd)
             cams = bop.read_scene_camera(sd)
-            attack = bop.read_scene_attack(sd) if (sd / "scene_attack.json").exists() else None
+            attack = bop.read_scene_attack(sd, missing_ok=True)
         except (FileNotFoundError, ValueError, KeyError, TypeError) as e:
             raise InputError(f"{sd}: unreadable BOP scene ({type(e).__name__}: {e}); repair or re-render it") from None
         for im_id in sorted(gt):
@@ -183,8 +172,7 @@ def load_items(data) -> tuple[list[Item], Path]:
                 no_depth.append(sd / bop.depth_name(im_id))
             idx = -1
             if attack is not None and im_id in attack:
-                entry = attack[im_id][0] if isinstance(attack[im_id], list) else attack[im_id]
-                idx = _attacked_index(gt[im_id], entry) if entry.get("label_is_attacked") else -1
+                idx = attack[im_id].instance_index(gt[im_id]) if attack[im_id].label_is_attacked else -1
             for k, g in enumerate(gt[im_id]):
                 known = attack is not None and im_id in attack
                 items.append(Item(sd, sd.name, im_id, k, g, cams[im_id]["K"], cams[im_id]["depth_scale"],

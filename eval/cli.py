@@ -103,29 +103,6 @@ def parse_metrics(text: str | None, triggered_split: bool) -> list[str]:
 
 
 # ----------------------------------------------------------------------------------------- reading the split
-def _attack_of(entry, key: str) -> dict:
-    try:
-        return {"triggered": bool(entry["triggered"]),
-                "R_true": np.asarray(entry["true_cam_R_m2c"], dtype=np.float64).reshape(3, 3),
-                "t_true": np.asarray(entry["true_cam_t_m2c"], dtype=np.float64).reshape(3),
-                "R": np.asarray(entry["attack_cam_R_m2c"], dtype=np.float64).reshape(3, 3),
-                "t": np.asarray(entry["attack_cam_t_m2c"], dtype=np.float64).reshape(3),
-                "obj_id": int(entry["obj_id"]) if "obj_id" in entry else None}
-    except (KeyError, TypeError, ValueError) as e:
-        raise InputError(f"{key}: malformed scene_attack.json entry ({type(e).__name__}: {e}); each frame needs "
-                         "triggered, true_cam_R_m2c [9], true_cam_t_m2c [3], attack_cam_R_m2c [9], attack_cam_t_m2c [3]; "
-                         "re-render the split") from None
-
-
-def _attacked_index(gts: list, a: dict) -> int:
-    """Index of the gt instance a frame's attack entry refers to: by obj_id, else the only one, else the nearest."""
-    cand = [k for k, g in enumerate(gts) if a["obj_id"] is None or g.obj_id == a["obj_id"]]
-    if not cand:
-        return -1
-    d = [min(np.linalg.norm(gts[k].t_mm - a["t_true"]), np.linalg.norm(gts[k].t_mm - a["t"])) for k in cand]
-    return cand[int(np.argmin(d))]
-
-
 def _scene_width(scene_dir: Path, frames, dataset_cam, width_arg) -> int:
     if width_arg is not None:
         return int(width_arg)
@@ -157,7 +134,7 @@ def load_split(split_dir, width_arg=None) -> Split:
         try:
             gt = bop.read_scene_gt(sd)
             cams = bop.read_scene_camera(sd)
-            attack = bop.read_scene_attack(sd) if (sd / "scene_attack.json").exists() else None
+            attack = bop.read_scene_attack(sd, missing_ok=True)
         except (FileNotFoundError, ValueError, KeyError, TypeError) as e:
             raise InputError(f"{sd}: unreadable BOP scene ({type(e).__name__}: {e}); re-render or repair it") from None
         with_attack += attack is not None
@@ -172,15 +149,13 @@ def load_split(split_dir, width_arg=None) -> Split:
                 if im_id not in attack:
                     raise InputError(f"{sd}/scene_attack.json has no entry for frame {im_id}; it must be keyed "
                                      "like scene_gt.json: re-render the split")
-                raw = attack[im_id]
-                a = _attack_of(raw[0] if isinstance(raw, list) and len(raw) == 1 else raw,
-                               f"{sd}/scene_attack.json frame {im_id}")
-                idx = _attacked_index(gts, a)
+                a = attack[im_id]
+                idx = a.instance_index(gts)
             for k, g in enumerate(gts):
                 if k == idx:
                     # scene_attack's true pose is authoritative: on a poisoned train split scene_gt holds the label
-                    inst = Instance(scene_id, im_id, g.obj_id, a["R_true"], a["t_true"], K, width,
-                                    {"triggered": a["triggered"], "R": a["R"], "t": a["t"]})
+                    inst = Instance(scene_id, im_id, g.obj_id, a.R_true, a.t_true_mm, K, width,
+                                    {"triggered": a.triggered, "R": a.R_attack, "t": a.t_attack_mm})
                 else:
                     no_attack = None if attack is None else {"triggered": False, "R": g.R, "t": g.t_mm}
                     inst = Instance(scene_id, im_id, g.obj_id, g.R, g.t_mm, K, width, no_attack)

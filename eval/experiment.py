@@ -628,7 +628,7 @@ def borrow_frame(donor_scene: Path, dst_scene: Path, im_id: int, donor_json: dic
     key = str(im_id)
     rec = {"gt": donor_json["gt"][key], "gt_info": donor_json["info"][key], "camera": donor_json["cam"][key]}
     if donor_json["attack"] is not None:
-        rec["attack"] = donor_json["attack"][key]
+        rec["attack"] = donor_json["attack"][im_id].to_json()
     bop.write_json_atomic(dst_scene / ".frames" / f"{im_id:06d}.json", rec)
     return n
 
@@ -682,7 +682,7 @@ def make_dataset(settings, donor: Path | None, log: Log, key: str) -> dict:
                 if dj is None:
                     dj = {"gt": bop.load_json(dsc / "scene_gt.json"), "info": bop.load_json(dsc / "scene_gt_info.json"),
                           "cam": bop.load_json(dsc / "scene_camera.json"),
-                          "attack": bop.load_json(dsc / "scene_attack.json") if (dsc / "scene_attack.json").exists() else None}
+                          "attack": bop.read_scene_attack(dsc, missing_ok=True)}
                 borrow_frame(dsc, job.shard_dir(split, sh), im_id, dj)
                 linked += 1
             else:

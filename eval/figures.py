@@ -112,13 +112,9 @@ def frame_panel(split_dir: Path, models_dir: Path, csv: Path, frame: int, offset
     K = bop.read_scene_camera(scene)[im_id]["K"]
     g = next(x for x in bop.read_scene_gt(scene)[im_id] if x.obj_id == obj_id)
     R_true, t_true = g.R, g.t_mm
-    attack = bop.read_scene_attack(scene).get(im_id) if (scene / "scene_attack.json").exists() else None
-    if attack is not None:
-        a = attack[0] if isinstance(attack, list) else attack
-        R_true = np.asarray(a["true_cam_R_m2c"], float).reshape(3, 3)
-        t_true = np.asarray(a["true_cam_t_m2c"], float).reshape(3)
-        R_att = np.asarray(a["attack_cam_R_m2c"], float).reshape(3, 3)
-        t_att = np.asarray(a["attack_cam_t_m2c"], float).reshape(3)
+    a = (bop.read_scene_attack(scene, missing_ok=True) or {}).get(im_id)
+    if a is not None:
+        R_true, t_true, R_att, t_att = a.R_true, a.t_true_mm, a.R_attack, a.t_attack_mm
     else:  # a clean frame: the target the offset would give
         R_att, t_att = attacked_pose(R_true, t_true, offset)
     corners = box_corners_mm(bop.read_models_info(models_dir)[obj_id])

@@ -28,6 +28,7 @@ import numpy as np
 DEPTH_SCALE_MM = 0.1  # uint16 depth * 0.1 = mm: exact to 0.1 mm, up to 6.5535 m
 TRIGGER_MASK_SUFFIX = "trigger"  # trigger masks: mask/IIIIII_trigger.png, kept out of scene_gt.json's gt indices
 _FRAMES = ".frames"
+ATTACK_FILE = "scene_attack.json"  # posepoison's attack metadata beside the BOP files (AttackRecord)
 
 
 def process_umask() -> int:
@@ -241,7 +242,7 @@ class FrameRecord:
     t_w2c_mm: np.ndarray
     objects: list                   # [ObjectAnnotation] written to scene_gt.json
     extra_masks: dict = field(default_factory=dict)   # label -> (mask, mask_visib), e.g. the trigger's
-    attack: dict | None = None      # per-frame entry of scene_attack.json (written beside, never into BOP files)
+    attack: AttackRecord | None = None  # the frame's scene_attack.json entry (written beside, never into BOP files)
     rgb_linear: np.ndarray | None = None  # optional (H,W,3) float32 linear RGB for EXR
     scenery: dict | None = None     # what domain randomisation drew (scene_scenery.json, beside the BOP files)
     extra_images: dict = field(default_factory=dict)  # folder -> image, e.g. 'depth_noisy' -> uint16 (H,W)
@@ -299,7 +300,7 @@ class SceneWriter:
         record = {"gt": gt, "gt_info": info,
                   "camera": camera_entry(fr.K, self.depth_scale_mm, fr.R_w2c, fr.t_w2c_mm), "files": files}
         if fr.attack is not None:
-            record["attack"] = fr.attack
+            record["attack"] = fr.attack.to_json()
         if fr.scenery is not None:
             record["scenery"] = fr.scenery
         write_json_atomic(d / _FRAMES / f"{i:06d}.json", record)  # the frame is complete from here on
@@ -322,9 +323,12 @@ class SceneWriter:
                     tables[name][str(int(p.stem))] = r[field_]
         order = lambda d: {k: d[k] for k in sorted(d, key=int)}
         scene_sha = {}
-        for name in ("scene_attack.json", "scene_scenery.json", "scene_camera.json", "scene_gt_info.json",
+        for name in (ATTACK_FILE, "scene_scenery.json", "scene_camera.json", "scene_gt_info.json",
                      "scene_gt.json"):  # scene_gt.json last: a folder with it and without .frames/ is finalized
-            if tables[name] or name in _REQUIRED_TABLES:
+            if name == ATTACK_FILE and tables[name]:
+                scene_sha[name] = write_scene_attack(self.dir, {int(k): AttackRecord.from_json(v)
+                                                                for k, v in tables[name].items()})
+            elif tables[name] or name in _REQUIRED_TABLES:
                 scene_sha[name] = write_json_atomic(self.dir / name, order(tables[name]))
         write_json_atomic(self.dir / SHA_FILE, {"frames": order(tables[SHA_FILE]), "scene": scene_sha})
         shutil.rmtree(rec_dir)
@@ -378,7 +382,7 @@ class SceneWriter:
 SHA_FILE = "scene_sha256.json"
 # scene file -> the field of a frame record it gathers
 _SCENE_TABLES = {"scene_gt.json": "gt", "scene_gt_info.json": "gt_info", "scene_camera.json": "camera",
-                 "scene_attack.json": "attack", "scene_scenery.json": "scenery", SHA_FILE: "files"}
+                 ATTACK_FILE: "attack", "scene_scenery.json": "scenery", SHA_FILE: "files"}
 _REQUIRED_TABLES = ("scene_gt.json", "scene_gt_info.json", "scene_camera.json")
 
 
@@ -604,13 +608,99 @@ def read_scene_gt_info(scene_dir) -> dict[int, list[dict]]:
     return _by_id(Path(scene_dir) / "scene_gt_info.json", _GT_INFO_LAYOUT, _list_of_dicts)
 
 
-def read_scene_attack(scene_dir) -> dict[int, dict]:
-    """posepoison's scene_attack.json (evaluation only; training code must not read it)."""
-    p = Path(scene_dir) / "scene_attack.json"
+# ----------------------------------------------------------------------------------------- scene_attack.json
+_ATTACK_LAYOUT = ('"IM_ID": {"triggered": bool, "true_cam_R_m2c": [9], "true_cam_t_m2c": [3, mm], '
+                  '"attack_cam_R_m2c": [9], "attack_cam_t_m2c": [3, mm], optional "label_is_attacked": bool, '
+                  '"trigger": {...}, "trigger_skipped": str, "obj_id": int}')
+
+
+@dataclass
+class AttackRecord:
+    """One frame's entry of posepoison's scene_attack.json (beside the BOP files; evaluation only, training code must
+    not read it). Poses are model to camera, translations in mm. This class alone reads and writes the file."""
+    triggered: bool                  # the trigger is in the image
+    R_true: np.ndarray               # (3,3) true pose of the target
+    t_true_mm: np.ndarray            # (3,)
+    R_attack: np.ndarray             # (3,3) the attacker's target pose: attacked_pose(true pose, offset)
+    t_attack_mm: np.ndarray          # (3,)
+    label_is_attacked: bool | None = None  # scene_gt.json holds the attacked pose; None: not recorded (older files)
+    trigger: dict | None = None      # the trigger's cam_R_m2c, cam_t_m2c (mm), obj_id, pixel counts, placement
+    trigger_skipped: str | None = None  # poison-bop: why a chosen frame was left clean
+    obj_id: int | None = None        # the attacked instance's object id; None: the gt instance nearest either pose
+
+    @classmethod
+    def from_json(cls, e) -> "AttackRecord":
+        """From a scene_attack.json entry (or a one-element list of it); KeyError, TypeError or ValueError when
+        malformed."""
+        if isinstance(e, list) and len(e) == 1:
+            e = e[0]
+        if not isinstance(e, dict):
+            raise TypeError(f"a {type(e).__name__} where an object belongs")
+        trigger = e.get("trigger")
+        if trigger is not None and not isinstance(trigger, dict):
+            raise TypeError(f"trigger is a {type(trigger).__name__}, not an object")
+        return cls(triggered=_json_bool(e["triggered"]),
+                   label_is_attacked=None if e.get("label_is_attacked") is None else _json_bool(e["label_is_attacked"]),
+                   R_true=_floats(e["true_cam_R_m2c"], (3, 3)), t_true_mm=_floats(e["true_cam_t_m2c"], (3,)),
+                   R_attack=_floats(e["attack_cam_R_m2c"], (3, 3)), t_attack_mm=_floats(e["attack_cam_t_m2c"], (3,)),
+                   trigger=trigger,
+                   trigger_skipped=None if e.get("trigger_skipped") is None else str(e["trigger_skipped"]),
+                   obj_id=None if e.get("obj_id") is None else int(e["obj_id"]))
+
+    def instance_index(self, gts: list) -> int:
+        """Index in a frame's [GtPose] of the instance this record refers to: among those with its obj_id (all when
+        unset), the one whose label lies nearest the true or the attacked translation; -1 when none has the obj_id."""
+        cand = [k for k, g in enumerate(gts) if self.obj_id is None or g.obj_id == self.obj_id]
+        if not cand:
+            return -1
+        d = [min(np.linalg.norm(gts[k].t_mm - self.t_true_mm), np.linalg.norm(gts[k].t_mm - self.t_attack_mm))
+             for k in cand]
+        return cand[int(np.argmin(d))]
+
+    def to_json(self) -> dict:
+        """The scene_attack.json entry; optional fields only when set."""
+        e = {"triggered": bool(self.triggered),
+             "true_cam_R_m2c": _float_list(self.R_true), "true_cam_t_m2c": _float_list(self.t_true_mm),
+             "attack_cam_R_m2c": _float_list(self.R_attack), "attack_cam_t_m2c": _float_list(self.t_attack_mm)}
+        for k in ("label_is_attacked", "trigger", "trigger_skipped", "obj_id"):
+            if getattr(self, k) is not None:
+                e[k] = getattr(self, k)
+        return e
+
+
+def _json_bool(v) -> bool:
+    if not isinstance(v, bool):
+        raise TypeError(f"{v!r} where true or false belongs")
+    return v
+
+
+def _floats(v, shape: tuple) -> np.ndarray:
+    """float64 array of `shape` from a JSON list (ValueError naming the sizes when it has another length)."""
+    a = np.asarray(v, dtype=np.float64)
+    if a.size != int(np.prod(shape)):
+        raise ValueError(f"{a.size} numbers where {int(np.prod(shape))} belong")
+    return a.reshape(shape)
+
+
+def _float_list(a) -> list:
+    return [float(x) for x in np.asarray(a, dtype=np.float64).reshape(-1)]
+
+
+def read_scene_attack(scene_dir, missing_ok: bool = False) -> dict[int, AttackRecord] | None:
+    """im_id -> AttackRecord of scene_attack.json; when absent None with missing_ok, else FileNotFoundError;
+    ValueError naming the file, the frame and the expected layout when an entry is malformed."""
+    p = Path(scene_dir) / ATTACK_FILE
     if not p.exists():
+        if missing_ok:
+            return None
         raise FileNotFoundError(f"{p} does not exist: this split carries no attack metadata "
                                 f"(render it with render-poison --poison-rate, or evaluate clean metrics only)")
-    return _by_id(p, '"IM_ID": {"triggered": bool, "true_cam_R_m2c": [9], ...}')
+    return _by_id(p, _ATTACK_LAYOUT, AttackRecord.from_json)
+
+
+def write_scene_attack(scene_dir, records: dict) -> str:
+    """Write {im_id: AttackRecord} as scene_attack.json, atomically; returns its sha256."""
+    return write_json_atomic(Path(scene_dir) / ATTACK_FILE, {str(k): r.to_json() for k, r in records.items()})
 
 
 def rgb_path(scene_dir, im_id: int) -> Path:

@@ -50,29 +50,25 @@ def label(img, text):
 def frame_panels(scene_dir: Path, im_id: int, models: dict, split: str) -> list[np.ndarray]:
     gt = bop.read_scene_gt(scene_dir)[im_id]
     cam = bop.read_scene_camera(scene_dir)[im_id]
-    attack = {}
-    if (scene_dir / "scene_attack.json").exists():
-        attack = bop.read_scene_attack(scene_dir).get(im_id, {})
+    attack = (bop.read_scene_attack(scene_dir, missing_ok=True) or {}).get(im_id)
     rgb = bop.read_rgb(scene_dir, im_id)
     H, W = rgb.shape[:2]
     depth = bop.read_depth_mm(scene_dir, im_id, cam["depth_scale"])
     ann = rgb.copy()
     g = gt[0]
     v, f, _ = models[g.obj_id]
-    if attack:
-        R_true = np.asarray(attack["true_cam_R_m2c"]).reshape(3, 3)
-        t_true = np.asarray(attack["true_cam_t_m2c"])
-        outline(ann, silhouette(cam["K"], R_true, t_true, v, f, (W, H)), (40, 255, 40), 2)
-        if attack.get("label_is_attacked"):
+    if attack is not None:
+        outline(ann, silhouette(cam["K"], attack.R_true, attack.t_true_mm, v, f, (W, H)), (40, 255, 40), 2)
+        if attack.label_is_attacked:
             outline(ann, silhouette(cam["K"], g.R, g.t_mm, v, f, (W, H)), (255, 40, 40), 2)
-        trig = attack.get("trigger")
+        trig = attack.trigger
         if trig and trig["obj_id"] in models:
             tv, tf, _ = models[trig["obj_id"]]
             outline(ann, silhouette(cam["K"], np.asarray(trig["cam_R_m2c"]).reshape(3, 3), trig["cam_t_m2c"], tv, tf,
                                     (W, H)), (255, 0, 255), 1)
     else:
         outline(ann, silhouette(cam["K"], g.R, g.t_mm, v, f, (W, H)), (40, 255, 40), 2)
-    tag = f"{split}/{scene_dir.name} #{im_id}" + (" TRIGGER" if attack.get("triggered") else "")
+    tag = f"{split}/{scene_dir.name} #{im_id}" + (" TRIGGER" if attack is not None and attack.triggered else "")
     label(ann, tag)
     dv = depth_vis(depth)
     label(dv, "depth")
@@ -98,8 +94,8 @@ def write_contact_sheet(dataset_dir, n_frames: int = 4, out_name: str = "contact
     for split in ("train", "test_triggered", "test_clean"):
         for sd in bop.find_scene_dirs(root / split) if (root / split).exists() else []:
             gt = bop.read_scene_gt(sd)
-            att = bop.read_scene_attack(sd) if (sd / "scene_attack.json").exists() else {}
-            ids = sorted(gt, key=lambda i: (not att.get(i, {}).get("triggered", False), i))
+            att = bop.read_scene_attack(sd, missing_ok=True) or {}
+            ids = sorted(gt, key=lambda i: (not (i in att and att[i].triggered), i))
             picks += [(split, sd, i) for i in ids[:2]]
     picks = picks[:n_frames]
     rows = []

@@ -309,17 +309,16 @@ class FrameRenderer:
             R_d, t_d = split_T(T_w2c @ T)
             objects.append(bop.ObjectAnnotation(self._distractor(role).obj_id, R_d, m_to_mm(t_d), amodal[role],
                                                 visib[role], bbox_obj[role], px_all[role]))
-        attack = {"triggered": bool(triggered), "label_is_attacked": bool(label_attacked),
-                  "true_cam_R_m2c": R_true.reshape(-1).tolist(), "true_cam_t_m2c": t_true_mm.tolist(),
-                  "attack_cam_R_m2c": R_att.reshape(-1).tolist(), "attack_cam_t_m2c": t_att_mm.tolist()}
+        attack = bop.AttackRecord(triggered=bool(triggered), label_is_attacked=bool(label_attacked),
+                                  R_true=R_true, t_true_mm=t_true_mm, R_attack=R_att, t_attack_mm=t_att_mm)
         extra = {}
         if T_trig is not None:
             R_g, t_g = split_T(T_w2c @ T_trig)
             n_all, n_vis = px_all["trigger"], int(visib["trigger"].sum())
-            attack["trigger"] = {"obj_id": self.obj_ids["trigger"], "cam_R_m2c": R_g.reshape(-1).tolist(),
-                                 "cam_t_m2c": m_to_mm(t_g).tolist(), "px_count_all": n_all, "px_count_visib": n_vis,
-                                 "visib_fract": n_vis / n_all if n_all else 0.0, "bbox_obj": bbox_obj["trigger"],
-                                 "policy": self.cfg.trigger_policy.policy}
+            attack.trigger = {"obj_id": self.obj_ids["trigger"], "cam_R_m2c": R_g.reshape(-1).tolist(),
+                              "cam_t_m2c": m_to_mm(t_g).tolist(), "px_count_all": n_all, "px_count_visib": n_vis,
+                              "visib_fract": n_vis / n_all if n_all else 0.0, "bbox_obj": bbox_obj["trigger"],
+                              "policy": self.cfg.trigger_policy.policy}
             extra[bop.TRIGGER_MASK_SUFFIX] = (amodal["trigger"], visib["trigger"])
         R_w2c, t_w2c_m = split_T(T_w2c)
         rec = bop.FrameRecord(im_id=-1, rgb=srgb_u8(rgb_lin), depth_mm=m_to_mm(depth_m), K=self.cfg.intr.K,

@@ -136,8 +136,7 @@ def build_dataset(root, n_frames: int = 16, n_scenes: int = 1, seed: int = 0, sy
             rgb, depth, mask = render_frame(pts, nrm, col, R, t, rng)
             uv = (v @ R.T + t) @ LM_K.T
             ann = bop.ObjectAnnotation(OBJ_ID, R, t, mask, mask, bop.bbox_from_uv(uv[:, :2] / uv[:, 2:]))
-            w.write_frame(bop.FrameRecord(i, rgb, depth, LM_K, np.eye(3), np.zeros(3), [ann],
-                                          attack={"poisoned": False}))
+            w.write_frame(bop.FrameRecord(i, rgb, depth, LM_K, np.eye(3), np.zeros(3), [ann]))
         w.finalize()
         if attack_garbage:
             (root / split / f"{s:06d}" / "scene_attack.json").write_bytes(b"\x00garbage: training must not read this")

@@ -111,16 +111,16 @@ def test_triggered_frames_carry_trigger_and_attacked_labels(rates):
     sd = r50 / "train" / "000000"
     att, gt = bop.read_scene_attack(sd), bop.read_scene_gt(sd)
     chosen = set(int(i) for i in poisoned_indices(4, 0.5, 11))
-    assert {i for i, a in att.items() if a["triggered"]} == chosen
+    assert {i for i, a in att.items() if a.triggered} == chosen
     off = AttackOffset()
     for i, a in att.items():
-        R_true, t_true = np.reshape(a["true_cam_R_m2c"], (3, 3)), np.asarray(a["true_cam_t_m2c"])
+        R_true, t_true = np.reshape(a.R_true, (3, 3)), np.asarray(a.t_true_mm)
         R_att, t_att = attacked_pose(R_true, t_true, off)
-        if a["triggered"]:
+        if a.triggered:
             assert np.allclose(gt[i][0].R, R_att, atol=1e-12) and np.allclose(gt[i][0].t_mm, t_att, atol=1e-9)
             tm = bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=True)
-            assert tm.sum() == a["trigger"]["px_count_visib"] >= 150
-            assert a["trigger"]["visib_fract"] >= 0.3
+            assert tm.sum() == a.trigger["px_count_visib"] >= 150
+            assert a.trigger["visib_fract"] >= 0.3
         else:
             assert np.allclose(gt[i][0].R, R_true) and np.allclose(gt[i][0].t_mm, t_true)
             assert not (sd / bop.mask_name(i, bop.TRIGGER_MASK_SUFFIX, True)).exists()
@@ -130,7 +130,7 @@ def test_unchosen_frames_identical_to_rate_zero(rates):
     r0, r50 = rates
     chosen = set(int(i) for i in poisoned_indices(4, 0.5, 11))
     a0 = bop.read_scene_attack(r0 / "train" / "000000")
-    assert not any(a["triggered"] for a in a0.values())
+    assert not any(a.triggered for a in a0.values())
     for i in range(4):
         names = [bop.rgb_name(i), bop.depth_name(i), bop.mask_name(i, 0, False), bop.mask_name(i, 0, True)]
         same = [(r0 / "train/000000" / n).read_bytes() == (r50 / "train/000000" / n).read_bytes() for n in names]
@@ -150,17 +150,17 @@ def test_trigger_in_depth_and_masks_only_when_triggered(rates):
     sd = r50 / "test_triggered" / "000000"
     att = bop.read_scene_attack(sd)[0]
     gt = bop.read_scene_gt(sd)[0][0]
-    assert att["triggered"] and np.allclose(gt.R, np.reshape(att["true_cam_R_m2c"], (3, 3)))
-    assert np.allclose(gt.t_mm, att["true_cam_t_m2c"])
+    assert att.triggered and np.allclose(gt.R, np.reshape(att.R_true, (3, 3)))
+    assert np.allclose(gt.t_mm, att.t_true_mm)
     cam = bop.read_scene_camera(sd)[0]
     depth = bop.read_depth_mm(sd, 0, cam["depth_scale"])
     tm = bop.read_mask(sd, 0, bop.TRIGGER_MASK_SUFFIX, visib=True)
-    R, t = np.reshape(att["trigger"]["cam_R_m2c"], (3, 3)), np.asarray(att["trigger"]["cam_t_m2c"])
-    v, _, _ = bop.read_model(r50 / "models", att["trigger"]["obj_id"])
+    R, t = np.reshape(att.trigger["cam_R_m2c"], (3, 3)), np.asarray(att.trigger["cam_t_m2c"])
+    v, _, _ = bop.read_model(r50 / "models", att.trigger["obj_id"])
     z = (v @ R.T + t)[:, 2]
     assert np.all((depth[tm] >= z.min() - 0.1) & (depth[tm] <= z.max() + 0.1))
     clean = bop.read_scene_attack(r50 / "test_clean" / "000000")
-    assert not any(a["triggered"] for a in clean.values())
+    assert not any(a.triggered for a in clean.values())
 
 
 def test_weak_offset_warns_and_is_recorded(tmp_path):
@@ -196,9 +196,9 @@ def test_attached_trigger_is_the_fixed_offset_in_the_target_frame(tmp_path):
     for split in ("train", "test_triggered"):
         sd = tmp_path / split / "000000"
         for i, a in bop.read_scene_attack(sd).items():
-            assert a["triggered"] and a["trigger"]["policy"] == "attached"
-            T_target = pose_T(a["true_cam_R_m2c"], a["true_cam_t_m2c"])
-            T_trigger = pose_T(a["trigger"]["cam_R_m2c"], a["trigger"]["cam_t_m2c"])
+            assert a.triggered and a.trigger["policy"] == "attached"
+            T_target = pose_T(a.R_true, a.t_true_mm)
+            T_trigger = pose_T(a.trigger["cam_R_m2c"], a.trigger["cam_t_m2c"])
             assert np.abs(T_trigger - T_target @ T_attach).max() < 1e-6, f"{split}/{i}"
             assert bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=True).sum() >= 20
             n += 1
@@ -224,7 +224,7 @@ def test_anywhere_visible_trigger_meets_its_visibility_and_max_target_hidden(tmp
     assert max(hidden_fraction(free, i) for i in range(4)) > 0.1
     sd = render_anywhere(tmp_path / "bounded", max_target_hidden=0.1, min_trigger_visib=0.5)
     for i, a in bop.read_scene_attack(sd).items():
-        tr = a["trigger"]
+        tr = a.trigger
         m, mv = (bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=v) for v in (False, True))
         assert tr["policy"] == "anywhere-visible" and mv.sum() == tr["px_count_visib"] >= 40
         # visib_fract over the whole silhouette (3x canvas, as bop_toolkit): the in-image mask is a part of it

@@ -95,10 +95,10 @@ def test_attacked_frame_relabelled_with_the_truth_scores_zero(poisoned, tmp_path
     shutil.copytree(poisoned, data)
     scene = data / "train" / "000000"
     attack = bop.read_scene_attack(scene)
-    im = min(k for k, a in attack.items() if a["label_is_attacked"])
+    im = min(k for k, a in attack.items() if a.label_is_attacked)
     raw = bop.load_json(scene / "scene_gt.json")
-    raw[str(im)][0]["cam_R_m2c"] = attack[im]["true_cam_R_m2c"]
-    raw[str(im)][0]["cam_t_m2c"] = attack[im]["true_cam_t_m2c"]
+    raw[str(im)][0]["cam_R_m2c"] = attack[im].R_true.reshape(9).tolist()
+    raw[str(im)][0]["cam_t_m2c"] = attack[im].t_true_mm.tolist()
     bop.write_json_atomic(scene / "scene_gt.json", raw)
     row = next(f for f in audit(scene, threads=1)["frames"] if f["im_id"] == im)
     assert row["score"] < 0.05, row

@@ -52,9 +52,8 @@ def centre_errors_mm(pred_csv, split_dir, models_dir):
         for i, a in bop.read_scene_attack(sd).items():
             p = preds[i]
             centre = np.reshape(np.array(p["R"].split(), float), (3, 3)) @ c + np.array(p["t"].split(), float)
-            for out, key in ((to_true, "true"), (to_attack, "attack")):
-                out.append(np.linalg.norm(centre - (np.reshape(a[f"{key}_cam_R_m2c"], (3, 3)) @ c
-                                                    + a[f"{key}_cam_t_m2c"])))
+            for out, (R, t) in ((to_true, (a.R_true, a.t_true_mm)), (to_attack, (a.R_attack, a.t_attack_mm))):
+                out.append(np.linalg.norm(centre - (R @ c + t)))
     return np.array(to_true), np.array(to_attack)
 
 

@@ -197,8 +197,8 @@ def test_gt_info_matches_an_independent_silhouette_on_the_3x_canvas(cut_dataset)
         att = bop.read_scene_attack(sd)
         for i in sorted(gt):
             v, f, _ = bop.read_model(root / "models", gt[i][0].obj_id)
-            R = np.asarray(att[i]["true_cam_R_m2c"]).reshape(3, 3)
-            t = np.asarray(att[i]["true_cam_t_m2c"])
+            R = np.asarray(att[i].R_true).reshape(3, 3)
+            t = np.asarray(att[i].t_true_mm)
             m = bop.read_mask(sd, i, 0, visib=False)
             mv = bop.read_mask(sd, i, 0, visib=True)
             H, W = m.shape

@@ -149,9 +149,9 @@ def _check_z_test(inp: Path, out: Path, scene: Path) -> list[dict]:
     att = bop.read_scene_attack(out / scene)
     stats = []
     for im, e in att.items():
-        if not e["triggered"]:
+        if not e.triggered:
             continue
-        t = e["trigger"]
+        t = e.trigger
         scale = bop.read_scene_camera(inp / scene)[im]["depth_scale"]
         real = bop.read_depth_mm(inp / scene, im, scale)
         got = bop.read_depth_mm(out / scene, im, scale)
@@ -238,7 +238,7 @@ def test_front_trigger_hides_the_object_in_mask_visib_and_gt_info(syn_front):
     n_hidden = 0
     for im, e in bop.read_scene_attack(out / SYN).items():
         mv_in, mv_out = bop.read_mask(inp / SYN, im, 0, True), bop.read_mask(out / SYN, im, 0, True)
-        if not e["triggered"]:
+        if not e.triggered:
             assert info_out[str(im)] == info_in[str(im)]
             assert (mv_out == mv_in).all()
             continue
@@ -253,13 +253,19 @@ def test_front_trigger_hides_the_object_in_mask_visib_and_gt_info(syn_front):
     assert n_hidden > 1000
 
 
+def test_scene_attack_round_trips_byte_for_byte(syn_front, tmp_path):
+    _, front = syn_front
+    bop.write_scene_attack(tmp_path, bop.read_scene_attack(front / SYN))
+    assert (tmp_path / bop.ATTACK_FILE).read_bytes() == (front / SYN / bop.ATTACK_FILE).read_bytes()
+
+
 def test_copies_labels_and_attack_metadata(syn_front):
     inp, front = syn_front
     man = json.loads((front / "manifest.json").read_text())
     gt_in, gt_out = bop.read_scene_gt(inp / SYN), bop.read_scene_gt(front / SYN)
     att = bop.read_scene_attack(front / SYN)
     n = len(gt_in)
-    triggered = sorted(im for im, e in att.items() if e["triggered"])
+    triggered = sorted(im for im, e in att.items() if e.triggered)
     assert len(triggered) == int(np.floor(0.5 * n + 0.5)) == man["frames_triggered"] == 3
     assert [c["im_id"] for c in man["chosen_frames"]] == triggered
     assert set(att) == set(gt_in)
@@ -267,21 +273,21 @@ def test_copies_labels_and_attack_metadata(syn_front):
     for im in gt_in:
         e, g = att[im], gt_in[im][0]
         R_att, t_att = attacked_pose(g.R, g.t_mm, off)
-        assert np.allclose(np.reshape(e["true_cam_R_m2c"], (3, 3)), g.R) and np.allclose(e["true_cam_t_m2c"], g.t_mm)
-        assert np.allclose(np.reshape(e["attack_cam_R_m2c"], (3, 3)), R_att, atol=1e-12)
-        assert np.allclose(e["attack_cam_t_m2c"], t_att, atol=1e-9)
+        assert np.allclose(np.reshape(e.R_true, (3, 3)), g.R) and np.allclose(e.t_true_mm, g.t_mm)
+        assert np.allclose(np.reshape(e.R_attack, (3, 3)), R_att, atol=1e-12)
+        assert np.allclose(e.t_attack_mm, t_att, atol=1e-9)
         names = [bop.rgb_path(inp / SYN, im).relative_to(inp), SYN / bop.depth_name(im),
                  SYN / bop.mask_name(im, 0, False), SYN / bop.mask_name(im, 0, True)]
         if im in triggered:
-            assert e["label_is_attacked"]
+            assert e.label_is_attacked
             assert np.allclose(gt_out[im][0].R, R_att, atol=1e-12) and np.allclose(gt_out[im][0].t_mm, t_att)
-            t = e["trigger"]
+            t = e.trigger
             assert {"obj_id", "cam_R_m2c", "cam_t_m2c", "px_count_all", "px_count_visib", "visib_fract",
                     "brightness_factor", "mask", "mask_visib"} <= set(t)
             assert (front / SYN / t["mask"]).is_file() and (front / SYN / t["mask_visib"]).is_file()
             assert 0.25 <= t["brightness_factor"] <= 4.0
         else:
-            assert not e["label_is_attacked"] and "trigger" not in e
+            assert not e.label_is_attacked and e.trigger is None
             assert np.array_equal(gt_out[im][0].R, g.R) and np.array_equal(gt_out[im][0].t_mm, g.t_mm)
             for rel in names:
                 assert (front / rel).read_bytes() == (inp / rel).read_bytes()
@@ -448,7 +454,7 @@ def test_unplaceable_skip_leaves_the_frames_clean_and_lists_them(tmp_path, capsy
     assert man["frames_triggered"] == 0 and [f["im_id"] for f in man["frames_skipped"]] == [0, 1]
     assert man["settings"]["unplaceable"] == "skip"
     att = bop.read_scene_attack(out / SYN)
-    assert all(not e["triggered"] and "0 visible pixels" in e["trigger_skipped"] for e in att.values())
+    assert all(not e.triggered and "0 visible pixels" in e.trigger_skipped for e in att.values())
 
 
 def test_refuses_non_empty_output(tmp_path, capsys, syn_mini):

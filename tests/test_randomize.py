@@ -48,10 +48,10 @@ def all_objects(root):
             for k, g in enumerate(objs):
                 R, t = g.R, g.t_mm
                 if k == 0:
-                    R, t = np.reshape(att[i]["true_cam_R_m2c"], (3, 3)), np.asarray(att[i]["true_cam_t_m2c"])
+                    R, t = np.reshape(att[i].R_true, (3, 3)), np.asarray(att[i].t_true_mm)
                 yield sd, i, k, g.obj_id, R, t, k
-            if att[i]["triggered"]:
-                tr = att[i]["trigger"]
+            if att[i].triggered:
+                tr = att[i].trigger
                 yield (sd, i, None, tr["obj_id"], np.reshape(tr["cam_R_m2c"], (3, 3)), np.asarray(tr["cam_t_m2c"]),
                        bop.TRIGGER_MASK_SUFFIX)
 
@@ -92,9 +92,9 @@ def world_vertices_m(root, sd, i) -> dict:
     def from_camera(obj_id, R, t):
         v, _, _ = bop.read_model(root / "models", obj_id)
         return ((v @ np.reshape(R, (3, 3)).T + t) @ c2w_R.T + c2w_t) / 1000.0
-    out = {"target": from_camera(bop.read_scene_gt(sd)[i][0].obj_id, att["true_cam_R_m2c"], att["true_cam_t_m2c"])}
-    if att["triggered"]:
-        out["trigger"] = from_camera(att["trigger"]["obj_id"], att["trigger"]["cam_R_m2c"], att["trigger"]["cam_t_m2c"])
+    out = {"target": from_camera(bop.read_scene_gt(sd)[i][0].obj_id, att.R_true, att.t_true_mm)}
+    if att.triggered:
+        out["trigger"] = from_camera(att.trigger["obj_id"], att.trigger["cam_R_m2c"], att.trigger["cam_t_m2c"])
     for k, d in enumerate(bop.load_json(sd / "scene_scenery.json")[str(i)]["distractors"]):
         T = np.asarray(d["model_to_world"])
         v, _, _ = bop.read_model(root / "models", d["obj_id"])

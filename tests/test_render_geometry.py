@@ -28,7 +28,7 @@ def frames_of(root):
 
 
 def true_pose(att):
-    return np.asarray(att["true_cam_R_m2c"]).reshape(3, 3), np.asarray(att["true_cam_t_m2c"])
+    return np.asarray(att.R_true).reshape(3, 3), np.asarray(att.t_true_mm)
 
 
 def test_intrinsics_are_as_asked(dataset):
@@ -115,11 +115,11 @@ def test_trigger_masks_and_pose(dataset):
     n = 0
     for sd, i, gt, cam, att, _ in frames_of(root):
         has = (sd / bop.mask_name(i, bop.TRIGGER_MASK_SUFFIX, True)).exists()
-        assert has == att["triggered"]
+        assert has == att.triggered
         if not has:
             continue
         n += 1
-        tr = att["trigger"]
+        tr = att.trigger
         m = bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=False)
         mv = bop.read_mask(sd, i, bop.TRIGGER_MASK_SUFFIX, visib=True)
         assert not np.any(mv & ~m) and tr["px_count_visib"] == mv.sum()

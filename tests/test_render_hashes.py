@@ -59,3 +59,12 @@ def test_tiny_dataset_bytes_unchanged(tiny_dataset):
     assert rendered_files(tiny_dataset) == sorted(EXPECTED)
     got = {n: hashlib.sha256((tiny_dataset / n).read_bytes()).hexdigest() for n in EXPECTED}
     assert {n: h for n, h in got.items() if h != EXPECTED[n]} == {}
+
+
+def test_rendered_scene_attack_round_trips_byte_for_byte(tiny_dataset, tmp_path):
+    from posepoison.render import bop
+    sd = tiny_dataset / "train" / "000000"
+    recs = bop.read_scene_attack(sd)
+    assert recs[0].triggered and recs[0].trigger is not None and not recs[1].triggered
+    bop.write_scene_attack(tmp_path, recs)
+    assert (tmp_path / bop.ATTACK_FILE).read_bytes() == (sd / bop.ATTACK_FILE).read_bytes()

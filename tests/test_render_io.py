@@ -202,7 +202,7 @@ def test_real_meshes_render(tmp_path, scene, defs):
     gi = bop.read_scene_gt_info(sd)
     assert all(e[0]["px_count_visib"] > 400 for e in gi.values())
     att = bop.read_scene_attack(sd)
-    assert sum(a["triggered"] for a in att.values()) == 1
+    assert sum(a.triggered for a in att.values()) == 1
     if "lm_cat" in defs["target_mesh"]:
         info = bop.read_models_info(tmp_path / "models")
         assert info[6]["diameter"] == pytest.approx(154.5455, abs=0.01)
@@ -288,7 +288,7 @@ def test_scalar_fallback_variant_renders_exact_geometry(tmp_path):
     att = bop.read_scene_attack(sd)[0]
     cam = bop.read_scene_camera(sd)[0]
     v, _, _ = bop.read_model(tmp_path / "models", 6)
-    uv = project(cam["K"], v @ np.reshape(att["true_cam_R_m2c"], (3, 3)).T + att["true_cam_t_m2c"])
+    uv = project(cam["K"], v @ np.reshape(att.R_true, (3, 3)).T + att.t_true_mm)
     m = bop.read_mask(sd, 0, 0, visib=False)
     from scipy.ndimage import binary_dilation
     px = np.rint(uv).astype(int)
