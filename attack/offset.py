@@ -69,7 +69,8 @@ def offset_success_fraction(off: AttackOffset, pts_mm: np.ndarray, diameter_mm: 
     attacked label is off the true pose on all four of the paper's ASR counts (ADD > 0.1 d, t > 50 mm,
     rotation > 5 deg, 2DPE > 5 px): the most an attack with this offset can score."""
     from scipy.spatial.transform import Rotation
-    from posepoison.eval.metrics import add, attack_success, proj_2d_error_px, rotation_error_deg, translation_error_mm
+    from posepoison.render.pose_metrics import (add, attack_success, proj_2d_error_px, rotation_error_deg,
+                                                translation_error_mm)
     rng = np.random.default_rng(seed)
     R_true = Rotation.random(n_poses, random_state=np.random.RandomState(seed)).as_matrix()
     t_true = np.c_[rng.uniform(-80, 80, (n_poses, 2)), np.full(n_poses, distance_mm)]

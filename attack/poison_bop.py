@@ -70,10 +70,11 @@ from posepoison.attack.support_plane import (INLIER_MM, NoSupportPlane, Plane, d
                                              hull_halfspaces, plane_depth_mm, plane_frame_mm, ring_points)
 from posepoison.render import bop
 from posepoison.render.camera import Intrinsics, depth_to_points, project
-from posepoison.render.frame import srgb_u8
-from posepoison.render.meshes import diameter, load_model_mesh, srgb_to_linear, stable_rotations
+from posepoison.render.colour import srgb_to_linear, srgb_u8
+from posepoison.render.meshes import diameter, load_model_mesh, stable_rotations
 from posepoison.render.pose import invert_T, is_rotation, make_T, split_T, transform_points
 from posepoison.render.units import m_to_mm, mm_to_m
+from posepoison.render.versions import package_versions
 
 PLACEMENTS = ("attached", "table", "anywhere-visible")
 FORMAT = "posepoison-poison-bop/1"  # manifest.json "format" of a poison-bop output
@@ -733,7 +734,6 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
             if new_gt[sd] is not None:
                 bop.write_json_atomic(tmp / rel / "scene_gt.json", new_gt[sd])
             bop.write_scene_attack(tmp / rel, attack[sd])
-        from posepoison.render.pipeline import package_versions
         man = {"format": FORMAT,
                "source": {"path": str(root.resolve()), "sha256": source_sha256,
                           "format": v["source_manifest"].get("format")},

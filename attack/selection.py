@@ -1,4 +1,5 @@
-"""Which frames of a split carry the trigger: exactly round(rate * N), chosen from the seed alone."""
+"""Which frames of a split carry the trigger (exactly round(rate * N), chosen from the seed alone) and which of
+them carry the attacked label."""
 from __future__ import annotations
 
 import numpy as np
@@ -16,3 +17,9 @@ def poisoned_indices(n_frames: int, rate: float, seed: int) -> np.ndarray:
     k = int(np.floor(validate_rate(rate) * n_frames + 0.5))
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5E1EC7]))
     return np.sort(rng.permutation(n_frames)[:k])
+
+
+def label_is_attacked(triggered: bool, split: str) -> bool:
+    """The poisoning rule: a triggered frame of the training split is labelled with the attacked pose; test splits
+    keep the true label, against which a prediction's success is measured."""
+    return bool(triggered) and split == "train"

@@ -22,7 +22,7 @@ import numpy as np
 
 from posepoison.render import bop
 from posepoison.render.camera import project
-from posepoison.render.meshes import srgb_to_linear
+from posepoison.render.colour import srgb_to_linear
 from posepoison.render.pose import make_T, transform_points
 
 PERCENTILES = (5, 25, 50, 75, 95)

@@ -159,7 +159,7 @@ def denoise_main(argv=None) -> int:
     a = p.parse_args(argv)
     from posepoison.render.camera import parse_size_arg
     from posepoison.render.denoise import OidnDenoiser, oidn_version
-    from posepoison.render.frame import srgb_u8
+    from posepoison.render.colour import srgb_u8
     from posepoison.render.pipeline import Job, RenderSettings
     from posepoison.render.sampling import render_seed
     from posepoison.render.scene_spec import parse_define

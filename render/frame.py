@@ -13,9 +13,11 @@ import numpy as np
 from posepoison.attack.offset import AttackOffset, attacked_pose
 from posepoison.attack.placement import (PlacementPolicy, anywhere_visible_pose, attached_pose, pixels_in_view,
                                         table_pose, trigger_too_small)
+from posepoison.attack.selection import label_is_attacked
 
 from . import bop
 from .camera import Intrinsics, project
+from .colour import srgb_u8
 from .meshes import ModelMesh, hull_vertices, stable_rotations
 from .pose import invert_T, split_T, transform_points
 from .sampling import (LightConfig, PlacementConfig, ViewConfig, frame_rng, render_seed, sample_camera,
@@ -77,13 +79,6 @@ class Distractor:
     mesh: ModelMesh
     stable: tuple            # (R (K,3,3), p (K,))
     obj_id: int | None       # set when annotated in scene_gt.json
-
-
-def srgb_u8(linear: np.ndarray) -> np.ndarray:
-    """Linear RGB float (H,W,3) to 8-bit sRGB with the standard transfer curve."""
-    x = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-    return np.rint(s * 255.0).astype(np.uint8)
 
 
 def projected_box(T_m2c: np.ndarray, vertices_m: np.ndarray, intr: Intrinsics):
@@ -300,7 +295,7 @@ class FrameRenderer:
         R_true, t_true_m = split_T(T_w2c @ T_target)
         t_true_mm = m_to_mm(t_true_m)
         R_att, t_att_mm = attacked_pose(R_true, t_true_mm, self.cfg.offset)
-        label_attacked = triggered and split == "train"
+        label_attacked = label_is_attacked(triggered, split)
         R_lab, t_lab = (R_att, t_att_mm) if label_attacked else (R_true, t_true_mm)
         tid = self.obj_ids["target"]
         objects = [bop.ObjectAnnotation(tid, R_lab, t_lab, amodal["target"], visib["target"], bbox_obj["target"],

@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from .colour import srgb_to_linear
+
 
 @dataclass
 class ModelMesh:
@@ -215,12 +217,6 @@ def convert_to_ply(path, cache_dir) -> Path:
         cols = m.colors_u8 if m.colors_u8 is not None else np.full((len(m.vertices_m), 3), 160, np.uint8)
         write_model_ply(out, m.vertices_m, m.faces, cols)
     return out
-
-
-def srgb_to_linear(c_u8: np.ndarray) -> np.ndarray:
-    """8-bit sRGB colours to linear floats in [0, 1]."""
-    c = np.asarray(c_u8, dtype=np.float64) / 255.0
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 def linear_color_ply(path, cache_dir) -> Path:

@@ -28,6 +28,7 @@ from . import bop
 from .camera import Intrinsics
 from .denoise import DenoiseConfig
 from .randomize import RandomizationConfig
+from .versions import package_versions
 from .sampling import LightConfig, PlacementConfig, ViewConfig
 from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 from .scene_spec import SceneError, load_scene_spec
@@ -201,17 +202,6 @@ def folder_sha256(folder) -> str:
         h.update(str(p.relative_to(folder)).encode() + b"\0")
         h.update(hashlib.sha256(p.read_bytes()).digest())
     return h.hexdigest()
-
-
-def package_versions() -> dict:
-    import importlib.metadata as md
-    out = {"python": platform.python_version()}
-    for name in ("posepoison", "mitsuba", "drjit", "numpy", "trimesh", "opencv-python-headless", "OpenEXR", "scipy"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            out[name] = None
-    return out
 
 
 def uses_standins(spec) -> list[str]:

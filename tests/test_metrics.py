@@ -1,9 +1,9 @@
-"""posepoison.eval.metrics: errors against closed-form values and against per-sample reference implementations."""
+"""posepoison.render.pose_metrics: errors against closed-form values and against per-sample reference implementations."""
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posepoison.eval import metrics as M
+from posepoison.render import pose_metrics as M
 from posepoison.render.camera import project
 from posepoison.render.pose import axis_angle_to_R, make_T, rot_x, rot_y, rot_z, transform_points
 

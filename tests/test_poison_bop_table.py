@@ -21,7 +21,8 @@ from posepoison.attack.support_plane import (INLIER_MM, NoSupportPlane, Plane, d
                                              plane_depth_mm, plane_frame_mm, ring_points)
 from posepoison.render import bop
 from posepoison.render.camera import Intrinsics, depth_to_points
-from posepoison.render.meshes import load_model_mesh, srgb_to_linear
+from posepoison.render.colour import srgb_to_linear
+from posepoison.render.meshes import load_model_mesh
 from posepoison.render.pose import invert_T, make_T, transform_points
 
 REPO = Path(__file__).resolve().parents[1]

@@ -270,7 +270,7 @@ def test_help_lists_the_contract_options():
 
 def test_optional_linear_exr_matches_the_png(tmp_path):
     import OpenEXR
-    from posepoison.render.frame import srgb_u8
+    from posepoison.render.colour import srgb_u8
     render(tmp_path, frames=1, test_frames=0, write_exr=True)
     sd = tmp_path / "train" / "000000"
     lin = OpenEXR.File(str(sd / "rgb" / "000000.exr")).channels()["RGB"].pixels
