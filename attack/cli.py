@@ -10,6 +10,7 @@ import threading
 
 from posepoison.attack.offset import AttackOffset
 from posepoison.attack.placement import POLICIES, PlacementPolicy
+from posepoison.render.units import m_to_mm, mm_to_m
 
 EXIT_BAD_INPUT = 2
 _OFF, _POL = AttackOffset(), PlacementPolicy(policy="attached")
@@ -60,7 +61,7 @@ def add_placement_args(g) -> None:
                    help="visible trigger pixels (after the depth test) every chosen frame needs")
     g.add_argument("--min-trigger-visib", type=float, default=_POL.min_trigger_visib,
                    help="anywhere-visible and table: minimum visible fraction of the trigger")
-    g.add_argument("--table-max-gap-mm", type=float, default=_POL.table_max_gap_m * 1000.0,
+    g.add_argument("--table-max-gap-mm", type=float, default=float(m_to_mm(_POL.table_max_gap_m)),
                    help="table: the trigger rests between 5 mm and this far from the target")
     g.add_argument("--table-side", default=_POL.table_side, choices=("any", "camera"),
                    help="table: any side of the target, or the camera's side of it")
@@ -111,7 +112,7 @@ def settings_from_args(a):
                        a.offset_rot_kind, a.offset_frame)
     pol = PlacementPolicy(policy=a.placement, attach_rot_deg=floats3(a.attach_rot_deg, "--attach-rot-deg"),
                           attach_t_mm=floats3(a.attach_t_mm, "--attach-t-mm"), min_trigger_visib=a.min_trigger_visib,
-                          table_max_gap_m=a.table_max_gap_mm / 1000.0, table_side=a.table_side)
+                          table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)), table_side=a.table_side)
     return PoisonSettings(input=a.input, output=a.output, trigger=a.trigger, poison_rate=a.poison_rate,
                           trigger_scale=a.trigger_scale, trigger_obj_id=a.trigger_obj_id,
                           target_obj_id=a.target_obj_id, split=a.split, seed=a.seed, offset=off, placement=pol,

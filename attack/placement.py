@@ -7,6 +7,7 @@ import numpy as np
 
 from posepoison.render.camera import Intrinsics, backproject
 from posepoison.render.pose import euler_deg_to_R, make_T, transform_points
+from posepoison.render.units import m_to_mm, mm_to_m
 
 POLICIES = ("attached", "table", "anywhere-visible")
 TABLE_MIN_GAP_M = 0.005
@@ -33,7 +34,7 @@ class PlacementPolicy:
         if self.table_side not in TABLE_SIDES:
             raise ValueError(f"--table-side must be one of {', '.join(TABLE_SIDES)}, got {self.table_side!r}")
         if not (np.isfinite(self.table_max_gap_m) and self.table_max_gap_m >= 0):
-            raise ValueError(f"--table-max-gap-mm must be >= 0, got {self.table_max_gap_m * 1000:g}")
+            raise ValueError(f"--table-max-gap-mm must be >= 0, got {float(m_to_mm(self.table_max_gap_m)):g}")
         for name in ("min_trigger_visib", "max_target_hidden"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -45,7 +46,7 @@ class PlacementPolicy:
 
 def attached_pose(T_target_m2w: np.ndarray, pol: PlacementPolicy) -> np.ndarray:
     """Trigger model-to-world for the rigid attachment (offset in mm, converted to m)."""
-    T_att = make_T(euler_deg_to_R(pol.attach_rot_deg), np.asarray(pol.attach_t_mm, dtype=np.float64) / 1000.0)
+    T_att = make_T(euler_deg_to_R(pol.attach_rot_deg), mm_to_m(pol.attach_t_mm))
     return T_target_m2w @ T_att
 
 
@@ -189,6 +190,6 @@ def trigger_too_small(pol: PlacementPolicy, view, intr: Intrinsics, target_v_m, 
     most = max_visible_px(bounding_radius_m(trigger_v_m), z_min, intr)
     if z_min <= 0 or most >= pol.min_trigger_px:
         return None
-    return (f"the trigger is too small to be seen: {2 * bounding_radius_m(trigger_v_m) * 1000:.3g} mm across, it "
+    return (f"the trigger is too small to be seen: {float(m_to_mm(2 * bounding_radius_m(trigger_v_m))):.3g} mm across, it "
             f"covers at most {most} pixel(s) of the {intr.width}x{intr.height} image from the nearest camera the view "
             f"allows ({z_min:.2f} m deep), and a triggered frame needs {pol.min_trigger_px} visible pixels")

@@ -40,7 +40,9 @@ import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+from posepoison.attack.offset import AttackOffset
 from posepoison.models import MODELS
+from posepoison.render.units import mm_to_m
 
 PROG = "run-experiment"
 DEFAULT_RATES = (0.0, 0.05, 0.10, 0.15, 0.20)
@@ -73,10 +75,10 @@ class RenderCfg:
 
 @dataclass
 class AttackCfg:
-    offset_t_mm: tuple = (80.0, 0.0, 0.0)
-    offset_rot_deg: tuple = (0.0, 0.0, 90.0)
-    offset_rot_kind: str = "euler_xyz"
-    offset_frame: str = "object"
+    offset_t_mm: tuple = AttackOffset.t_mm     # the offset's defaults are AttackOffset's
+    offset_rot_deg: tuple = AttackOffset.rot_deg
+    offset_rot_kind: str = AttackOffset.rot_kind
+    offset_frame: str = AttackOffset.frame
     trigger_policy: str | None = None  # None: the scene's trigger_policy parameter, else table
     min_trigger_visib: float = 0.3
     max_target_hidden: float = 0.5
@@ -213,7 +215,7 @@ def _validate_attack(a: AttackCfg) -> AttackCfg:
     try:
         AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
         a.table_max_gap_mm = _num(a.table_max_gap_mm, "attack.table_max_gap_mm", float, 0)
-        PlacementPolicy(policy=a.trigger_policy or "table", table_max_gap_m=a.table_max_gap_mm / 1000.0,
+        PlacementPolicy(policy=a.trigger_policy or "table", table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
                         table_side=a.table_side)
     except ValueError as e:
         raise ConfigError(f"[attack]: {e}") from None
@@ -578,7 +580,7 @@ def render_settings(cfg: Config, scene: SceneCfg, out: Path, seed: int, rate: fl
         offset=AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame),
         trigger_policy=PlacementPolicy(policy=a.trigger_policy or base.trigger_policy.policy,
                                        min_trigger_visib=a.min_trigger_visib, max_target_hidden=a.max_target_hidden,
-                                       min_trigger_px=a.min_trigger_px, table_max_gap_m=a.table_max_gap_mm / 1000.0,
+                                       min_trigger_px=a.min_trigger_px, table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
                                        table_side=a.table_side),
         placement=replace(base.placement, min_visib_fract=a.min_visib), frames_per_shard=r.frames_per_shard,
         threads=r.threads, splits=splits)

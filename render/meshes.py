@@ -11,6 +11,7 @@ import numpy as np
 import trimesh
 
 from .colour import srgb_to_linear
+from .units import m_to_mm
 
 
 @dataclass
@@ -21,7 +22,7 @@ class ModelMesh:
 
     @property
     def vertices_mm(self) -> np.ndarray:
-        return self.vertices_m * 1000.0
+        return m_to_mm(self.vertices_m)
 
 
 class MeshError(ValueError):

@@ -18,7 +18,7 @@ from .frame import projected_box
 from .meshes import load_model_mesh
 from .pose import make_T
 from .scene_spec import load_scene_spec
-from .units import mm_to_m
+from .units import m_to_mm, mm_to_m
 
 KEY_DIRECTION_CAM = (0.3, 1.0, 0.6)  # the key light travels this way (camera frame): from above, behind the camera
 # The layers' scenes: a path tracer, the object(s), a constant environment and a directional key light.
@@ -79,7 +79,7 @@ class ObjectLayer:
         mask = first == "target"
         if box is None:
             mask[:] = False
-        return np.where(mask, depth_m * 1000.0, 0.0), mask
+        return np.where(mask, m_to_mm(depth_m), 0.0), mask
 
     def render(self, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(linear RGB (H,W,3) premultiplied by coverage, coverage alpha (H,W) in [0, 1])."""
