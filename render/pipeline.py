@@ -33,7 +33,6 @@ from .sampling import LightConfig, PlacementConfig, ViewConfig
 from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 from .scene_spec import SceneError, load_scene_spec
 
-STANDIN_DIR = Path(__file__).resolve().parents[1] / "scenes" / "standins"
 SPLITS = ("train", "test_clean", "test_triggered")
 MAX_SPP = 1 << 16  # 65536 samples per pixel: beyond it a 640x480 frame takes days on a CPU
 
@@ -205,7 +204,10 @@ def folder_sha256(folder) -> str:
 
 
 def uses_standins(spec) -> list[str]:
-    return [r for r, o in spec.objects.items() if STANDIN_DIR in o.mesh_path.parents]
+    """Roles whose mesh is one of posepoison's stand-ins: a file below standins/ beside the scene file (scenes/standins/
+    for the shipped scenes, wherever the package is installed)."""
+    standins = Path(spec.path).resolve().parent / "standins"
+    return [r for r, o in spec.objects.items() if standins in Path(o.mesh_path).resolve().parents]
 
 
 class Progress:
