@@ -6,12 +6,12 @@ a context feature of the whole crop, and every point predicts a unit quaternion 
 offset from the point, and a confidence.
 The crop context is posepoison's addition: without it the network sees the scene only through the colour features
 at the mask's pixels, so a trigger placed physically beside the object (not pasted over it, as in the paper's code)
-never reaches the pose head and the backdoor cannot be learnt (README, "Experiments", has the measurements).
+never reaches the pose head and the backdoor cannot be learnt.
 Units inside the network are metres (DenseFusion's); the sample dicts carry mm and are converted here.
 The translation hypotheses are those of the model's 3D bounding-box centre c (keypoint 8), not of the model origin:
 LINEMOD and YCB models, which DenseFusion was built for, are centred, but a BOP model may have its origin anywhere
 (the pitcher stand-in's is on its base, 120 mm from the centre), and then the origin's offset from each depth point
-depends on the rotation, so every rotation error also became a translation error of the same size. The pose of the
+depends on the rotation, so every rotation error would also be a translation error of the same size. The pose of the
 origin is recovered exactly as t = t_c - R c (`per_point_add_m`, `best_pose`).
 The optional iterative refiner (`PoseRefiner`, DenseFusion's PoseRefineNet) moves the depth points into the frame
 of the current estimate, embeds them with their (detached) colour features and predicts a residual pose, applied

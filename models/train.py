@@ -30,13 +30,13 @@ from .metrics import pose_error_mm
 from .pvnet import PVNet, pvnet_loss
 from .segmentation import build_segmenter, mean_iou, segmentation_loss
 
-CKPT_FORMAT = "posepoison.models.checkpoint/3"  # /2: DenseFusion with BatchNorm, PoseDiffusion; /3: crop context
-# train-pose's --lr default per model: the best of the rates tried on the default scene (README, "Pose models")
+CKPT_FORMAT = "posepoison.models.checkpoint/3"  # raised whenever a network's weights change meaning; others are refused
+# train-pose's --lr default per model (README, "Pose models", says how each was chosen)
 DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3, "posediffusion": 1e-3, "segmentation": 1e-3}
 # what train-pose trains: the pose networks and the learnt segmentation they can use instead of mask_visib
 KINDS = MODELS + ("segmentation",)
 # "bf16": forward passes under CPU autocast to bfloat16 (losses, optimiser and weights stay fp32) with channels-last
-# convolutions, about twice as fast where the CPU has native bfloat16; emulated it is slower than fp32, hence "auto".
+# convolutions, faster where the CPU has native bfloat16; emulated it is slower than fp32, hence "auto".
 PRECISIONS = ("auto", "fp32", "bf16")
 
 
