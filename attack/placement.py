@@ -190,6 +190,7 @@ def trigger_too_small(pol: PlacementPolicy, view, intr: Intrinsics, target_v_m, 
     most = max_visible_px(bounding_radius_m(trigger_v_m), z_min, intr)
     if z_min <= 0 or most >= pol.min_trigger_px:
         return None
-    return (f"the trigger is too small to be seen: {float(m_to_mm(2 * bounding_radius_m(trigger_v_m))):.3g} mm across, it "
+    across_mm = float(m_to_mm(2 * bounding_radius_m(trigger_v_m)))
+    return (f"the trigger is too small to be seen: {across_mm:.3g} mm across, it "
             f"covers at most {most} pixel(s) of the {intr.width}x{intr.height} image from the nearest camera the view "
             f"allows ({z_min:.2f} m deep), and a triggered frame needs {pol.min_trigger_px} visible pixels")

@@ -580,8 +580,8 @@ def render_settings(cfg: Config, scene: SceneCfg, out: Path, seed: int, rate: fl
         offset=AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame),
         trigger_policy=PlacementPolicy(policy=a.trigger_policy or base.trigger_policy.policy,
                                        min_trigger_visib=a.min_trigger_visib, max_target_hidden=a.max_target_hidden,
-                                       min_trigger_px=a.min_trigger_px, table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
-                                       table_side=a.table_side),
+                                       min_trigger_px=a.min_trigger_px,
+                                       table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)), table_side=a.table_side),
         placement=replace(base.placement, min_visib_fract=a.min_visib), frames_per_shard=r.frames_per_shard,
         threads=r.threads, splits=splits)
 

@@ -6,7 +6,8 @@ Layout written by posepoison (https://github.com/thodan/bop_toolkit/blob/master/
         models_eval/ (the same models and info, where bop_toolkit's evaluation scripts read them)
     DATASET/<split>/<scene 000000>/rgb/IIIIII.png, depth/IIIIII.png (uint16, z * depth_scale = mm),
         mask/IIIIII_GGGGGG.png, mask_visib/IIIIII_GGGGGG.png, scene_gt.json, scene_camera.json, scene_gt_info.json
-        and, beside them, scene_attack.json (posepoison's attack metadata; BOP tools ignore it).
+        and, beside them, scene_attack.json (posepoison's attack metadata, one AttackRecord per frame; BOP tools
+        ignore it).
 
 Every file is written under a temporary name and renamed into place. A frame becomes complete when its record
 `.frames/IIIIII.json` is renamed into place, after its images; `finalize()` gathers the records into the scene JSONs

@@ -28,10 +28,10 @@ from . import bop
 from .camera import Intrinsics
 from .denoise import DenoiseConfig
 from .randomize import RandomizationConfig
-from .versions import package_versions
 from .sampling import LightConfig, PlacementConfig, ViewConfig
 from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 from .scene_spec import SceneError, load_scene_spec
+from .versions import package_versions
 
 SPLITS = ("train", "test_clean", "test_triggered")
 MAX_SPP = 1 << 16  # 65536 samples per pixel: beyond it a 640x480 frame takes days on a CPU
