@@ -615,7 +615,7 @@ _ATTACK_LAYOUT = ('"IM_ID": {"triggered": bool, "true_cam_R_m2c": [9], "true_cam
                   '"trigger": {...}, "trigger_skipped": str, "obj_id": int}')
 
 
-@dataclass
+@dataclass(eq=False)
 class AttackRecord:
     """One frame's entry of posepoison's scene_attack.json (beside the BOP files; evaluation only, training code must
     not read it). Poses are model to camera, translations in mm. This class alone reads and writes the file."""
@@ -647,6 +647,12 @@ class AttackRecord:
                    trigger=trigger,
                    trigger_skipped=None if e.get("trigger_skipped") is None else str(e["trigger_skipped"]),
                    obj_id=None if e.get("obj_id") is None else int(e["obj_id"]))
+
+    def __eq__(self, other) -> bool:
+        """Equal fields, the poses compared exactly (what a write and a read give back)."""
+        if not isinstance(other, AttackRecord):
+            return NotImplemented
+        return self.to_json() == other.to_json()
 
     def instance_index(self, gts: list) -> int:
         """Index in a frame's [GtPose] of the instance this record refers to: among those with its obj_id (all when

@@ -18,13 +18,6 @@ def record(seed: int, **kw) -> bop.AttackRecord:
     return bop.AttackRecord(triggered=True, R_true=R, t_true_mm=t, R_attack=R_att, t_attack_mm=t_att, **kw)
 
 
-def assert_same(a: bop.AttackRecord, b: bop.AttackRecord) -> None:
-    for k in ("R_true", "t_true_mm", "R_attack", "t_attack_mm"):
-        assert np.array_equal(getattr(a, k), getattr(b, k)), k
-    for k in ("triggered", "label_is_attacked", "trigger", "trigger_skipped", "obj_id"):
-        assert getattr(a, k) == getattr(b, k), k
-
-
 def test_write_then_read_gives_the_same_records(tmp_path):
     recs = {0: record(0, label_is_attacked=True, trigger={"obj_id": 2, "cam_t_m2c": [1.5, 2.0, 3.25]}),
             3: record(1, label_is_attacked=False, trigger_skipped="0 visible pixels"),
@@ -32,8 +25,8 @@ def test_write_then_read_gives_the_same_records(tmp_path):
     bop.write_scene_attack(tmp_path, recs)
     back = bop.read_scene_attack(tmp_path)
     assert sorted(back) == [0, 3, 12]
-    for k in recs:
-        assert_same(recs[k], back[k])
+    assert back == recs
+    assert back[0] != record(0, label_is_attacked=False)
     # optional fields are absent, not null, when unset
     assert set(json.loads((tmp_path / bop.ATTACK_FILE).read_text())["12"]) == {
         "triggered", "true_cam_R_m2c", "true_cam_t_m2c", "attack_cam_R_m2c", "attack_cam_t_m2c", "obj_id"}
