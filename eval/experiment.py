@@ -205,7 +205,6 @@ def _validate_render(r: RenderCfg) -> RenderCfg:
 
 
 def _validate_attack(a: AttackCfg) -> AttackCfg:
-    from posepoison.attack.offset import AttackOffset
     from posepoison.attack.placement import PlacementPolicy
     a.offset_t_mm = tuple(_num(x, "attack.offset_t_mm") for x in _list(a.offset_t_mm, "attack.offset_t_mm", 3))
     a.offset_rot_deg = tuple(_num(x, "attack.offset_rot_deg") for x in _list(a.offset_rot_deg, "attack.offset_rot_deg", 3))
@@ -570,7 +569,6 @@ class Log:
 def render_settings(cfg: Config, scene: SceneCfg, out: Path, seed: int, rate: float, frames: int, splits: tuple):
     """The RenderSettings of one dataset: render-poison's for the scene and [randomize] (scene_render_settings),
     with the frames, seed, rate, attack and output this dataset of the experiment takes."""
-    from posepoison.attack.offset import AttackOffset
     from posepoison.attack.placement import PlacementPolicy
     a, r = cfg.attack, cfg.render
     base = scene_render_settings(scene, cfg.randomize)
