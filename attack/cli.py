@@ -147,22 +147,40 @@ def terminate_as_exception(signums=(signal.SIGTERM, signal.SIGHUP)):
             signal.signal(n, h)
 
 
+def _say(msg: str) -> None:
+    print(f"poison-bop: {msg}", file=sys.stderr)
+
+
+def poison_bop(input, output, trigger, poison_rate: float, **options) -> dict:
+    """Write a poisoned copy of the BOP dataset `input` (real RGB-D photographs) into the new folder `output`, as
+    `poison-bop --input INPUT --output OUTPUT --trigger MESH --poison-rate P ...` does; returns its manifest.
+
+    trigger: the trigger mesh (PLY/OBJ/glTF/STL, unit trigger_scale metres, default 0.001: mm); poison_rate: share of
+    the split's frames given the trigger and the attacked label (0 to 1). options: poison-bop's options with _ for -
+    and its defaults, e.g. split, seed=0, offset_t_mm=(80, 0, 0) (mm), offset_rot_deg=(0, 0, 90) (degrees),
+    placement="attached" ("table", "anywhere-visible"), attach_t_mm (mm), spp=16, threads, quiet=True (no progress
+    lines). Tuples stand for the command line's comma lists. ValueError (PoisonError) or FileNotFoundError naming
+    the fix; the input is never modified."""
+    from posepoison.attack.poison_bop import poison_dataset
+    from posepoison.render.cli import options_namespace
+    a = options_namespace(build_parser(), input=str(input), output=str(output), trigger=str(trigger),
+                          poison_rate=poison_rate, **options)
+    log = None if a.quiet else (lambda m: print(m, file=sys.stderr))
+    return poison_dataset(settings_from_args(a), progress=log, notice=_say)
+
+
 def poison_bop_main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     a = build_parser().parse_args(argv)
-    from posepoison.attack.poison_bop import poison_dataset
-    say = lambda m: print(f"poison-bop: {m}", file=sys.stderr)
     try:
         with terminate_as_exception():
-            s = settings_from_args(a)
-            log = None if a.quiet else (lambda m: print(m, file=sys.stderr))
-            man = poison_dataset(s, progress=log, notice=say)
+            man = poison_bop(**vars(a))
     except (ValueError, FileNotFoundError) as e:  # PoisonError is a ValueError
         print(f"poison-bop: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt as e:
         why = f"terminated ({e.args[0]})" if isinstance(e, Terminated) else "interrupted"
-        say(f"{why}; nothing was written (the temporary folder was removed)")
+        _say(f"{why}; nothing was written (the temporary folder was removed)")
         return 128 + (e.signum if isinstance(e, Terminated) else signal.SIGINT)
     print(f"dataset: {a.output}\n  split {man['split']}: {man['frames_triggered']} of {man['frames_total']} frames "
           f"triggered (obj_id {man['trigger_obj_id']}), target obj_id {man['target_obj_id']}, seed {man['seed']}, "

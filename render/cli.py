@@ -39,6 +39,48 @@ class SignedValueParser(argparse.ArgumentParser):
         return super().parse_known_args(join_signed_values(self, args), namespace)
 
 
+def _option_text(action: argparse.Action, value):
+    """A Python value given for a text option as the command line writes it: a tuple or list joined by the
+    separator its metavar shows (A:B ranges with ':', WxH with 'x', i/N with '/', else ','), a dict given for an
+    appending option (-D) as name=value items."""
+    if isinstance(value, dict) and isinstance(action, argparse._AppendAction):
+        return [f"{k}={v}" for k, v in value.items()]
+    if action.type is None and action.nargs is None and isinstance(value, (list, tuple)):
+        mv = action.metavar or ""
+        sep = ":" if ":" in mv else "/" if "/" in mv else "x" if mv == "WxH" else ","
+        return sep.join(map(str, value))
+    if action.type is not None and isinstance(value, str):
+        return action.type(value)
+    return value
+
+
+def options_namespace(parser: argparse.ArgumentParser, **options) -> argparse.Namespace:
+    """The Namespace `parser.parse_args` gives for `options`, keyed by the command's option names with _ for - (its
+    argparse dests, e.g. poison_rate, offset_t_mm, no_contact_sheet): the parser's defaults, then the options given.
+    A tuple or list stands for a comma or colon list (see _option_text). TypeError naming an unknown option, ValueError
+    for a value outside an option's choices or a required option left out."""
+    actions = {a.dest: a for a in parser._actions if a.dest != "help"}
+    unknown = sorted(set(options) - set(actions))
+    if unknown:
+        import difflib
+        near = {u: difflib.get_close_matches(u, actions, n=1) for u in unknown}
+        raise TypeError(f"{parser.prog}: unknown option(s) " + ", ".join(
+            f"{u!r}" + (f" (did you mean {near[u][0]!r}?)" if near[u] else "") for u in unknown)
+            + f"; the options are {', '.join(sorted(actions))}")
+    ns = argparse.Namespace(**{d: list(a.default) if isinstance(a.default, list) else a.default
+                               for d, a in actions.items() if a.default is not argparse.SUPPRESS})
+    for dest, value in options.items():
+        a = actions[dest]
+        value = _option_text(a, value)
+        if a.choices is not None and value is not None and value not in a.choices:
+            raise ValueError(f"{parser.prog}: {dest}={value!r} is not one of {', '.join(map(str, a.choices))}")
+        setattr(ns, dest, value)
+    missing = [d for d, a in actions.items() if a.required and getattr(ns, d, None) is None]
+    if missing:
+        raise ValueError(f"{parser.prog}: {', '.join(missing)} must be given")
+    return ns
+
+
 def _floats3(text: str, what: str) -> tuple:
     try:
         v = tuple(float(x) for x in text.split(","))
@@ -311,6 +353,36 @@ def describe(man: dict, out: Path) -> str:
     return "\n".join(lines)
 
 
+def settings_from_options(scene, **options):
+    """render-poison's RenderSettings for `scene` (a scene XML path) and `options` named as its options with _ for -
+    (see render_dataset), without rendering: the scene's <default>s apply as on the command line."""
+    return settings_from_args(options_namespace(build_parser(), scene=str(scene), **options))
+
+
+def render_dataset(scene, out, **options) -> dict:
+    """Render a BOP dataset (optionally poisoned) from a scene XML into the folder `out`, as `render-poison SCENE
+    --out OUT ...` does; returns its manifest (manifest.json's content) with "contact_sheet" (the path of
+    contact_sheet.png, None when not written).
+
+    options: render-poison's options with _ for - and its defaults, e.g. frames=16 (training frames), test_frames,
+    spp=64, seed=0, poison_rate=0.0 (share of training frames given the trigger and an attacked label),
+    offset_t_mm=(80, 0, 0) (mm), offset_rot_deg=(0, 0, 90) (degrees), trigger_policy, size=(W, H) (px),
+    K=(fx, fy, cx, cy) (px, OpenCV), view_distance_m=(A, B) (m), defines={"target_mesh": PATH} (-D), splits,
+    workers, threads, textures=True, no_contact_sheet=True, quiet=True (no progress bars). Tuples stand for the
+    comma or colon lists of the command line. An existing dataset of the same settings is resumed.
+    Errors: ValueError, FileNotFoundError, SceneError, DatasetConflict or PlacementError naming the fix;
+    WorkerCrashed when a render process dies (finished frames are kept)."""
+    from posepoison.render.batch import run_batch
+    from posepoison.render.pipeline import Job
+    a = options_namespace(build_parser(), scene=str(scene), out=str(out), **options)
+    man = run_batch(Job(settings_from_args(a)), batch_options_from_args(a), progress=not a.quiet)
+    sheet = None
+    if man["complete"] and not a.no_contact_sheet:
+        from posepoison.render.contact_sheet import write_contact_sheet
+        sheet = str(write_contact_sheet(a.out))
+    return {**man, "contact_sheet": sheet}
+
+
 def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "bench":
@@ -326,13 +398,12 @@ def main(argv=None) -> int:
         from posepoison.render.batch import verify_main
         return verify_main(argv[1:])
     a = build_parser().parse_args(argv)
-    from posepoison.render.batch import WorkerCrashed, run_batch
+    from posepoison.render.batch import WorkerCrashed
     from posepoison.render.frame import PlacementError
-    from posepoison.render.pipeline import DatasetConflict, Job
+    from posepoison.render.pipeline import DatasetConflict
     from posepoison.render.scene_spec import SceneError
     try:
-        job = Job(settings_from_args(a))
-        man = run_batch(job, batch_options_from_args(a), progress=not a.quiet)
+        man = render_dataset(**vars(a))
         out = Path(a.out)
         if not man["complete"]:
             missing = man["missing_shards"]
@@ -340,12 +411,9 @@ def main(argv=None) -> int:
                   f"(other jobs?): {' '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}\n"
                   f"run `render-poison verify {out}` once every job has finished")
             return 0
-        if not a.no_contact_sheet:
-            from posepoison.render.contact_sheet import write_contact_sheet
-            sheet = write_contact_sheet(out)
         print(describe(man, out))
-        if not a.no_contact_sheet:
-            print(f"  contact sheet: {sheet}")
+        if man["contact_sheet"] is not None:
+            print(f"  contact sheet: {man['contact_sheet']}")
         return 0
     except (SceneError, ValueError, FileNotFoundError, DatasetConflict, PlacementError) as e:
         print(f"render-poison: error: {e}", file=sys.stderr)
