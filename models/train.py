@@ -405,3 +405,32 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
         log(f"epoch {epoch + 1}/{s.epochs} loss {rec['loss']:.4f} lr {rec['lr']:.2e} {rec['time_s']:.1f}s"
             + (f" | val {val_summary(v)}" if v else ""))
     return history
+
+
+def train_pose(model: str, data_dirs, out, epochs: int, *, resume: bool = False, threads: int = 0,
+               progress: bool = True, log=print, **settings) -> list:
+    """Train (or, with resume=True, continue) a `model` run (a KINDS name) on the BOP split or scene folders
+    `data_dirs` (one path or a list) into the run folder `out` for `epochs` epochs, as train-pose does; returns the
+    per-epoch history (also in out/log.jsonl; checkpoints out/last.pt and out/best.pt).
+
+    settings: TrainSettings fields, e.g. batch_size=8, lr (default per model, DEFAULT_LR), seed=0, workers=2 (loader
+    processes), crop_size=128 (px), crop_scale, width=32, n_points=500, augment=True, precision="auto". threads:
+    torch CPU threads (0: torch's default). ValueError, FileNotFoundError or KeyError naming the fix."""
+    data_dirs = [data_dirs] if isinstance(data_dirs, (str, Path)) else list(data_dirs)
+    allowed = [f.name for f in fields(TrainSettings) if f.name not in ("model", "data", "out", "epochs")]
+    unknown = sorted(set(settings) - set(allowed))
+    if unknown:
+        raise TypeError(f"train_pose: unknown setting(s) {', '.join(unknown)}; choose from the TrainSettings fields "
+                        f"{', '.join(allowed)}")
+    for d in data_dirs:
+        if not Path(d).exists():
+            raise FileNotFoundError(f"--data {d} does not exist")
+    if resume and not (Path(out) / "last.pt").exists():
+        raise FileNotFoundError(f"--resume: {out}/last.pt does not exist")
+    if threads > 0:
+        torch.set_num_threads(threads)
+    lr = settings.pop("lr", None)
+    s = TrainSettings(model=model, data=[str(d) for d in data_dirs], out=str(out), epochs=epochs,
+                      lr=DEFAULT_LR.get(model, TrainSettings.lr) if lr is None else lr, **settings)
+    s.validate()
+    return train(s, resume=resume, progress=progress, log=log)
