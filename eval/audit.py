@@ -222,9 +222,29 @@ class _Layers:
         return layer.geometry()
 
 
+def argument_error(tolerance_mm: float, threshold: float, edge_px: int, threads) -> str | None:
+    """Why audit's arguments are unusable (the message names the option), or None."""
+    if not (0.0 <= threshold <= 1.0):
+        return f"--threshold must lie in [0, 1] (scores do), got {threshold}"
+    if not (tolerance_mm > 0 and math.isfinite(tolerance_mm)):
+        return f"--tolerance-mm must be a positive number of millimetres, got {tolerance_mm}"
+    if edge_px < 0:
+        return f"--edge-px must be >= 0, got {edge_px}"
+    if threads is not None and threads <= 0:
+        return f"--threads must be positive, got {threads}"
+    return None
+
+
 def audit(data, tolerance_mm: float = TOLERANCE_MM, threshold: float = THRESHOLD, edge_px: int = EDGE_PX,
           threads: int | None = None) -> dict:
-    """Score every labelled instance below `data`; returns the JSON-ready result (see main)."""
+    """Score every labelled pose below `data` (a BOP dataset, split or scene folder with depth) against the frame's
+    own depth and mask_visib, as audit-labels does; returns the JSON-ready result: per-instance scores in [0, 1]
+    (flagged above `threshold`), and, where scene_attack.json says which labels are attacked, detection counts and
+    ROC AUC. tolerance_mm: depth agreement in mm; edge_px: silhouette erosion in px; threads: render threads
+    (None: all cores). InputError naming the fix."""
+    msg = argument_error(tolerance_mm, threshold, edge_px, threads)
+    if msg:
+        raise InputError(msg)
     items, models_dir = load_items(data)
     layers = _Layers(models_dir, threads)
     rows = []
@@ -321,14 +341,9 @@ def main(argv=None) -> int:
     """Console script audit-labels; returns 0, exits with code 2 on bad input (no JSON written then)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    if not (0.0 <= args.threshold <= 1.0):
-        parser.error(f"--threshold must lie in [0, 1] (scores do), got {args.threshold}")
-    if not (args.tolerance_mm > 0 and math.isfinite(args.tolerance_mm)):
-        parser.error(f"--tolerance-mm must be a positive number of millimetres, got {args.tolerance_mm}")
-    if args.edge_px < 0:
-        parser.error(f"--edge-px must be >= 0, got {args.edge_px}")
-    if args.threads is not None and args.threads <= 0:
-        parser.error(f"--threads must be positive, got {args.threads}")
+    msg = argument_error(args.tolerance_mm, args.threshold, args.edge_px, args.threads)
+    if msg:
+        parser.error(msg)
     return run_and_report(parser, "audit-labels",
                           lambda: audit(args.data, args.tolerance_mm, args.threshold, args.edge_px, args.threads),
                           format_summary, args.json)

@@ -79,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metrics", metavar="LIST",
                    help=f"comma-separated subset of {','.join(M.METRIC_NAMES)} (default: ADD,PEA,2DPE, plus ASR and "
                         "targeted_success on a triggered split)")
-    p.add_argument("--against", choices=("auto", "true", "attack"), default="auto",
+    p.add_argument("--against", choices=AGAINST, default="auto",
                    help="reference pose of ADD/PEA/2DPE: 'true', 'attack' (the attacker's target from "
                         "scene_attack.json) or 'auto' (attack on a triggered split, true otherwise; default)")
     p.add_argument("--proj-threshold", choices=M.PROJ_RULES, default="fixed",
@@ -190,6 +190,7 @@ def load_split(split_dir, width_arg=None) -> Split:
 
 # ----------------------------------------------------------------------------------------- reading predictions
 def load_predictions(csv_path) -> list:
+    """The checked predictions of a BOP results CSV (check_predictions); InputError naming the fix."""
     csv_path = Path(csv_path)
     try:
         est = bop.read_results_csv(csv_path)
@@ -202,8 +203,14 @@ def load_predictions(csv_path) -> list:
     if not est:
         raise InputError(f"{csv_path} holds no predictions; write at least one row after the header "
                          f"{bop.RESULTS_HEADER}")
+    return check_predictions(est, str(csv_path))
+
+
+def check_predictions(est: list, source: str) -> list:
+    """`est` (bop.PoseEstimate) when every score, R and t is finite and every R a rotation; InputError naming the
+    first offending prediction of `source` otherwise."""
     for n, e in enumerate(est, start=1):
-        where = f"{csv_path}: prediction {n} (scene {e.scene_id}, image {e.im_id}, object {e.obj_id})"
+        where = f"{source}: prediction {n} (scene {e.scene_id}, image {e.im_id}, object {e.obj_id})"
         if not (np.all(np.isfinite(e.R)) and np.all(np.isfinite(e.t_mm)) and np.isfinite(e.score)):
             raise InputError(f"{where} has non-finite values; write finite numbers for score, R and t")
         if not is_rotation(e.R, tol=_ROTATION_TOL):
@@ -250,27 +257,61 @@ def _check_coverage(split: Split, preds: dict) -> None:
 
 
 # ----------------------------------------------------------------------------------------- evaluation
-def _resolve(args, split: Split):
+def _resolve(metrics_text, against: str, split: Split):
     triggered_split = split.has_attack and split.n_triggered > 0
-    metrics = parse_metrics(args.metrics, triggered_split)
-    wants_attack = args.against == "attack" or any(m in metrics for m in ("ASR", "targeted_success"))
+    metrics = parse_metrics(metrics_text, triggered_split)
+    wants_attack = against == "attack" or any(m in metrics for m in ("ASR", "targeted_success"))
     if wants_attack and not split.has_attack:
-        asked = "--against attack" if args.against == "attack" else "ASR/targeted_success"
+        asked = "--against attack" if against == "attack" else "ASR/targeted_success"
         raise InputError(f"{asked} needs the attack metadata, but {split.scene_count - split.scenes_with_attack} of "
                          f"{split.scene_count} scene folder(s) in {split.path} lack scene_attack.json; evaluate a "
                          "split rendered with the attack (test_triggered), or ask for ADD,PEA,2DPE --against true")
     if any(m in metrics for m in ("ASR", "targeted_success")) and split.n_triggered == 0:
         raise InputError(f"ASR/targeted_success are counted over triggered frames, and {split.path} has none; "
                          "evaluate DATASET/test_triggered, or leave ASR and targeted_success out of --metrics")
-    reference = args.against if args.against != "auto" else ("attack" if triggered_split else "true")
+    reference = against if against != "auto" else ("attack" if triggered_split else "true")
     return metrics, reference, wants_attack
 
 
-def evaluate(args) -> dict:
-    split = load_split(args.data, args.width)
-    metrics, reference, use_attack = _resolve(args, split)
-    check_result_name(args.pred, split)
-    preds = _best_per_key(load_predictions(args.pred))
+AGAINST = ("auto", "true", "attack")
+
+
+def width_error(width) -> str | None:
+    """Why `width` (px) cannot set the 'scaled' 2DPE threshold, or None when it can (None: found from the data)."""
+    if width is not None and width <= 0:
+        return f"--width must be a positive number of pixels, got {width}"
+    return None
+
+
+def evaluate(preds, data, *, against: str = "auto", metrics=None, proj_threshold: str = "fixed", width=None) -> dict:
+    """eval-pose's scores of the predictions `preds` (a BOP results CSV path, or a list of bop.PoseEstimate: R (3,3)
+    and t_mm (3,) model -> camera, mm) on the split or scene folder `data`, as a JSON-ready dict: ADD, PEA, 2DPE
+    (shares in [0, 1]), ASR and targeted_success on a triggered split, n_frames, n_missing, per_object, thresholds.
+
+    against: the reference pose of ADD/PEA/2DPE, "true", "attack" (the attacker's target) or "auto" (attack on a
+    triggered split); metrics: a subset of metrics.METRIC_NAMES (list or comma-separated text; default ADD, PEA,
+    2DPE, plus ASR and targeted_success on a triggered split); proj_threshold: "fixed" (5 px) or "scaled" (5 px x
+    width / 640); width: image width in px for "scaled" (default: the dataset's camera.json, else its images).
+    InputError naming the fix."""
+    if against not in AGAINST:
+        raise InputError(f"against must be one of {', '.join(AGAINST)}, got {against!r}")
+    if proj_threshold not in M.PROJ_RULES:
+        raise InputError(f"proj_threshold must be one of {', '.join(M.PROJ_RULES)}, got {proj_threshold!r}")
+    if width_error(width):
+        raise InputError(width_error(width))
+    from_csv = isinstance(preds, (str, Path))
+    split = load_split(data, width)
+    metrics, reference, use_attack = _resolve(metrics if metrics is None or isinstance(metrics, str)
+                                              else ",".join(metrics), against, split)
+    if from_csv:
+        check_result_name(preds, split)
+        est = load_predictions(preds)
+    else:
+        est = check_predictions(list(preds), "the predictions given")
+        if not est:
+            raise InputError("no predictions given; pass at least one PoseEstimate or a results CSV")
+    pred_name = str(preds) if from_csv else f"{len(est)} predictions given in Python"
+    preds = _best_per_key(est)
     _check_coverage(split, preds)
     try:
         info = bop.read_models_info(split.models_dir)
@@ -308,19 +349,19 @@ def evaluate(args) -> dict:
                       triggered=np.array([i.attack["triggered"] for i in insts]))
         o = M.frame_outcomes(R_pred, t_pred, R_true, t_true, np.stack([i.K for i in insts]),
                              np.array([i.width_px for i in insts]), pts, diameter, symmetric,
-                             reference=reference, has_pred=has, proj_rule=args.proj_threshold, **kw)
+                             reference=reference, has_pred=has, proj_rule=proj_threshold, **kw)
         parts.append(o)
         per_object[str(obj_id)] = _select(M.summarize_outcomes(o), metrics)
         models[str(obj_id)] = {"diameter_mm": diameter, "symmetric": symmetric, "distance": "ADD-S" if symmetric else "ADD",
                                "n_points": int(len(pts)), "model": str(split.models_dir / bop.model_name(obj_id))}
     total = _select(M.summarize_outcomes(M.concat_outcomes(parts)), metrics)
     widths = sorted({i.width_px for i in split.instances})
-    return {**total, "split": str(split.path), "pred": str(args.pred), "reference": reference, "metrics": metrics,
+    return {**total, "split": str(split.path), "pred": pred_name, "reference": reference, "metrics": metrics,
             "models_dir": str(split.models_dir), "models": models, "per_object": per_object,
             "thresholds": {"ADD_diameter_fraction": M.ADD_DIAMETER_FRACTION, "PEA_t_mm": M.PEA_T_MM,
                            "PEA_rot_deg": M.PEA_R_DEG, "image_width_px": widths,
-                           "2DPE_rule": args.proj_threshold,
-                           "2DPE_px": [float(M.proj_threshold_px(w, args.proj_threshold)) for w in widths]}}
+                           "2DPE_rule": proj_threshold,
+                           "2DPE_px": [float(M.proj_threshold_px(w, proj_threshold)) for w in widths]}}
 
 
 def _match(by_key: dict, preds: dict, obj_id: int, reference: str) -> list:
@@ -351,9 +392,12 @@ def main(argv=None) -> int:
     """Console script eval-pose; returns 0, exits with code 2 on bad input (no JSON written then)."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.width is not None and args.width <= 0:
-        parser.error(f"--width must be a positive number of pixels, got {args.width}")
-    return run_and_report(parser, "eval-pose", lambda: evaluate(args), format_report, args.json)
+    if width_error(args.width):
+        parser.error(width_error(args.width))
+    return run_and_report(parser, "eval-pose", lambda: evaluate(args.pred, args.data, against=args.against,
+                                                                 metrics=args.metrics,
+                                                                 proj_threshold=args.proj_threshold, width=args.width),
+                          format_report, args.json)
 
 
 if __name__ == "__main__":

@@ -284,12 +284,8 @@ def scene_render_settings(scene: SceneCfg, randomize: dict):
     """render-poison's RenderSettings for the scene at its defaults plus the [randomize] options: views and poses
     come from the scene's <default>s and randomisation from the options exactly as on render-poison's command line.
     ValueError, FileNotFoundError or SceneError naming the option on bad values."""
-    from posepoison.render import cli as render_cli
-    ns = render_cli.build_parser().parse_args([str(scene.xml)])
-    ns.defines = [f"{k}={v}" for k, v in scene.defines.items()]
-    for k, v in randomize.items():
-        setattr(ns, k, v)
-    return render_cli.settings_from_args(ns)
+    from posepoison.render.cli import settings_from_options
+    return settings_from_options(scene.xml, **{**randomize, "defines": dict(scene.defines)})
 
 
 def _check_randomize(scene: SceneCfg, randomize: dict, where: str) -> None:
@@ -519,6 +515,8 @@ def _yaml_load(text: str):
 
 
 def load_config(path, out_override=None) -> Config:
+    """The validated Config of a TOML (or .yaml/.yml) file, its output folder replaced by `out_override` when given;
+    ConfigError naming the first problem."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
@@ -794,13 +792,16 @@ def check_finetune_source(run: Path, source_run: Path) -> None:
 
 # ----------------------------------------------------------------------------------------- prediction and evaluation
 def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str, refine: str = "none") -> None:
-    from posepoison.models.cli import predict_main
+    """predict-pose of the run on the split into csv; skipped when csv exists. RuntimeError on unusable input."""
+    from posepoison.models.predict import PredictError, write_predictions
     if csv.exists():
         log.step("predict", key, True)
         return
     t0 = time.perf_counter()
-    predict_main(["--ckpt", str(run), "--data", str(split_dir), "--out", str(csv), "--threads", str(threads),
-                  "--refine", refine])
+    try:
+        write_predictions(run, split_dir, csv, refine=refine, threads=threads)
+    except PredictError as e:
+        raise RuntimeError(f"predict {key}: {e}") from None
     log.step("predict", key, False, time.perf_counter() - t0)
 
 
@@ -857,8 +858,7 @@ def evaluate(csv: Path, split_dir: Path, out_json: Path, obj_id: int, log: Log, 
     if not bop.read_results_csv(csv):
         res = _all_missing(split_dir, obj_id)
     else:
-        args = E.build_parser().parse_args(["--pred", str(csv), "--data", str(split_dir)])
-        res = E.evaluate(args)
+        res = E.evaluate(csv, split_dir)
     if res["reference"] == "true":
         res.update(adds_summary(csv, split_dir, obj_id))
     bop.write_json_atomic(out_json, json_safe({**res, **(extra or {})}))
@@ -987,7 +987,9 @@ def paths(cfg: Config, scene: str, seed: int) -> dict:
             "run": lambda m, r: cfg.output / "runs" / scene / f"seed{seed}" / m / rate_name(r)}
 
 
-def run_experiment(cfg: Config, log: Log) -> None:
+def run_steps(cfg: Config, log: Log) -> None:
+    """Every step of the experiment in order (datasets, training, prediction, evaluation, defence), finished ones
+    skipped; the report is written by tables.write_report."""
     real = tuple(prepare_real(cfg, r, log) for r in cfg.real)
     for sc in cfg.scenes:
         for seed in cfg.seeds:
@@ -1057,6 +1059,47 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def plan_text(cfg: Config) -> str:
+    """One line saying what the experiment of `cfg` does: scenes, seeds, models, rates, frames, runs, real sets."""
+    n_runs = len(cfg.scenes) * len(cfg.seeds) * len(cfg.models) * (len(cfg.rates) + len(cfg.defence_rates())
+                                                                   * len({ratio_frames(cfg, x) for x in cfg.defence.ratios}))
+    return (f"{len(cfg.scenes)} scene(s) x {len(cfg.seeds)} seed(s), models {', '.join(cfg.models)}, rates "
+            f"{list(cfg.rates)}, {cfg.render.train_frames}+{cfg.render.test_frames}+{cfg.render.test_frames} frames "
+            f"at {cfg.render.spp} spp, {n_runs} training runs (defence included)"
+            + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"
+                      f"{', with and without ICP' if r.icp else ''})" for r in cfg.real)
+            + f" into {cfg.output}")
+
+
+def run_experiment(config, out=None, *, quiet: bool = False) -> Path:
+    """Run (or resume) the experiment of `config` (a TOML/YAML config path, or a Config from load_config) as
+    run-experiment does: datasets, training, prediction, evaluation, defence, then the report; returns the
+    experiment folder (`out`, else the config's output), whose report/ holds results.{md,csv,tex} and the figures.
+    Scene paths in the config are read from the current folder. quiet: no progress lines on stderr (log.txt still
+    has them). ConfigError on an invalid config (nothing written then); RuntimeError when a step cannot go on
+    (finished steps are kept, rerunning resumes)."""
+    cfg = config if isinstance(config, Config) else load_config(config, out)
+    if isinstance(config, Config) and out is not None:
+        cfg = replace(cfg, output=Path(out))
+    cfg.output.mkdir(parents=True, exist_ok=True)
+    log = Log(cfg.output, quiet)
+    copy = cfg.output / f"config{cfg.source.suffix}" if cfg.source is not None else None
+    if copy is not None and (not copy.exists() or copy.read_bytes() != cfg.source.read_bytes()):
+        shutil.copyfile(cfg.source, copy)
+    log(f"start: {plan_text(cfg)}")
+    t0 = time.perf_counter()
+    try:
+        run_steps(cfg, log)
+    except RuntimeError as e:  # a step that cannot go on (stale run, inconsistent datasets): finished steps are kept
+        log(f"stopped: {e}")
+        raise
+    from posepoison.eval.tables import write_report
+    skipped = write_report(cfg, log)
+    log(f"finished in {time.perf_counter() - t0:.1f} s: {log.counts['done']} steps run, "
+        f"{log.counts['skipped']} skipped{' (report unchanged)' if skipped else ''}; report in {cfg.output / 'report'}")
+    return cfg.output
+
+
 def main(argv=None) -> int:
     """Console script run-experiment: 0 on success, 2 on an invalid config (nothing written then)."""
     p = build_parser()
@@ -1066,34 +1109,14 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2
-    n_runs = len(cfg.scenes) * len(cfg.seeds) * len(cfg.models) * (len(cfg.rates) + len(cfg.defence_rates())
-                                                                   * len({ratio_frames(cfg, x) for x in cfg.defence.ratios}))
-    plan = (f"{len(cfg.scenes)} scene(s) x {len(cfg.seeds)} seed(s), models {', '.join(cfg.models)}, rates "
-            f"{list(cfg.rates)}, {cfg.render.train_frames}+{cfg.render.test_frames}+{cfg.render.test_frames} frames "
-            f"at {cfg.render.spp} spp, {n_runs} training runs (defence included)"
-            + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"
-                      f"{', with and without ICP' if r.icp else ''})" for r in cfg.real)
-            + f" into {cfg.output}")
     if a.dry_run:
-        print(f"{PROG}: config ok: {plan}")
+        print(f"{PROG}: config ok: {plan_text(cfg)}")
         return 0
-    cfg.output.mkdir(parents=True, exist_ok=True)
-    log = Log(cfg.output, a.quiet)
-    copy = cfg.output / f"config{cfg.source.suffix}"
-    if not copy.exists() or copy.read_bytes() != cfg.source.read_bytes():
-        shutil.copyfile(cfg.source, copy)
-    log(f"start: {plan}")
-    t0 = time.perf_counter()
     try:
-        run_experiment(cfg, log)
-    except RuntimeError as e:  # a step that cannot go on (stale run, inconsistent datasets): finished steps are kept
-        log(f"stopped: {e}")
+        run_experiment(cfg, quiet=a.quiet)
+    except RuntimeError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
-    from posepoison.eval.tables import write_report
-    skipped = write_report(cfg, log)
-    log(f"finished in {time.perf_counter() - t0:.1f} s: {log.counts['done']} steps run, "
-        f"{log.counts['skipped']} skipped{' (report unchanged)' if skipped else ''}; report in {cfg.output / 'report'}")
     return 0
 
 
