@@ -50,6 +50,7 @@ def resolve_precision(precision: str) -> str:
 
 @dataclass
 class TrainSettings:
+    """What a run trains and how (recorded in RUN/settings.json and its checkpoints); train-pose's options."""
     model: str
     data: list
     out: str

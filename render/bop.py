@@ -689,6 +689,8 @@ RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
 
 @dataclass
 class PoseEstimate:
+    """One estimated pose, a row of a BOP results CSV: R (3,3) and t_mm (3,) model -> camera (OpenCV camera, mm),
+    score (higher is better), time_s the seconds it took (-1: unknown)."""
     scene_id: int
     im_id: int
     obj_id: int

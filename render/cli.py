@@ -372,9 +372,9 @@ def render_dataset(scene, out, **options) -> dict:
     comma or colon lists of the command line. An existing dataset of the same settings is resumed.
     Errors: ValueError, FileNotFoundError, SceneError, DatasetConflict or PlacementError naming the fix;
     WorkerCrashed when a render process dies (finished frames are kept)."""
+    a = options_namespace(build_parser(), scene=str(scene), out=str(out), **options)
     from posepoison.render.batch import run_batch
     from posepoison.render.pipeline import Job
-    a = options_namespace(build_parser(), scene=str(scene), out=str(out), **options)
     man = run_batch(Job(settings_from_args(a)), batch_options_from_args(a), progress=not a.quiet)
     sheet = None
     if man["complete"] and not a.no_contact_sheet:
