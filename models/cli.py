@@ -56,7 +56,10 @@ def train_main(argv=None):
                    help="crop side / the object's visible bbox side: context around it (default 1.3)")
     p.add_argument("--width", type=int, default=32, help="network width multiplier")
     p.add_argument("--n-points", type=int, default=500)
-    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--no-augment", action="store_true", help="no training-time augmentation (crop jitter, colour)")
+    p.add_argument("--photometric", choices=("basic", "camera"), default="basic",
+                   help="colour augmentation: basic (per-channel gain, offset) or camera (also hue, saturation, "
+                        "grey, blur and noise, as a real camera differs from a render)")
     p.add_argument("--refine-iters", type=int, default=2,
                    help="densefusion: iterations of the learnt pose refiner, trained with the network (0: none)")
     p.add_argument("--precision", choices=PRECISIONS, default="auto",
@@ -76,7 +79,7 @@ def train_main(argv=None):
                       lr=DEFAULT_LR[a.model] if a.lr is None else a.lr, seed=a.seed, workers=a.workers,
                       val_fraction=a.val_fraction, crop_size=a.crop_size,
                       **({} if a.crop_scale is None else {"crop_scale": a.crop_scale}),
-                      width=a.width, n_points=a.n_points, augment=not a.no_augment, precision=a.precision,
+                      width=a.width, n_points=a.n_points, augment=not a.no_augment, photometric=a.photometric, precision=a.precision,
                       refine_iters=a.refine_iters)
     try:
         s.validate()

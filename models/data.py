@@ -225,6 +225,28 @@ def colour_jitter(rgb: np.ndarray, rng: np.random.Generator, gain: float = 0.2, 
     return np.clip(rgb.astype(np.float32) * g + o, 0, 255).astype(np.uint8)
 
 
+def camera_jitter(rgb: np.ndarray, rng: np.random.Generator, a: "Augment") -> np.ndarray:
+    """What a real RGB camera adds to a uint8 (S,S,3) crop and a renderer does not: a hue shift (up to `a.hue_deg`),
+    a saturation scale in [1 - a.saturation, 1 + a.saturation], grey with probability `a.gray_prob`, a Gaussian blur
+    of sigma up to `a.blur_sigma_px` crop pixels with probability `a.blur_prob` (lens and demosaicing softness), and
+    Gaussian noise of a std up to `a.noise_std` 8-bit levels. A field left at 0 draws nothing from `rng`, so the
+    basic augmentation's samples stay as they were."""
+    out = rgb
+    if a.hue_deg or a.saturation:
+        hsv = cv2.cvtColor(out, cv2.COLOR_RGB2HSV).astype(np.float32)   # H in [0, 180): 2 degrees per level
+        hsv[..., 0] = np.mod(hsv[..., 0] + rng.uniform(-a.hue_deg, a.hue_deg) / 2.0, 180.0)
+        hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(1 - a.saturation, 1 + a.saturation), 0, 255)
+        out = cv2.cvtColor(np.rint(hsv).astype(np.uint8), cv2.COLOR_HSV2RGB)
+    if a.gray_prob and rng.random() < a.gray_prob:
+        out = np.repeat(cv2.cvtColor(out, cv2.COLOR_RGB2GRAY)[..., None], 3, axis=2)
+    if a.blur_prob and rng.random() < a.blur_prob:
+        out = cv2.GaussianBlur(out, (0, 0), sigmaX=rng.uniform(0.3, a.blur_sigma_px))
+    if a.noise_std:
+        noise = rng.standard_normal(out.shape).astype(np.float32) * rng.uniform(0, a.noise_std)
+        out = np.clip(out.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(out)
+
+
 def sample_depth_points(K, depth_mm, mask, box, size: int, n: int, rng: np.random.Generator):
     """Back-project depth inside mask with cam_K; pick n (with replacement if fewer).
 
@@ -272,10 +294,24 @@ def make_sample(ref: FrameRef, frame: Frame, box, geom: ObjectGeometry, size: in
 # ----------------------------------------------------------------------------------------- dataset
 @dataclass(frozen=True)
 class Augment:
+    """Training-time augmentation; the fields after colour_offset are `camera_jitter`'s (0: off)."""
     box_shift: float = 0.1
     box_scale: float = 0.1
     colour_gain: float = 0.2
     colour_offset: float = 20.0
+    hue_deg: float = 0.0
+    saturation: float = 0.0
+    gray_prob: float = 0.0
+    blur_prob: float = 0.0
+    blur_sigma_px: float = 0.0
+    noise_std: float = 0.0
+
+
+# train-pose --photometric: "basic" is per-channel gain and offset only; "camera" adds camera_jitter's effects
+PHOTOMETRIC = {
+    "basic": Augment(),
+    "camera": Augment(hue_deg=10.0, saturation=0.4, gray_prob=0.05, blur_prob=0.5, blur_sigma_px=1.5, noise_std=6.0),
+}
 
 
 class PoseDataset(Dataset):
@@ -321,6 +357,7 @@ class PoseDataset(Dataset):
         s = make_sample(ref, fr, box, self.geom, self.size, self.n_points, rng, self.with_vectors)
         if self.augment is not None:  # on the crop only: cheaper than on the frame
             hwc = colour_jitter(s["rgb"].transpose(1, 2, 0), rng, self.augment.colour_gain, self.augment.colour_offset)
+            hwc = camera_jitter(hwc, rng, self.augment)
             s["rgb"] = np.ascontiguousarray(hwc.transpose(2, 0, 1))
         if self.diffusion_draws:  # diffusion times (uniform) and noise for the PoseDiffusion loss, from the same stream
             s["diff_u"] = rng.random(self.diffusion_draws).astype(np.float32)

@@ -68,6 +68,7 @@ class TrainSettings:
     width: int = 32            # network width multiplier
     full_frame_prob: float = 0.25  # PVNet, segmentation: share of whole-image crops (for their detection pass)
     augment: bool = True
+    photometric: str = "basic"  # data.PHOTOMETRIC: which colour augmentation (with augment)
     cache_mb: float = 2048.0
     refine_iters: int = 2      # DenseFusion: iterations of its learnt refiner (0: none)
     precision: str = "auto"    # training arithmetic: "fp32", "bf16" (see PRECISIONS), "auto": bf16 where native
@@ -85,6 +86,8 @@ class TrainSettings:
             raise ValueError(f"--crop-scale must be in [1, 4] (crop side / object bbox side), got {self.crop_scale}")
         if not 0 <= self.refine_iters <= 8:
             raise ValueError(f"--refine-iters must be in [0, 8], got {self.refine_iters}")
+        if self.photometric not in data.PHOTOMETRIC:
+            raise ValueError(f"--photometric must be one of {', '.join(data.PHOTOMETRIC)}, got {self.photometric!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
@@ -121,7 +124,7 @@ def build_model(s: TrainSettings) -> torch.nn.Module:
 
 def make_dataset(s: TrainSettings, refs, geom: ObjectGeometry, train: bool) -> data.PoseDataset:
     return data.PoseDataset(refs, geom, size=s.crop_size, n_points=s.n_points, with_vectors=s.model == "pvnet",
-                            augment=data.Augment() if (train and s.augment) else None,
+                            augment=data.PHOTOMETRIC[s.photometric] if (train and s.augment) else None,
                             full_frame_prob=s.full_frame_prob if (train and s.model in ("pvnet", "segmentation")) else 0.0,
                             seed=s.seed, cache_mb=s.cache_mb,
                             diffusion_draws=N_DRAWS if s.model == "posediffusion" else 0, box_scale=s.crop_scale)
