@@ -247,7 +247,7 @@ RANDOMIZE_FLAGS = ("textures", "annotate_distractors", "physics", "jitter_object
 RANDOMIZE_PATHS = ("texture_dir", "distractor_dir", "envmap")
 RANDOMIZE_RANGES = ("distractors", "area_lights", "env_intensity", "view_distance_m", "view_elevation_deg",
                     "view_inplane_deg")
-RANDOMIZE_NUMBERS = ("view_lookat_jitter_m", "upright_fraction")
+RANDOMIZE_NUMBERS = ("view_lookat_jitter_m", "upright_fraction", "distractor_radius_m")
 RANDOMIZE_KEYS = RANDOMIZE_FLAGS + RANDOMIZE_PATHS + RANDOMIZE_RANGES + RANDOMIZE_NUMBERS + ("up_model",)
 
 

@@ -146,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "rings, toys; 2 to 20 cm), written once into $POSEPOISON_CACHE/clutter-v1 (default "
                         "~/.cache/posepoison)")
     d.add_argument("--distractors", default="0:0", metavar="MIN:MAX", help="number of distractors per frame")
+    d.add_argument("--distractor-radius-m", type=float, default=None, metavar="M",
+                   help="distractor centres lie within M metres of the target's (dense clutter: smaller); the scene's "
+                        "<default name=\"distractor_radius_m\">, else 0.3")
     d.add_argument("--annotate-distractors", action="store_true",
                    help="write distractors into scene_gt.json (own obj_id, models in models/)")
     d.add_argument("--envmap", default=None, metavar="sky|studio|FILE",
@@ -229,7 +232,7 @@ def settings_from_args(a):
     from posepoison.attack.placement import PlacementPolicy
     from posepoison.render.camera import parse_K_arg, parse_size_arg
     from posepoison.render.pipeline import RenderSettings
-    from posepoison.render.randomize import RandomizationConfig
+    from posepoison.render.randomize import DISTRACTOR_RADIUS_M, RandomizationConfig
     from posepoison.render.sampling import PlacementConfig, ViewConfig
     from posepoison.render.scene_spec import load_scene_spec, parse_define
     from posepoison.render.sensor_noise import DepthNoiseConfig
@@ -268,6 +271,7 @@ def settings_from_args(a):
         randomization=RandomizationConfig(
             textures=a.textures or bool(a.texture_dir), texture_dir=a.texture_dir, distractor_dir=a.distractor_dir,
             distractors=_range(a.distractors, "--distractors"), annotate_distractors=a.annotate_distractors,
+            distractor_radius_m=_float(opt("distractor_radius_m", DISTRACTOR_RADIUS_M), "--distractor-radius-m"),
             envmap=a.envmap, env_intensity=_range(a.env_intensity, "--env-intensity", float),
             area_lights=_range(a.area_lights, "--area-lights"), jitter_object_colors=a.jitter_object_colors,
             physics=a.physics),

@@ -423,7 +423,8 @@ class FrameRenderer:
                 raise PlacementError("distractors rest on the table: the scene needs a shape with id=\"table\"")
             poses, self._occupied = place_distractors(
                 rng, len(self.distractors), rand.distractors, [d.stable for d in self.distractors],
-                [d.mesh.vertices_m for d in self.distractors], self._occupied, c[:2], 0.3, self.table_z)
+                [d.mesh.vertices_m for d in self.distractors], self._occupied, c[:2], rand.distractor_radius_m,
+                self.table_z)
             for d, T in zip(self.distractors, poses):
                 self.ms.set_object_pose(d.role, T)
             record["distractors"] = [{"mesh": d.mesh_path, "obj_id": d.obj_id, "model_to_world": T.tolist()}

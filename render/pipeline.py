@@ -27,7 +27,7 @@ from posepoison.attack.selection import poisoned_indices, validate_rate
 from . import bop
 from .camera import Intrinsics
 from .denoise import DenoiseConfig
-from .randomize import RandomizationConfig
+from .randomize import DISTRACTOR_RADIUS_M, RandomizationConfig
 from .sampling import LightConfig, PlacementConfig, ViewConfig
 from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 from .scene_spec import SceneError, load_scene_spec
@@ -78,6 +78,8 @@ class RenderSettings:
         if self.placement.upright_fraction == 0:  # off: the fingerprint of datasets made without the option
             for k in ("upright_fraction", "up_model"):
                 d["placement"].pop(k)
+        if self.randomization.distractor_radius_m == DISTRACTOR_RADIUS_M:  # likewise
+            d["randomization"].pop("distractor_radius_m")
         if self.denoise is None:  # likewise
             d.pop("denoise")
         else:  # the OIDN version too: another release gives other pixels

@@ -18,6 +18,7 @@ from .textures import KINDS, files_below, list_images, load_texture, procedural_
 MESH_SUFFIXES = (".obj", ".ply", ".gltf", ".glb", ".stl")
 RANDOMISED_SCENERY_PREFIXES = ("table", "wall", "background", "floor")
 TEX_SIZE = 256
+DISTRACTOR_RADIUS_M = 0.3
 ENV_SIZE = (64, 128)  # (H, W) equirectangular
 
 
@@ -29,6 +30,7 @@ class RandomizationConfig:
     distractor_dir: str | None = None      # folder of meshes (searched recursively), or 'builtin' (render/clutter.py)
     distractors: tuple = (0, 0)            # (min, max) count per frame
     annotate_distractors: bool = False     # write them into scene_gt.json with their own obj_id and models/
+    distractor_radius_m: float = DISTRACTOR_RADIUS_M  # distractor centres lie within this of the target's (m)
     envmap: str | None = None              # None, 'sky', 'studio', or a path to an HDR/EXR image
     env_intensity: tuple = (0.5, 1.5)
     area_lights: tuple = (0, 0)            # (min, max) extra random area lights
@@ -49,6 +51,8 @@ class RandomizationConfig:
             lo, hi = getattr(self, name)
             if lo < 0 or hi < lo:
                 raise ValueError(f"{name} range must be 0 <= min <= max, got {lo}..{hi}")
+        if not 0.0 < self.distractor_radius_m <= 5.0:
+            raise ValueError(f"--distractor-radius-m must be in (0, 5] m, got {self.distractor_radius_m}")
         if self.distractors[1] > 0 and not self.distractor_dir:
             raise ValueError("distractors need a folder of meshes: pass --distractor-dir DIR (or builtin)")
         if self.distractors[1] > 0 and self.distractor_dir == BUILTIN:

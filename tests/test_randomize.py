@@ -309,3 +309,23 @@ def test_user_texture_folder_and_hdr_environment(tmp_path):
     assert rgb.mean() > 5  # lit by the user's environment (the scene's own constant light was replaced)
     with pytest.raises(ValueError, match="holds no images"):
         RandomizationConfig(textures=True, texture_dir=str(tmp_path / "out" / "models")).validate()
+
+
+def test_distractor_radius_bounds_the_clutter_and_default_keeps_the_fingerprint():
+    """--distractor-radius-m: every distractor's centre lies within the radius of the target's; at the default 0.3 m
+    the dataset fingerprint has no new key (datasets rendered before the option resume)."""
+    from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.randomize import DISTRACTOR_RADIUS_M, place_distractors
+    cube = np.array([[x, y, z] for x in (-0.01, 0.01) for y in (-0.01, 0.01) for z in (0.0, 0.02)])
+    stable = [([np.eye(3)], np.array([1.0]))] * 12
+    for radius in (0.08, 0.3):
+        poses, _ = place_distractors(np.random.default_rng(1), 12, (12, 12), stable, [cube] * 12,
+                                     [(np.zeros(2), 0.03)], np.zeros(2), radius, 0.0)
+        centres = np.array([T[:2, 3] for T in poses if T is not None])
+        assert len(centres) >= 6
+        assert np.linalg.norm(centres, axis=1).max() <= radius + 1e-9
+    base = RenderSettings(scene="scenes/ycb_banana.xml", out="x").fingerprint_dict()
+    assert "distractor_radius_m" not in base["randomization"] and DISTRACTOR_RADIUS_M == 0.3
+    near = RenderSettings(scene="scenes/ycb_banana.xml", out="x",
+                          randomization=RandomizationConfig(distractor_radius_m=0.15)).fingerprint_dict()
+    assert near["randomization"]["distractor_radius_m"] == 0.15
