@@ -43,8 +43,8 @@ def _option_text(action: argparse.Action, value):
     """A Python value given for a text option as the command line writes it: a tuple or list joined by the
     separator its metavar shows (A:B ranges with ':', WxH with 'x', i/N with '/', else ','), a dict given for an
     appending option (-D) as name=value items."""
-    if isinstance(value, dict) and isinstance(action, argparse._AppendAction):
-        return [f"{k}={v}" for k, v in value.items()]
+    if isinstance(action, argparse._AppendAction):
+        return [f"{k}={v}" for k, v in value.items()] if isinstance(value, dict) else list(value)
     if action.type is None and action.nargs is None and isinstance(value, (list, tuple)):
         mv = action.metavar or ""
         sep = ":" if ":" in mv else "/" if "/" in mv else "x" if mv == "WxH" else ","

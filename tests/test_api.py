@@ -102,10 +102,12 @@ def test_render_options_mean_what_the_command_line_says():
             "--view-distance-m", "0.5:0.9", "--distractors", "1:3", "--splits", "train,test_clean", "-D",
             "target_obj_id=6", "--poison-rate", "0.2", "--trigger-policy", "attached"]
     want = settings_from_args(build_parser().parse_args(argv))
-    got = settings_from_options(DEFAULT_SCENE, out="x", frames=5, size=(64, 48), offset_t_mm=(-40, 10, 0),
-                                view_distance_m=(0.5, 0.9), distractors=(1, 3), splits=("train", "test_clean"),
-                                defines={"target_obj_id": 6}, poison_rate=0.2, trigger_policy="attached")
+    kw = dict(out="x", frames=5, size=(64, 48), offset_t_mm=(-40, 10, 0), view_distance_m=(0.5, 0.9),
+              distractors=(1, 3), splits=("train", "test_clean"), defines={"target_obj_id": 6}, poison_rate=0.2,
+              trigger_policy="attached")
+    got = settings_from_options(DEFAULT_SCENE, **kw)
     assert got == want and got.size == (64, 48) and got.offset.t_mm == (-40.0, 10.0, 0.0)
+    assert settings_from_options(DEFAULT_SCENE, **{**kw, "defines": ["target_obj_id=6"]}) == want  # -D as a list
     with pytest.raises(TypeError, match="'frame' \\(did you mean 'frames'\\?\\)"):
         pp.render_dataset(DEFAULT_SCENE, "x", frame=5)
     with pytest.raises(ValueError, match="trigger_policy='shelf' is not one of"):
