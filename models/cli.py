@@ -3,9 +3,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
-
-import torch
 
 from .predict import default_results_name, mask_source_of, prediction_meta_path  # noqa: F401 (re-exported)
 
