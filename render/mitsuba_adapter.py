@@ -356,8 +356,12 @@ class MitsubaScene:
         self.params[f"{shape_id}.bsdf.specular"] = float(specular)
 
     def set_envmap(self, scale: float, to_world: np.ndarray):
-        self.params["dr_env.scale"] = float(scale)
-        self.params["dr_env.to_world"] = mi.Transform4f(mi.Matrix4f(np.asarray(to_world, np.float32)))
+        # opaque: as literals, a new scale or rotation per frame compiled the path tracer anew every frame (seconds)
+        scale_f = mi.Float(float(scale))
+        T = mi.Transform4f(mi.Matrix4f(np.asarray(to_world, np.float32)))
+        dr.make_opaque(scale_f, T)
+        self.params["dr_env.scale"] = scale_f
+        self.params["dr_env.to_world"] = T
 
     def set_area_light(self, k: int, light: dict | None):
         """Switch light slot k off (None: no radiance, no light samples) or on at a pose with an RGB radiance."""

@@ -1,0 +1,29 @@
+"""Frames of one dataset reuse the compiled path tracer: a randomised frame must not compile it anew (a compile
+costs seconds per frame on a CPU, more than rendering it at low spp)."""
+import drjit as dr
+import pytest
+
+import posepoison as pp
+from posepoison.render import mitsuba_adapter as MA
+
+
+@pytest.mark.parametrize("options", [{"envmap": "sky", "textures": True}])
+def test_randomised_frames_compile_no_new_kernel(tmp_path, monkeypatch, options):
+    misses = []
+    render_rgb = MA.MitsubaScene.render_rgb
+
+    def counted(self, seed):
+        dr.kernel_history()                      # clear what came before this frame
+        img = render_rgb(self, seed)
+        misses.append(sum(1 for k in dr.kernel_history()
+                          if k.get("type") == dr.KernelType.JIT and not k.get("cache_hit")))
+        return img
+
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    monkeypatch.setattr(MA.MitsubaScene, "render_rgb", counted)
+    try:
+        pp.render_dataset("scenes/ycb_banana.xml", tmp_path / "ds", frames=3, test_frames=0, splits="train", spp=1,
+                          size=(160, 120), seed=91, quiet=True, **options)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert len(misses) == 3 and misses[1:] == [0, 0], misses
