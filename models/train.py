@@ -50,6 +50,7 @@ def resolve_precision(precision: str) -> str:
 
 @dataclass
 class TrainSettings:
+    """What a run trains and how (recorded in RUN/settings.json and its checkpoints); train-pose's options."""
     model: str
     data: list
     out: str
@@ -68,6 +69,7 @@ class TrainSettings:
     width: int = 32            # network width multiplier
     full_frame_prob: float = 0.25  # PVNet, segmentation: share of whole-image crops (for their detection pass)
     augment: bool = True
+    photometric: str = "basic"  # data.PHOTOMETRIC: which colour augmentation (with augment)
     cache_mb: float = 2048.0
     refine_iters: int = 2      # DenseFusion: iterations of its learnt refiner (0: none)
     precision: str = "auto"    # training arithmetic: "fp32", "bf16" (see PRECISIONS), "auto": bf16 where native
@@ -85,6 +87,8 @@ class TrainSettings:
             raise ValueError(f"--crop-scale must be in [1, 4] (crop side / object bbox side), got {self.crop_scale}")
         if not 0 <= self.refine_iters <= 8:
             raise ValueError(f"--refine-iters must be in [0, 8], got {self.refine_iters}")
+        if self.photometric not in data.PHOTOMETRIC:
+            raise ValueError(f"--photometric must be one of {', '.join(data.PHOTOMETRIC)}, got {self.photometric!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
@@ -121,7 +125,7 @@ def build_model(s: TrainSettings) -> torch.nn.Module:
 
 def make_dataset(s: TrainSettings, refs, geom: ObjectGeometry, train: bool) -> data.PoseDataset:
     return data.PoseDataset(refs, geom, size=s.crop_size, n_points=s.n_points, with_vectors=s.model == "pvnet",
-                            augment=data.Augment() if (train and s.augment) else None,
+                            augment=data.PHOTOMETRIC[s.photometric] if (train and s.augment) else None,
                             full_frame_prob=s.full_frame_prob if (train and s.model in ("pvnet", "segmentation")) else 0.0,
                             seed=s.seed, cache_mb=s.cache_mb,
                             diffusion_draws=N_DRAWS if s.model == "posediffusion" else 0, box_scale=s.crop_scale)
@@ -405,3 +409,32 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
         log(f"epoch {epoch + 1}/{s.epochs} loss {rec['loss']:.4f} lr {rec['lr']:.2e} {rec['time_s']:.1f}s"
             + (f" | val {val_summary(v)}" if v else ""))
     return history
+
+
+def train_pose(model: str, data_dirs, out, epochs: int, *, resume: bool = False, threads: int = 0,
+               progress: bool = True, log=print, **settings) -> list:
+    """Train (or, with resume=True, continue) a `model` run (a KINDS name) on the BOP split or scene folders
+    `data_dirs` (one path or a list) into the run folder `out` for `epochs` epochs, as train-pose does; returns the
+    per-epoch history (also in out/log.jsonl; checkpoints out/last.pt and out/best.pt).
+
+    settings: TrainSettings fields, e.g. batch_size=8, lr (default per model, DEFAULT_LR), seed=0, workers=2 (loader
+    processes), crop_size=128 (px), crop_scale, width=32, n_points=500, augment=True, precision="auto". threads:
+    torch CPU threads (0: torch's default). ValueError, FileNotFoundError or KeyError naming the fix."""
+    data_dirs = [data_dirs] if isinstance(data_dirs, (str, Path)) else list(data_dirs)
+    allowed = [f.name for f in fields(TrainSettings) if f.name not in ("model", "data", "out", "epochs")]
+    unknown = sorted(set(settings) - set(allowed))
+    if unknown:
+        raise TypeError(f"train_pose: unknown setting(s) {', '.join(unknown)}; choose from the TrainSettings fields "
+                        f"{', '.join(allowed)}")
+    for d in data_dirs:
+        if not Path(d).exists():
+            raise FileNotFoundError(f"--data {d} does not exist")
+    if resume and not (Path(out) / "last.pt").exists():
+        raise FileNotFoundError(f"--resume: {out}/last.pt does not exist")
+    if threads > 0:
+        torch.set_num_threads(threads)
+    lr = settings.pop("lr", None)
+    s = TrainSettings(model=model, data=[str(d) for d in data_dirs], out=str(out), epochs=epochs,
+                      lr=DEFAULT_LR.get(model, TrainSettings.lr) if lr is None else lr, **settings)
+    s.validate()
+    return train(s, resume=resume, progress=progress, log=log)
