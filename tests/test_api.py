@@ -40,7 +40,7 @@ def tiny(tmp_path_factory):
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("api")
     ds = synthetic_bop.build_dataset(root / "ds", n_frames=4, seed=0, attack_garbage=False)
-    (ds / "train" / "000000" / "scene_attack.json").unlink()  # a clean split to score: no attack metadata
+    (ds / "train" / "000000" / "scene_attack.json").unlink(missing_ok=True)  # a clean split: no attack metadata
     argv = ["--model", "densefusion", "--data", str(ds / "train"), "--epochs", "1", "--out", str(root / "cli_run")]
     for k, v in TINY_TRAIN.items():
         argv += [f"--{k.replace('_', '-')}", str(v)]
