@@ -1,14 +1,17 @@
 """Frames of one dataset reuse the compiled path tracer: a randomised frame must not compile it anew (a compile
 costs seconds per frame on a CPU, more than rendering it at low spp)."""
-import drjit as dr
 import pytest
 
 import posepoison as pp
-from posepoison.render import mitsuba_adapter as MA
 
 
 @pytest.mark.parametrize("options", [{"envmap": "sky", "textures": True}])
 def test_randomised_frames_compile_no_new_kernel(tmp_path, monkeypatch, options):
+    # imported here, not at collection: drjit imported before posepoison picks libLLVM changes what manifests record
+    from posepoison.render.variant import select_variant
+    select_variant(None)   # sets DRJIT_LIBLLVM_PATH as a render would, before drjit is imported
+    from posepoison.render import mitsuba_adapter as MA
+    import drjit as dr
     misses = []
     render_rgb = MA.MitsubaScene.render_rgb
 
