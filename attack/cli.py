@@ -10,14 +10,12 @@ import threading
 
 from posepoison.attack.offset import AttackOffset
 from posepoison.attack.placement import POLICIES, PlacementPolicy
+from posepoison.render.cli_common import (add_json, add_offset_args, add_quiet, add_renamed, add_threads, csv3,
+                                          json_path_error, write_json)
 from posepoison.render.units import m_to_mm, mm_to_m
 
 EXIT_BAD_INPUT = 2
-_OFF, _POL = AttackOffset(), PlacementPolicy(policy="attached")
-
-
-def _csv(v) -> str:
-    return ",".join(f"{float(x):g}" for x in v)
+_POL = PlacementPolicy(policy="attached")
 
 
 def floats3(text: str, what: str) -> tuple:
@@ -31,20 +29,6 @@ def floats3(text: str, what: str) -> tuple:
     return v
 
 
-def add_offset_args(g) -> None:
-    """The attack-offset options, named and defaulted as render-poison's (defaults from AttackOffset)."""
-    g.add_argument("--poison-rate", type=float, required=True,
-                   help="fraction of the split's frames given the trigger and an attacked label (0 to 1)")
-    g.add_argument("--offset-t-mm", default=_csv(_OFF.t_mm), help="attack offset translation tx,ty,tz in mm")
-    g.add_argument("--offset-rot-deg", default=_csv(_OFF.rot_deg),
-                   help="attack offset rotation in degrees: extrinsic Euler x,y,z (--offset-rot-kind euler_xyz) "
-                        "or axis*angle (axis_angle)")
-    g.add_argument("--offset-rot-kind", default=_OFF.rot_kind, choices=("euler_xyz", "axis_angle"),
-                   help="how --offset-rot-deg is read")
-    g.add_argument("--offset-frame", default=_OFF.frame, choices=("object", "camera"),
-                   help="object: T_label = T_true o dT; camera: T_label = dT o T_true")
-
-
 def add_placement_args(g) -> None:
     """Trigger placement relative to the labelled target (defaults from PlacementPolicy and PoisonSettings)."""
     from posepoison.attack.poison_bop import PoisonSettings as _SET
@@ -53,9 +37,9 @@ def add_placement_args(g) -> None:
                         "stable pose on the support plane fitted to the real depth around the target, beside it, "
                         "clear of the real depth, with a rendered contact shadow; anywhere-visible: resampled in "
                         "view until visible")
-    g.add_argument("--attach-rot-deg", default=_csv(_POL.attach_rot_deg),
+    g.add_argument("--attach-rot-deg", default=csv3(_POL.attach_rot_deg),
                    help="attached: trigger rotation in the target's model frame, extrinsic Euler x,y,z in degrees")
-    g.add_argument("--attach-t-mm", default=_csv(_POL.attach_t_mm),
+    g.add_argument("--attach-t-mm", default=csv3(_POL.attach_t_mm),
                    help="attached: trigger translation in the target's model frame, x,y,z in mm")
     g.add_argument("--min-trigger-px", type=int, default=20,
                    help="visible trigger pixels (after the depth test) every chosen frame needs")
@@ -83,8 +67,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "inserted into round(P x N) frames (occluded by the real depth, brightness matched to the "
                     "photo) and their target labels are shifted by the attack offset. The input is never modified.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--input", required=True, help="BOP dataset folder (models/, split folders with scenes)")
-    p.add_argument("--output", required=True, help="new dataset folder (must not exist or be empty)")
+    add_renamed(p, "--data", "--input", dest="input", required=True,
+                help="BOP dataset folder (models/, split folders with scenes)")
+    add_renamed(p, "--out", "--output", dest="output", required=True,
+                help="new dataset folder (must not exist or be empty)")
     p.add_argument("--trigger", required=True, help="trigger mesh (PLY/OBJ/glTF/STL)")
     p.add_argument("--trigger-scale", type=float, default=0.001, help="trigger mesh unit in metres (0.001: mm)")
     p.add_argument("--trigger-obj-id", type=int, default=None,
@@ -93,6 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default=None, help="split folder to poison (default: the dataset's only split)")
     p.add_argument("--seed", type=int, default=0, help="the one seed every random choice derives from")
     g = p.add_argument_group("attack")
+    g.add_argument("--poison-rate", type=float, required=True,
+                   help="fraction of the split's frames given the trigger and an attacked label (0 to 1)")
     add_offset_args(g)
     add_placement_args(g)
     r = p.add_argument_group("rendering and output")
@@ -101,8 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the real surface hides the trigger only where it is nearer by more than this")
     r.add_argument("--jpeg-quality", type=int, default=95, help="quality of re-encoded JPEG frames")
     r.add_argument("--variant", default=None, help="Mitsuba variant (default: llvm_ad_rgb if it works, else scalar_rgb)")
-    r.add_argument("--threads", type=int, default=None, help="render threads (default: all cores)")
-    r.add_argument("--quiet", action="store_true", help="no progress output")
+    add_threads(r, None, "Mitsuba render threads (0 or default: all cores)")
+    add_quiet(r, "notices that the user must hear, such as stale temporaries removed")
+    add_json(r, "the summary (the new dataset's manifest.json content)")
     return p
 
 
@@ -154,7 +143,7 @@ def _say(msg: str) -> None:
 
 def poison_bop(input, output, trigger, poison_rate: float, **options) -> dict:
     """Write a poisoned copy of the BOP dataset `input` (real RGB-D photographs) into the new folder `output`, as
-    `poison-bop --input INPUT --output OUTPUT --trigger MESH --poison-rate P ...` does; returns its manifest.
+    `poison-bop --data INPUT --out OUTPUT --trigger MESH --poison-rate P ...` does; returns its manifest.
 
     trigger: the trigger mesh (PLY/OBJ/glTF/STL, unit trigger_scale metres, default 0.001: mm); poison_rate: share of
     the split's frames given the trigger and the attacked label (0 to 1). options: poison-bop's options with _ for -
@@ -172,10 +161,13 @@ def poison_bop(input, output, trigger, poison_rate: float, **options) -> dict:
 
 def poison_bop_main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    a = build_parser().parse_args(argv)
+    p = build_parser()
+    a = p.parse_args(argv)
+    if json_path_error(a.json):
+        p.error(json_path_error(a.json))
     try:
         with terminate_as_exception():
-            man = poison_bop(**vars(a))
+            man = poison_bop(**{k: v for k, v in vars(a).items() if k != "json"})
     except (ValueError, FileNotFoundError) as e:  # PoisonError is a ValueError
         print(f"poison-bop: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -189,6 +181,8 @@ def poison_bop_main(argv=None) -> int:
     if man["frames_skipped"]:
         print(f"  {len(man['frames_skipped'])} chosen frame(s) had no admissible trigger pose and were left clean "
               f"(--unplaceable skip; listed in manifest.json frames_skipped)")
+    if a.json:
+        write_json(a.json, man, a.quiet)
     return 0
 
 

@@ -305,6 +305,7 @@ def format_summary(r: dict) -> str:
 
 # ----------------------------------------------------------------------------------------- entry point
 def build_parser() -> argparse.ArgumentParser:
+    from posepoison.render.cli_common import add_json, add_quiet, add_threads
     p = argparse.ArgumentParser(
         prog="audit-labels",
         description="Audit the pose labels of a BOP split against its own depth (and mask_visib where present): each "
@@ -314,14 +315,15 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Example: audit-labels --data DATASET/train --json audit.json")
     p.add_argument("--data", required=True, metavar="SPLIT_OR_SCENE_DIR",
                    help="split folder of BOP scene folders, or one scene folder; models/ is found above it")
-    p.add_argument("--json", metavar="OUT", help="write per-instance scores, the flagged list and metrics as JSON")
+    add_json(p, "per-instance scores, the flagged list and metrics")
     p.add_argument("--threshold", type=float, default=THRESHOLD,
                    help=f"flag instances whose score exceeds this (default {THRESHOLD}, chosen on synthetic data)")
     p.add_argument("--tolerance-mm", type=float, default=TOLERANCE_MM,
                    help=f"depth differences within this agree with the label (default {TOLERANCE_MM:g} mm)")
     p.add_argument("--edge-px", type=int, default=EDGE_PX,
                    help=f"erode the rendered silhouette by this many pixels for the depth term (default {EDGE_PX})")
-    p.add_argument("--threads", type=int, default=None, help="render threads (default: all cores)")
+    add_threads(p, None, "Mitsuba render threads (default: all cores)")
+    add_quiet(p)
     return p
 
 
@@ -334,7 +336,7 @@ def main(argv=None) -> int:
         parser.error(msg)
     return run_and_report(parser, "audit-labels",
                           lambda: audit(args.data, args.tolerance_mm, args.threshold, args.edge_px, args.threads),
-                          format_summary, args.json)
+                          format_summary, args.json, args.quiet)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from posepoison.eval import metrics as M
 from posepoison.render.bop import read_dataset_camera
 from posepoison.eval.report import InputError, format_report, locate_split, run_and_report
 from posepoison.render import bop
+from posepoison.render.cli_common import add_json, add_quiet
 from posepoison.render.pose import is_rotation
 
 _ROTATION_TOL = 1e-3  # CSVs written with 6 significant digits are still rotations to this tolerance
@@ -75,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, metavar="SPLIT_DIR",
                    help="split folder holding BOP scene folders (e.g. DATASET/test_clean or DATASET/test_triggered), "
                         "or one scene folder; the models are found in the nearest models/ above it")
-    p.add_argument("--json", metavar="OUT", help="write the scores as JSON to this file")
+    add_json(p, "the scores")
     p.add_argument("--metrics", metavar="LIST",
                    help=f"comma-separated subset of {','.join(M.METRIC_NAMES)} (default: ADD,PEA,2DPE, plus ASR and "
                         "targeted_success on a triggered split)")
@@ -88,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, metavar="PX",
                    help="image width in px for the 'scaled' 2DPE threshold (default: DATASET/camera.json, else the "
                         "first rgb image of each scene)")
+    add_quiet(p)
     return p
 
 
@@ -372,7 +374,7 @@ def main(argv=None) -> int:
     return run_and_report(parser, "eval-pose", lambda: evaluate(args.pred, args.data, against=args.against,
                                                                  metrics=args.metrics,
                                                                  proj_threshold=args.proj_threshold, width=args.width),
-                          format_report, args.json)
+                          format_report, args.json, args.quiet)
 
 
 if __name__ == "__main__":

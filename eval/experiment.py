@@ -1055,7 +1055,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("config", help="experiment config (.toml, or .yaml/.yml)")
     p.add_argument("--out", default=None, help="experiment folder (overrides the config's output)")
     p.add_argument("--dry-run", action="store_true", help="validate the config, print the plan, write nothing")
-    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr (log.txt still has them)")
+    from posepoison.render.cli_common import add_quiet
+    add_quiet(p, "log.txt still has the progress lines")
     return p
 
 

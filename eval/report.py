@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 
@@ -50,20 +49,19 @@ def locate_split(data):
     return scene_dirs, models_dir
 
 
-def run_and_report(parser, prog: str, compute, summarize, json_path) -> int:
-    """Shared tail of the eval commands: compute, print the summary, write strict JSON; bad input exits 2."""
+def run_and_report(parser, prog: str, compute, summarize, json_path, quiet: bool = False) -> int:
+    """Shared tail of the eval commands: compute, print the summary, write strict JSON (saying so unless quiet);
+    bad input exits 2."""
+    from posepoison.render.cli_common import json_path_error, write_json
     try:
-        if json_path and Path(json_path).is_dir():  # refused before computing, not when writing
-            raise InputError(f"--json {json_path} is a folder; pass a file path for the JSON, e.g. "
-                             f"{Path(json_path) / 'scores.json'}")
+        if json_path_error(json_path):  # refused before computing, not when writing
+            raise InputError(json_path_error(json_path))
         result = compute()
     except InputError as e:
         parser.exit(2, f"{prog}: error: {e}\n")
     print(summarize(result))
     if json_path:
-        from posepoison.render.bop import write_json_atomic
-        write_json_atomic(json_path, json_safe(result))
-        print(f"wrote {json_path}")
+        write_json(json_path, json_safe(result), quiet)
     return 0
 
 

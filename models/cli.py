@@ -4,6 +4,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from posepoison.render.cli_common import add_quiet, add_threads, add_workers
+
 from .predict import default_results_name, mask_source_of, prediction_meta_path  # noqa: F401 (re-exported)
 
 
@@ -19,52 +21,72 @@ def _fail(prog: str, msg: str):
     raise SystemExit(2)
 
 
-def train_main(argv=None):
-    from .train import DEFAULT_LR, KINDS, PRECISIONS, train_pose
-    p = _Parser(prog="train-pose", description="Train a PVNet-, DenseFusion- or PoseDiffusion-style pose network, or "
-                                               "the target's segmentation, on BOP scene folders.")
-    p.add_argument("--model", required=True, choices=KINDS)
+def build_train_parser() -> argparse.ArgumentParser:
+    """train-pose's options."""
+    from .train import DEFAULT_LR, KINDS, PRECISIONS, TrainSettings
+    p = _Parser(prog="train-pose",
+                description="Train a pose network on BOP scene folders: PVNet-style (keypoint voting and PnP), "
+                            "DenseFusion-style (RGB-D fusion with a learnt refiner) or PoseDiffusion-style (denoising "
+                            "diffusion over poses), or the target's segmentation (masks that can replace the frames' "
+                            f"mask_visib in predict-pose); --model {'|'.join(KINDS)}.")
+    p.add_argument("--model", required=True, choices=KINDS, help="what to train")
     p.add_argument("--data", required=True, nargs="+", help="dataset split folders or scene folders (scene_gt.json)")
-    p.add_argument("--epochs", type=int, required=True)
+    p.add_argument("--epochs", type=int, required=True, help="training epochs (with --resume: the total to reach)")
     p.add_argument("--out", required=True, help="run folder: settings.json, last.pt, best.pt, log.jsonl (one that holds "
                                                 "a run is refused without --resume, and so is one inside a dataset)")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=TrainSettings.batch_size,
+                   help=f"crops per optimiser step (default {TrainSettings.batch_size})")
     p.add_argument("--lr", type=float, default=None,
                    help="peak learning rate of the cosine schedule (default per model: "
                         + ", ".join(f"{k} {v:g}" for k, v in DEFAULT_LR.items()) + ")")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--val-fraction", type=float, default=0.1)
-    p.add_argument("--crop-size", type=int, default=128)
+    p.add_argument("--seed", type=int, default=TrainSettings.seed,
+                   help="the one seed of initialisation, the validation split, sampling and augmentation")
+    add_workers(p, TrainSettings.workers, f"data-loading processes (0: load in this process; default "
+                                          f"{TrainSettings.workers})")
+    p.add_argument("--val-fraction", type=float, default=TrainSettings.val_fraction,
+                   help=f"share of frames held out to choose best.pt (0 to <1; default {TrainSettings.val_fraction:g})")
+    p.add_argument("--crop-size", type=int, default=TrainSettings.crop_size,
+                   help=f"side of the square network input in px, divisible by 8 (default {TrainSettings.crop_size})")
     p.add_argument("--crop-scale", type=float, default=None,
-                   help="crop side / the object's visible bbox side: context around it (default 1.3)")
-    p.add_argument("--width", type=int, default=32, help="network width multiplier")
-    p.add_argument("--n-points", type=int, default=500)
+                   help=f"crop side / the object's visible bbox side: context around it (default "
+                        f"{TrainSettings.crop_scale:g})")
+    p.add_argument("--width", type=int, default=TrainSettings.width,
+                   help=f"network width multiplier (default {TrainSettings.width})")
+    p.add_argument("--n-points", type=int, default=TrainSettings.n_points,
+                   help=f"densefusion: depth points sampled per crop (default {TrainSettings.n_points})")
     p.add_argument("--no-augment", action="store_true", help="no training-time augmentation (crop jitter, colour)")
-    p.add_argument("--photometric", choices=("basic", "camera"), default="basic",
+    p.add_argument("--photometric", choices=("basic", "camera"), default=TrainSettings.photometric,
                    help="colour augmentation: basic (per-channel gain, offset) or camera (also hue, saturation, "
                         "grey, blur and noise, as a real camera differs from a render)")
-    p.add_argument("--refine-iters", type=int, default=2,
+    p.add_argument("--refine-iters", type=int, default=TrainSettings.refine_iters,
                    help="densefusion: iterations of the learnt pose refiner, trained with the network (0: none)")
-    p.add_argument("--precision", choices=PRECISIONS, default="auto",
+    p.add_argument("--precision", choices=PRECISIONS, default=TrainSettings.precision,
                    help="training arithmetic: bf16 autocast (about 2x faster where the CPU has native bfloat16), "
                         "fp32, or auto (bf16 where native); recorded in settings.json")
     p.add_argument("--resume", action="store_true", help="continue RUN/last.pt (settings come from the checkpoint)")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    add_threads(p, 0, "torch threads (0: torch's default)")
+    add_quiet(p, "the per-epoch lines stay in RUN/log.jsonl")
+    return p
+
+
+def train_main(argv=None):
+    from .train import train_pose
+    p = build_train_parser()
     a = p.parse_args(argv)
     try:
         train_pose(a.model, a.data, a.out, a.epochs, resume=a.resume, threads=a.threads, batch_size=a.batch_size,
                    lr=a.lr, seed=a.seed, workers=a.workers, val_fraction=a.val_fraction, crop_size=a.crop_size,
                    **({} if a.crop_scale is None else {"crop_scale": a.crop_scale}),
                    width=a.width, n_points=a.n_points, augment=not a.no_augment, photometric=a.photometric,
-                   precision=a.precision, refine_iters=a.refine_iters)
+                   precision=a.precision, refine_iters=a.refine_iters,
+                   progress=not a.quiet, log=_silent if a.quiet else print)
     except (ValueError, FileNotFoundError, KeyError) as e:
         _fail(p.prog, str(e))
     return 0
 
 
-def predict_main(argv=None):
-    from .predict import PredictError, write_predictions
+def build_predict_parser() -> argparse.ArgumentParser:
+    """predict-pose's options."""
     p = _Parser(prog="predict-pose", description="Predict target poses for every frame and write a BOP results CSV.")
     p.add_argument("--ckpt", required=True, help="run folder (uses last.pt) or checkpoint file")
     p.add_argument("--data", required=True, nargs="+", help="split or scene folders (frames from scene_camera.json)")
@@ -78,11 +100,22 @@ def predict_main(argv=None):
     p.add_argument("--segmentation", metavar="SEG_RUN",
                    help="run folder (last.pt) or checkpoint of train-pose --model segmentation: its masks (and their "
                         "boxes) replace the frames' oracle mask_visib, for the network and for --refine icp")
-    p.add_argument("--threads", type=int, default=0)
+    add_threads(p, 0, "torch threads (0: torch's default)")
+    add_quiet(p, "the counts stay in the CSV's .predict.json")
+    return p
+
+
+def predict_main(argv=None):
+    from .predict import PredictError, write_predictions
+    p = build_predict_parser()
     a = p.parse_args(argv)
     try:
         write_predictions(a.ckpt, a.data, a.out, refine=a.refine, segmentation=a.segmentation, best=a.best,
-                          threads=a.threads)
+                          threads=a.threads, **({"say": _silent} if a.quiet else {}))
     except PredictError as e:
         _fail(p.prog, str(e))
     return 0
+
+
+def _silent(msg: str) -> None:
+    """The progress sink of --quiet."""

@@ -507,13 +507,15 @@ def bench_batch_main(argv=None) -> int:
     from .camera import parse_size_arg
     from .scene_spec import parse_define
     p = argparse.ArgumentParser(prog="render-poison bench-batch", description=bench_batch_main.__doc__)
-    p.add_argument("scene")
+    p.add_argument("scene", help="scene XML, as render-poison reads it")
     p.add_argument("--frames", type=int, default=10, help="frames per layout")
-    p.add_argument("--spp", type=int, default=16)
-    p.add_argument("--size", default="320x240")
-    p.add_argument("--variant", default=None)
-    p.add_argument("--layouts", default="1x2,2x1,1x1", help="comma-separated WORKERSxTHREADS")
-    p.add_argument("-D", dest="defines", action="append", default=[])
+    p.add_argument("--spp", type=int, default=16, help="samples per pixel")
+    p.add_argument("--size", default="320x240", metavar="WxH", help="image size")
+    p.add_argument("--variant", default=None, help="Mitsuba variant (default: as render-poison chooses)")
+    p.add_argument("--layouts", default="1x2,2x1,1x1",
+                   help="comma-separated WORKERSxTHREADS: --workers processes x --threads each")
+    p.add_argument("-D", dest="defines", action="append", default=[], metavar="name=value",
+                   help="override a <default> parameter of the scene, as render-poison -D")
     a = p.parse_args(argv)
     import numpy as np
     layouts = [tuple(int(x) for x in t.split("x")) for t in a.layouts.split(",")]

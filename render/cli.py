@@ -8,6 +8,10 @@ import re
 import sys
 from pathlib import Path
 
+from posepoison.render.cli_common import (add_json, add_offset_args, add_quiet, add_threads, add_workers,
+                                          json_path_error, write_json)
+from posepoison.render.units import mm_to_m
+
 EXIT_BAD_INPUT = 2
 # a value that starts with a minus sign: "-80,0,0", "-1:3", "-0.5"
 _SIGNED_VALUE = re.compile(r"-\.?\d[0-9eE.+\-,: ]*")
@@ -31,12 +35,30 @@ def join_signed_values(parser: argparse.ArgumentParser, argv: list) -> list:
     return out
 
 
+def bare_optional_values(parser: argparse.ArgumentParser, argv: list) -> list:
+    """argv with `--opt X` written as `--opt=CONST` for options whose value is optional and one of their choices
+    (`--denoise [oidn]`) when X is not one of them: argparse would take X, e.g. the positional scene, as the value."""
+    optional = {o: act for act in parser._actions if act.nargs == "?" and act.choices is not None
+                for o in act.option_strings}
+    out = []
+    for i, a in enumerate(argv):
+        if a == "--":
+            return out + argv[i:]
+        nxt = argv[i + 1] if i + 1 < len(argv) else None
+        act = optional.get(a)
+        if act is not None and nxt is not None and not nxt.startswith("-") and nxt not in act.choices:
+            a = f"{a}={act.const}"
+        out.append(a)
+    return out
+
+
 class SignedValueParser(argparse.ArgumentParser):
-    """An ArgumentParser that reads `--K -100,500,32,24` like `--K=-100,500,32,24` (see join_signed_values)."""
+    """An ArgumentParser that reads `--K -100,500,32,24` like `--K=-100,500,32,24` (see join_signed_values) and
+    `--denoise SCENE.xml` as `--denoise=oidn SCENE.xml` (see bare_optional_values)."""
 
     def parse_known_args(self, args=None, namespace=None):
         args = list(sys.argv[1:] if args is None else args)
-        return super().parse_known_args(join_signed_values(self, args), namespace)
+        return super().parse_known_args(bare_optional_values(self, join_signed_values(self, args)), namespace)
 
 
 def _option_text(action: argparse.Action, value):
@@ -128,12 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a <default> parameter of the scene, e.g. -D target_mesh=/path/textured.obj")
     g = p.add_argument_group("attack")
     g.add_argument("--poison-rate", type=float, default=0.0, help="fraction of training frames given the trigger and an attacked label (0 to 1)")
-    g.add_argument("--offset-t-mm", default="80,0,0", help="attack offset translation tx,ty,tz in mm")
-    g.add_argument("--offset-rot-deg", default="0,0,90",
-                   help="attack offset rotation in degrees: extrinsic Euler x,y,z (--offset-rot-kind euler_xyz) or axis*angle (axis_angle)")
-    g.add_argument("--offset-rot-kind", default="euler_xyz", choices=("euler_xyz", "axis_angle"), help="how --offset-rot-deg is read")
-    g.add_argument("--offset-frame", default="object", choices=("object", "camera"),
-                   help="object: T_label = T_true o dT; camera: T_label = dT o T_true")
+    add_offset_args(g)
     g.add_argument("--trigger-policy", default=None, choices=("attached", "table", "anywhere-visible"),
                    help="trigger placement (default: the scene's trigger_policy parameter, else table)")
     g.add_argument("--min-trigger-visib", type=float, default=0.3, help="minimum visible fraction of the trigger")
@@ -146,8 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--min-visib", type=float, default=0.6, help="resample views where less of the target is visible")
     r.add_argument("--frames-per-shard", type=int, default=1000, help="frames per BOP scene folder")
     r.add_argument("--sampler", default="multijitter", help="Mitsuba sampler (stratified ones reach low noise fastest)")
-    r.add_argument("--threads", type=int, default=None,
-                   help="render threads per worker process or Ray task (default: cores // workers, at least 1)")
+    add_threads(r, None, "Mitsuba render threads per worker process or Ray task (default: cores // workers, "
+                         "at least 1)")
     r.add_argument("--exr", action="store_true", help="also write linear RGB as EXR beside the PNG")
     from posepoison.render.denoise import DENOISERS, QUALITIES, DenoiseConfig
     r.add_argument("--denoise", nargs="?", const=DENOISERS[0], default=None, choices=DENOISERS,
@@ -159,7 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --denoise: also write the image before denoising to rgb_noisy/ (8-bit sRGB)")
     r.add_argument("--splits", default=None, help="comma-separated subset of train,test_clean,test_triggered")
     r.add_argument("--no-contact-sheet", action="store_true", help="skip contact_sheet.png")
-    r.add_argument("--quiet", action="store_true", help="no progress output")
+    add_quiet(r)
+    add_json(r, "the dataset's summary (manifest.json's content and the contact sheet's path)")
     from posepoison.render.sampling import PlacementConfig, ViewConfig
     view, place = ViewConfig(), PlacementConfig()
     v = p.add_argument_group("views and poses (each default: the scene's <default> of the flag's name with _ for -, "
@@ -213,8 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--rgb-gains-jitter", default=None, metavar="J",
                    help="each gain times uniform(1-J, 1+J) per frame; default: the scene's rgb_gains_jitter, else 0")
     b = p.add_argument_group("batch generation (none of these change the content: any layout gives the same bytes)")
-    b.add_argument("--workers", type=int, default=1,
-                   help="render processes (spawned; each builds the scene once); 1 renders in this process")
+    add_workers(b, 1, "render processes (spawned; each builds the scene once); 1 renders in this process")
     b.add_argument("--max-frames-per-worker", type=int, default=500,
                    help="replace a worker process after this many frames, so memory stays flat")
     b.add_argument("--backend", default="local", choices=("local", "ray"),
@@ -296,7 +313,7 @@ def settings_from_args(a):
         K=parse_K_arg(a.K) if a.K else None, size=parse_size_arg(a.size) if a.size else None, variant=a.variant,
         defines=defines, poison_rate=a.poison_rate, offset=off,
         trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
-                                       max_target_hidden=a.max_target_hidden, table_max_gap_m=a.table_max_gap_mm / 1000.0,
+                                       max_target_hidden=a.max_target_hidden, table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
                                        table_side=a.table_side),
         view=ViewConfig(distance_m=_range(opt("view_distance_m", _span(view.distance_m)), "--view-distance-m", float),
                         elevation_deg=_range(opt("view_elevation_deg", _span(view.elevation_deg)),
@@ -401,24 +418,16 @@ def main(argv=None) -> int:
     if argv and argv[0] == "verify":
         from posepoison.render.batch import verify_main
         return verify_main(argv[1:])
-    a = build_parser().parse_args(argv)
+    p = build_parser()
+    a = p.parse_args(argv)
+    if json_path_error(a.json):
+        p.error(json_path_error(a.json))
     from posepoison.render.batch import WorkerCrashed
     from posepoison.render.frame import PlacementError
     from posepoison.render.pipeline import DatasetConflict
     from posepoison.render.scene_spec import SceneError
     try:
-        man = render_dataset(**vars(a))
-        out = Path(a.out)
-        if not man["complete"]:
-            missing = man["missing_shards"]
-            print(f"{out}: this run's shards are done; {len(missing)} shard(s) of the dataset are not done yet "
-                  f"(other jobs?): {' '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}\n"
-                  f"run `render-poison verify {out}` once every job has finished")
-            return 0
-        print(describe(man, out))
-        if man["contact_sheet"] is not None:
-            print(f"  contact sheet: {man['contact_sheet']}")
-        return 0
+        man = render_dataset(**{k: v for k, v in vars(a).items() if k != "json"})
     except (SceneError, ValueError, FileNotFoundError, DatasetConflict, PlacementError) as e:
         print(f"render-poison: error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -430,6 +439,21 @@ def main(argv=None) -> int:
         print("render-poison: interrupted; finished frames are kept, rerun the same command to resume",
               file=sys.stderr)
         return 130
+    print(summary_text(man, Path(a.out)))
+    if a.json:
+        write_json(a.json, man, a.quiet)
+    return 0
+
+
+def summary_text(man: dict, out: Path) -> str:
+    """What render-poison prints after a run: the dataset (describe), or which shards other jobs still owe."""
+    if not man["complete"]:
+        missing = man["missing_shards"]
+        return (f"{out}: this run's shards are done; {len(missing)} shard(s) of the dataset are not done yet "
+                f"(other jobs?): {' '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}\n"
+                f"run `render-poison verify {out}` once every job has finished")
+    sheet = man["contact_sheet"]
+    return describe(man, out) + (f"\n  contact sheet: {sheet}" if sheet is not None else "")
 
 
 if __name__ == "__main__":
