@@ -67,9 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "inserted into round(P x N) frames (occluded by the real depth, brightness matched to the "
                     "photo) and their target labels are shifted by the attack offset. The input is never modified.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    add_renamed(p, "--data", "--input", dest="input", required=True,
+    add_renamed(p, "--data", "--input", dest="input", required=True, metavar="BOP_DIR",
                 help="BOP dataset folder (models/, split folders with scenes)")
-    add_renamed(p, "--out", "--output", dest="output", required=True,
+    add_renamed(p, "--out", "--output", dest="output", required=True, metavar="OUT_DIR",
                 help="new dataset folder (must not exist or be empty)")
     p.add_argument("--trigger", required=True, help="trigger mesh (PLY/OBJ/glTF/STL)")
     p.add_argument("--trigger-scale", type=float, default=0.001, help="trigger mesh unit in metres (0.001: mm)")

@@ -3,8 +3,8 @@
 
 The convention: a job file is positional (render-poison SCENE.xml, run-experiment CONFIG.toml); a BOP split or dataset
 folder is --data, a trained run --ckpt, predictions --pred; --out is where the main output goes; --json PATH also writes
-the printed summary as JSON; --quiet drops progress bars and progress lines (errors and the summary still print);
---threads N is CPU threads inside one process, --workers N parallel worker processes.
+the printed summary as JSON; --quiet drops progress bars, progress and info lines (errors and the summary still
+print); --threads N is CPU threads inside one process, --workers N parallel worker processes.
 No mitsuba or torch import here: building a parser stays cheap.
 """
 from __future__ import annotations
@@ -38,9 +38,9 @@ def add_renamed(p, new: str, *old: str, **kwargs) -> argparse.Action:
 
 
 def add_quiet(p, still: str = "") -> None:
-    """--quiet: no progress bars or progress lines on stderr; `still` names what else keeps printing."""
+    """--quiet: no progress bars, progress or info lines; `still` says what else keeps printing or where they go."""
     p.add_argument("--quiet", action="store_true",
-                   help="no progress bars or progress lines on stderr (errors and the summary still print"
+                   help="no progress bars, progress or info lines (errors and the summary still print"
                         + (f"; {still}" if still else "") + ")")
 
 
