@@ -189,7 +189,7 @@ def validate(s: PoisonSettings) -> dict:
 
     root = Path(s.input)
     if not root.is_dir():
-        raise PoisonError(f"input dataset {root} is not a folder; pass --input with a BOP dataset folder")
+        raise PoisonError(f"input dataset {root} is not a folder; pass --data with a BOP dataset folder")
     src_man = source_manifest(root)
     if src_man.get("format") == RENDER_FORMAT and src_man.get("complete") is not True:
         raise PoisonError(f"input {root} is a render-poison dataset that is not finished (manifest.json: complete "
@@ -198,9 +198,9 @@ def validate(s: PoisonSettings) -> dict:
     out = Path(s.output)
     ri, ro = root.resolve(), out.resolve()
     if ro == ri or ri in ro.parents or ro in ri.parents:
-        raise PoisonError(f"--output {out} overlaps the input {root}; choose a folder outside it")
+        raise PoisonError(f"--out {out} overlaps the input {root}; choose a folder outside it")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise PoisonError(f"output {out} exists and is not empty; choose another --output or remove it")
+        raise PoisonError(f"output {out} exists and is not empty; choose another --out or remove it")
     models = root / "models"
     try:
         info = bop.read_models_info(models)
@@ -212,7 +212,7 @@ def validate(s: PoisonSettings) -> dict:
     if split is None:
         if len(splits) != 1:
             raise PoisonError(f"{root} holds the splits {splits or 'none'}; choose one with --split" if splits else
-                              f"{root} holds no split folder with scene_gt.json; check --input")
+                              f"{root} holds no split folder with scene_gt.json; check --data")
         split = splits[0]
     split_dir = root / split
     scenes = bop.find_scene_dirs(split_dir) if split_dir.is_dir() else []
@@ -683,7 +683,7 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
         remove_stale_temps(out, notice)
         tmp, lock_fd = make_tmp_dir(out)
     except OSError as e:
-        raise PoisonError(f"cannot create a folder in {out.parent} ({e.strerror}); choose an --output in a folder "
+        raise PoisonError(f"cannot create a folder in {out.parent} ({e.strerror}); choose an --out in a folder "
                           f"you can write to") from None
     try:
         # everything byte for byte first; files that change are then replaced atomically
@@ -764,7 +764,7 @@ def _publish(tmp: Path, out: Path) -> None:
     except OSError as e:
         if e.errno in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR):
             raise PoisonError(f"output {out} was filled by another process during this run; "
-                              f"choose another --output or remove it") from None
+                              f"choose another --out or remove it") from None
         raise
 
 

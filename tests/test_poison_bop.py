@@ -52,7 +52,7 @@ LM_FRONT, LM_BEHIND = "90,0,58", "-75,0,58"
 
 
 def _run(inp, out, *extra, rate="0.5", trigger=MOUSE):
-    return poison_bop_main(["--input", str(inp), "--output", str(out), "--trigger", str(trigger), "--poison-rate",
+    return poison_bop_main(["--data", str(inp), "--out", str(out), "--trigger", str(trigger), "--poison-rate",
                             rate, "--spp", "4", "--threads", "1", "--quiet", *extra])
 
 
@@ -339,7 +339,7 @@ def syn_mini(tmp_path_factory):
 
 def _subprocess_run(inp: Path, out: Path, fault: str):
     env = {**os.environ, FAULT_ENV: fault}
-    cmd = [sys.executable, "-m", "posepoison.attack.cli", "--input", str(inp), "--output", str(out), "--trigger",
+    cmd = [sys.executable, "-m", "posepoison.attack.cli", "--data", str(inp), "--out", str(out), "--trigger",
            str(MOUSE), "--poison-rate", "1.0", f"--attach-t-mm={SYN_FRONT}", "--spp", "2", "--threads", "1", "--quiet"]
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
 
@@ -419,8 +419,8 @@ BREAK = {
     "unfinished_render": (lambda d: bop.write_json_atomic(d / "manifest.json", {"format": "posepoison-bop/1",
                                                                                  "complete": False}),
                           [], "is a render-poison dataset that is not finished (manifest.json: complete False)"),
-    "output_under_a_file": (lambda d: (d.parent / "afile").write_text("x"), ["--output", "{tmp}/afile/out"],
-                            "cannot create a folder in {tmp}/afile (File exists); choose an --output in a folder"),
+    "output_under_a_file": (lambda d: (d.parent / "afile").write_text("x"), ["--out", "{tmp}/afile/out"],
+                            "cannot create a folder in {tmp}/afile (File exists); choose an --out in a folder"),
 }
 
 
@@ -432,7 +432,7 @@ def test_bad_input_exit_2_and_nothing_written(tmp_path, capsys, syn_mini, case):
     breaker(d)
     before = _hashes(d)
     out = tmp_path / "out"
-    args = ["--input", str(d), "--output", str(out), "--trigger", str(MOUSE), "--poison-rate", "1.0",
+    args = ["--data", str(d), "--out", str(out), "--trigger", str(MOUSE), "--poison-rate", "1.0",
             "--spp", "4", "--threads", "1", "--quiet", *(x.format(tmp=tmp_path) for x in extra)]  # later ones win
     assert poison_bop_main(args) == 2
     err = capsys.readouterr().err

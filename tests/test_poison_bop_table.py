@@ -166,7 +166,7 @@ def lm_table(tmp_path_factory):
         raw = json.loads((LM / LM_SCENE / name).read_text())
         bop.write_json_atomic(sd / name, {str(im): raw[str(im)] for im in LM_IMS})
     out = base / "out"
-    assert poison_bop_main(["--input", str(d), "--output", str(out), "--trigger", str(PAPER_MOUSE), "--trigger-scale",
+    assert poison_bop_main(["--data", str(d), "--out", str(out), "--trigger", str(PAPER_MOUSE), "--trigger-scale",
                             "1", "--poison-rate", "1", "--placement", "table", "--spp", "4", "--threads", "1",
                             "--quiet"]) == 0
     return d, out
@@ -260,7 +260,7 @@ def test_bad_table_input_exit_2_and_nothing_written(tmp_path, capsys, syn_one, c
     if breaker:
         breaker(d)
     out = tmp_path / "out"
-    assert poison_bop_main(["--input", str(d), "--output", str(out), "--trigger", str(MOUSE), "--poison-rate", "1",
+    assert poison_bop_main(["--data", str(d), "--out", str(out), "--trigger", str(MOUSE), "--poison-rate", "1",
                             "--placement", "table", "--spp", "1", "--threads", "1", "--quiet", *extra]) == 2
     err = capsys.readouterr().err
     assert err.startswith("poison-bop: error: ") and msg in err and "Traceback" not in err, err
