@@ -37,11 +37,11 @@ def add_renamed(p, new: str, *old: str, **kwargs) -> argparse.Action:
     return p.add_argument(new, *old, action=DeprecatedSpellings, deprecated=old, **kwargs)
 
 
-def add_quiet(p, still: str = "") -> None:
-    """--quiet: no progress bars, progress or info lines; `still` says what else keeps printing or where they go."""
+def add_quiet(p, note: str = "") -> None:
+    """--quiet: no progress bars, progress or info lines; `note` says what else still prints or where they go."""
     p.add_argument("--quiet", action="store_true",
                    help="no progress bars, progress or info lines (errors and the summary still print"
-                        + (f"; {still}" if still else "") + ")")
+                        + (f"; {note}" if note else "") + ")")
 
 
 def add_threads(p, default, means: str) -> None:
