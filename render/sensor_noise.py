@@ -17,6 +17,8 @@ from dataclasses import dataclass, asdict
 import cv2
 import numpy as np
 
+from .colour import srgb_decode, srgb_encode, srgb_to_linear, srgb_u8
+
 
 @dataclass(frozen=True)
 class DepthNoiseConfig:
@@ -60,20 +62,9 @@ class RgbDegradeConfig:
         return d
 
 
-def srgb_decode(img: np.ndarray) -> np.ndarray:
-    """sRGB values in [0, 1] to linear."""
-    return np.where(img <= 0.04045, img / 12.92, ((img + 0.055) / 1.055) ** 2.4)
-
-
-def srgb_encode(lin: np.ndarray) -> np.ndarray:
-    """Linear values in [0, 1] to sRGB."""
-    return np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
-
-
 def white_balance_u8(rgb_u8: np.ndarray, gains_rgb) -> np.ndarray:
     """8-bit sRGB image (H, W, 3) with its linear channels multiplied by gains (R, G, B), clipped to [0, 1]."""
-    lin = srgb_decode(rgb_u8.astype(np.float64) / 255.0) * np.asarray(gains_rgb, dtype=np.float64)
-    return np.clip(np.rint(srgb_encode(np.clip(lin, 0, 1)) * 255), 0, 255).astype(np.uint8)
+    return srgb_u8(srgb_to_linear(rgb_u8) * np.asarray(gains_rgb, dtype=np.float64))
 
 
 def axial_sigma_mm(z_mm: np.ndarray, cfg: DepthNoiseConfig) -> np.ndarray:

@@ -10,13 +10,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .colour import srgb_decode
+
 KINDS = ("noise", "wood", "tiles", "fabric", "flat")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr", ".hdr", ".tif", ".tiff")
-
-
-def _srgb_to_linear(c):
-    c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 def value_noise(rng, size: int, octaves: int = 5, base_cells: int = 4) -> np.ndarray:
@@ -36,7 +33,7 @@ def value_noise(rng, size: int, octaves: int = 5, base_cells: int = 4) -> np.nda
 
 def _palette(rng, base_srgb, jitter=0.12):
     c = np.clip(np.asarray(base_srgb) + rng.uniform(-jitter, jitter, 3), 0.02, 0.98)
-    return _srgb_to_linear(c)
+    return srgb_decode(c)
 
 
 def tex_noise(rng, size):
@@ -127,6 +124,6 @@ def load_texture(path, size: int = 256) -> np.ndarray:
     if img.ndim == 2:
         img = np.repeat(img[..., None], 3, axis=2)
     img = img[..., :3][..., ::-1]
-    lin = _srgb_to_linear(img / 255.0) if img.dtype == np.uint8 else (
-        _srgb_to_linear(img / 65535.0) if img.dtype == np.uint16 else img.astype(np.float64))
+    lin = srgb_decode(img / 255.0) if img.dtype == np.uint8 else (
+        srgb_decode(img / 65535.0) if img.dtype == np.uint16 else img.astype(np.float64))
     return np.clip(cv2.resize(lin.astype(np.float32), (size, size), interpolation=cv2.INTER_AREA), 0, None)
