@@ -23,6 +23,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from posepoison.render.units import m_to_mm, mm_to_m
+
 from .layers import BasicBlock, PyramidPooling, conv_bn_relu, normalize_rgb
 from .quaternion import quat_mul, quat_normalize, quat_to_R
 
@@ -92,7 +94,7 @@ class DenseFusion(nn.Module):
         Returns q (B,P,4) unit (w,x,y,z), t_m (B,P,3) translation in metres (point + offset), conf (B,P) in (0,1);
         with_features: also the (B,E,P) colour features of the points (the refiner's input)."""
         B, P, _ = points_mm.shape
-        pts = points_mm.to(torch.float32) * 1e-3
+        pts = mm_to_m(points_mm.to(torch.float32))
         emb = self.cnn(rgb).flatten(2)                                          # (B,E,S*S)
         ce = torch.gather(emb, 2, choose[:, None, :].expand(-1, emb.shape[1], -1))  # (B,E,P)
         centre = pts.mean(1, keepdim=True)
@@ -115,7 +117,7 @@ class DenseFusion(nn.Module):
         """Apply the refiner `refine_iters` times to poses (B,4) quaternion, (B,3) centre translation in metres.
 
         Returns the list of refined (q, t_m) after each iteration (the last is the estimate)."""
-        pts = points_mm.to(torch.float32) * 1e-3
+        pts = mm_to_m(points_mm.to(torch.float32))
         out = []
         for _ in range(self.refine_iters):
             q, t_m = self.refiner(pts, ce.detach(), q.detach(), t_m.detach())
@@ -157,11 +159,11 @@ def per_point_add_m(q, t_m, model_points_mm, R_gt, t_gt_mm, symmetric, centre_mm
     """(B,P) ADD (ADD-S where `symmetric` (B,) is True) in metres of each point's pose hypothesis.
 
     t_m are translations of the model point `centre_mm` (B,3) (None: of the model origin)."""
-    mp = model_points_mm.to(torch.float32) * 1e-3                                 # (B,M,3)
+    mp = mm_to_m(model_points_mm.to(torch.float32))                               # (B,M,3)
     R = quat_to_R(q)                                                              # (B,P,3,3)
-    mc = mp if centre_mm is None else mp - centre_mm.to(torch.float32)[:, None] * 1e-3
+    mc = mp if centre_mm is None else mp - mm_to_m(centre_mm.to(torch.float32)[:, None])
     pred = torch.matmul(mc[:, None], R.transpose(-1, -2)) + t_m[:, :, None, :]    # (B,P,M,3)
-    target = mp @ R_gt.to(torch.float32).transpose(1, 2) + t_gt_mm.to(torch.float32)[:, None] * 1e-3  # (B,M,3)
+    target = mp @ R_gt.to(torch.float32).transpose(1, 2) + mm_to_m(t_gt_mm.to(torch.float32)[:, None])  # (B,M,3)
     dis = (pred - target[:, None]).norm(dim=-1).mean(-1)
     if bool(symmetric.any()):
         n = min(N_SYM_POINTS, mp.shape[1])
@@ -204,7 +206,7 @@ def origin_pose(q, t_m, centre_mm):
     """(R (B,3,3), t_mm (B,3) of the model origin) from q (B,4) and t_m (B,3) of the model point centre_mm (B,3) or (3,)."""
     R = quat_to_R(q)
     c = torch.as_tensor(centre_mm, dtype=R.dtype).expand(q.shape[0], 3)
-    return R, t_m * 1e3 - (R @ c[:, :, None])[:, :, 0]
+    return R, m_to_mm(t_m) - (R @ c[:, :, None])[:, :, 0]
 
 
 def best_pose(q, t_m, conf, centre_mm):

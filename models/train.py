@@ -21,6 +21,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from posepoison.render import bop
+from posepoison.render.units import m_to_mm
 
 from . import MODELS, data, infer
 from .densefusion import DenseFusion, densefusion_loss, most_confident, refine_loss
@@ -150,11 +151,11 @@ def batch_loss(kind: str, model, batch: dict, precision: str = "fp32"):
     if kind == "pvnet":
         return pvnet_loss(seg.float(), vec.float(), batch)
     loss, add_m = densefusion_loss(q.float(), t.float(), c.float(), batch)
-    logs = {"add_mm": float(add_m) * 1e3}
+    logs = {"add_mm": float(m_to_mm(float(add_m)))}
     if refined is not None:
         loss_r, add_r = refine_loss(refined, batch)
         loss = loss + loss_r
-        logs["refined_add_mm"] = float(add_r) * 1e3
+        logs["refined_add_mm"] = float(m_to_mm(float(add_r)))
     return loss, logs
 
 

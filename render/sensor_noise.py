@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from .colour import srgb_decode, srgb_encode, srgb_to_linear, srgb_u8
+from .units import m_to_mm, mm_to_m
 
 
 @dataclass(frozen=True)
@@ -69,7 +70,7 @@ def white_balance_u8(rgb_u8: np.ndarray, gains_rgb) -> np.ndarray:
 
 def axial_sigma_mm(z_mm: np.ndarray, cfg: DepthNoiseConfig) -> np.ndarray:
     """Standard deviation of the axial noise at depth z (mm), Nguyen et al.'s quadratic model."""
-    z_m = np.asarray(z_mm, dtype=np.float64) / 1000.0
+    z_m = mm_to_m(z_mm)
     return cfg.sigma_a_mm + cfg.sigma_b_mm_per_m2 * (z_m - cfg.z0_m) ** 2
 
 
@@ -104,9 +105,9 @@ def noisy_depth(rng, depth_mm: np.ndarray, K: np.ndarray, cfg: DepthNoiseConfig)
     ang = view_angle_deg(np.where(valid, d, np.nan_to_num(d)), K)
     if cfg.angle_noise:
         th = np.radians(np.clip(ang, 0, 89.0))
-        sigma = sigma + 1000.0 * 0.0001 / 2 * th ** 2 / (np.pi / 2 - th) ** 2  # Nguyen's angular term (m -> mm)
+        sigma = sigma + m_to_mm(0.0001) / 2 * th ** 2 / (np.pi / 2 - th) ** 2  # Nguyen's angular term (m -> mm)
     out = d + rng.normal(size=d.shape) * sigma
-    step = (d / 1000.0) ** 2 * cfg.quant_per_m * 1000.0  # mm
+    step = m_to_mm(mm_to_m(d) ** 2 * cfg.quant_per_m)  # mm
     out = np.where(step > 0, np.round(out / np.maximum(step, 1e-9)) * step, out)
     missing = ~valid | (ang > cfg.max_angle_deg)
     jump = np.zeros_like(valid)
