@@ -60,7 +60,8 @@ def probe_libllvm(path: str, timeout_s: float = 120.0) -> bool:
 
 
 def select_variant(requested: str | None = None) -> tuple[str, str | None]:
-    """Set DRJIT_LIBLLVM_PATH and return (variant, libllvm path or None). Call before importing drjit/mitsuba.
+    """Set DRJIT_LIBLLVM_PATH and return (variant, real path of the libLLVM drjit loads, or None). Call before
+    importing drjit/mitsuba: imported earlier, drjit keeps the libLLVM it found itself (and that one is returned).
 
     `requested` None means: llvm_ad_rgb when a working libLLVM exists, else scalar_rgb with a one-line warning.
     Raises ValueError for an unknown variant or an llvm variant without a working libLLVM.
@@ -81,21 +82,34 @@ def select_variant(requested: str | None = None) -> tuple[str, str | None]:
     return (requested or FAST_VARIANT), lib
 
 
+def loaded_libllvm() -> str | None:
+    """Real path of the libLLVM mapped into this process (Linux /proc/self/maps); None if none is or no such file."""
+    try:
+        with open("/proc/self/maps") as f:
+            paths = {fields[5].strip() for fields in (line.split(maxsplit=5) for line in f) if len(fields) == 6}
+    except OSError:
+        return None
+    libs = sorted(p for p in paths if p.startswith("/") and llvm_major(p) is not None)
+    return libs[0] if libs else None
+
+
 def _working_libllvm() -> str | None:
-    if "drjit" in sys.modules:  # too late to choose: use whatever the running drjit has
+    """Real path of the libLLVM drjit runs (or will load) with; None when the LLVM backend cannot run."""
+    if "drjit" in sys.modules:  # too late to choose: record what the running drjit loaded
         dr = sys.modules["drjit"]
         if not dr.has_backend(dr.JitBackend.LLVM):
             return None
-        return os.environ.get("DRJIT_LIBLLVM_PATH") or "(chosen by drjit)"
+        chosen = os.environ.get("DRJIT_LIBLLVM_PATH")
+        return loaded_libllvm() or (os.path.realpath(chosen) if chosen else "(chosen by drjit)")
     verified = os.environ.get(_VERIFIED_ENV)
     if verified and os.path.exists(verified):
         os.environ["DRJIT_LIBLLVM_PATH"] = verified
-        return verified
+        return os.path.realpath(verified)
     user = os.environ.get("DRJIT_LIBLLVM_PATH")
     cands = ([user] if user and os.path.exists(user) else []) + candidate_libllvms()
     for path in cands:
         if probe_libllvm(path):
             os.environ["DRJIT_LIBLLVM_PATH"] = path
             os.environ[_VERIFIED_ENV] = path
-            return path
+            return os.path.realpath(path)  # the file drjit maps (and /proc/self/maps shows) when it loads `path`
     return None
