@@ -28,7 +28,7 @@ from . import bop
 from .camera import Intrinsics
 from .denoise import DenoiseConfig
 from .randomize import DISTRACTOR_RADIUS_M, RandomizationConfig
-from .sampling import LightConfig, PlacementConfig, ViewConfig
+from .sampling import LightConfig, PlacementConfig, ViewConfig, effective_spp
 from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 from .scene_spec import SceneError, load_scene_spec
 from .versions import package_versions
@@ -358,6 +358,7 @@ class Job:
                 "settings_sha256": hashlib.sha256(json.dumps(fp, sort_keys=True, default=str).encode()).hexdigest(),
                 "scene_sha256": self.input_hashes()[str(self.spec.path)], "inputs": self.input_hashes(),
                 "seed": self.s.seed,
+                "spp_requested": self.s.spp, "spp_effective": effective_spp(self.s.sampler, self.s.spp),
                 "intrinsics": self.intr.to_dict(), "variant": self.variant, "libllvm": self.libllvm,
                 "objects": {r: {"obj_id": o.obj_id, "mesh": str(o.mesh_path), "unit_scale_m": o.unit_scale,
                                 "standin": r in uses_standins(self.spec)} for r, o in self.spec.objects.items()},

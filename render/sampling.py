@@ -6,6 +6,7 @@ unpoisoned frame is the same whatever the poison rate.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, asdict
 
 import numpy as np
@@ -14,6 +15,7 @@ from .pose import look_at_cv, make_T, rot_z
 
 SPLIT_CODES = {"train": 0, "test_clean": 1, "test_triggered": 2}
 STREAMS = {"scene": 0, "trigger": 1, "render": 2, "scenery": 3, "sensor": 4}
+SAMPLERS = ("multijitter", "stratified", "independent", "ldsampler", "orthogonal")  # Mitsuba 3's, by plugin name
 
 
 def frame_rng(seed: int, split: str, index: int, stream: str) -> np.random.Generator:
@@ -24,6 +26,35 @@ def frame_rng(seed: int, split: str, index: int, stream: str) -> np.random.Gener
 def render_seed(seed: int, split: str, index: int) -> int:
     """uint32 seed for Mitsuba's sampler for one frame."""
     return int(frame_rng(seed, split, index, "render").integers(0, 2**32 - 1))
+
+
+def effective_spp(sampler: str, spp_requested: int) -> int:
+    """Samples per pixel a Mitsuba 3 sampler really takes when asked for `spp_requested` (its set_sample_count).
+
+    Each rounds up to the smallest pattern it can stratify: multijitter an r x ceil(n / r) grid with r = floor(sqrt n),
+    stratified a square, ldsampler a square of a power of two (at least 4), orthogonal the square of a prime
+    (its default strength 2); independent takes n as asked."""
+    if sampler not in SAMPLERS:
+        raise ValueError(f"unknown sampler {sampler!r}; choose one of {', '.join(SAMPLERS)}")
+    n = int(spp_requested)
+    if n < 1:
+        raise ValueError(f"spp must be at least 1, got {spp_requested}")
+    if sampler == "multijitter":
+        r = math.isqrt(n)
+        return r * -(-n // r)
+    if sampler == "stratified":
+        return (math.isqrt(n - 1) + 1) ** 2
+    if sampler == "ldsampler":
+        r = 2
+        while r * r < n:
+            r *= 2
+        return r * r
+    if sampler == "orthogonal":
+        p = max(2, math.isqrt(n - 1) + 1)
+        while any(p % d == 0 for d in range(2, math.isqrt(p) + 1)):
+            p += 1
+        return p * p
+    return n
 
 
 @dataclass(frozen=True)
