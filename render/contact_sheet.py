@@ -43,6 +43,8 @@ def depth_vis(depth_mm: np.ndarray) -> np.ndarray:
 
 
 def label(img, text):
+    """Write a tile's title in its top-left corner, in place: white over a black stroke, legible on any background."""
+    # two draws of one title: the thick black one is the stroke under the thin white one, not a duplicate
     cv2.putText(img, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
     cv2.putText(img, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
 
