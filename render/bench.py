@@ -25,19 +25,11 @@ def rss_mb() -> float:
 
 
 def pose_frame(fr, s, i: int):
-    """Set the scene of FrameRenderer `fr` to train frame i's target pose, camera and lights (no visibility checks,
-    trigger hidden); returns (T_c2w, T_target) (4,4), metres."""
-    from posepoison.render.sampling import frame_rng, sample_camera, sample_lights
-    ms = fr.ms
-    rng = frame_rng(s.seed, "train", i, "scene")
-    T_target = fr._sample_target(rng)
-    T_c2w = sample_camera(rng, fr._target_center_w(T_target), s.view)
-    ms.set_camera(T_c2w)
-    ms.set_lights(*sample_lights(rng, s.lights))
-    ms.set_object_pose("target", T_target)
-    if fr.has_trigger:
-        ms.set_object_pose("trigger", None)
-    ms.update()
+    """Set the scene of FrameRenderer `fr` to train frame i's first-try target pose, camera and lights, as
+    FrameRenderer.render draws them (no visibility checks, trigger hidden); returns (T_c2w, T_target) (4,4), metres."""
+    from posepoison.render.sampling import frame_rng
+    T_c2w, T_target = fr.pose_scene(frame_rng(s.seed, "train", i, "scene"))
+    fr.ms.update()
     return T_c2w, T_target
 
 

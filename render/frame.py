@@ -183,6 +183,19 @@ class FrameRenderer:
         return depth_m, amodal, visib, bbox_obj, px_all
 
     # ---- one frame
+    def pose_scene(self, rng) -> tuple[np.ndarray, np.ndarray]:
+        """Draw a target pose, camera and lights from `rng` (a frame's "scene" stream) and set them, trigger hidden;
+        no visibility checks and no ms.update() yet. Returns (T_c2w, T_target) (4,4), metres."""
+        T_target = self._sample_target(rng)
+        T_c2w = sample_camera(rng, self._target_center_w(T_target), self.cfg.view)
+        light = sample_lights(rng, self.cfg.lights)
+        self.ms.set_camera(T_c2w)
+        self.ms.set_lights(*light)
+        self.ms.set_object_pose("target", T_target)
+        if self.has_trigger:
+            self.ms.set_object_pose("trigger", None)
+        return T_c2w, T_target
+
     def render(self, split: str, index: int, triggered: bool) -> bop.FrameRecord:
         """Frame `index` of `split`; returns its record (im_id to be set by the caller)."""
         cfg = self.cfg
@@ -196,14 +209,7 @@ class FrameRenderer:
             self._check_trigger_can_be_seen()
         failures = {}
         for attempt in range(cfg.place.max_tries):
-            T_target = self._sample_target(rng_s)
-            T_c2w = sample_camera(rng_s, self._target_center_w(T_target), cfg.view)
-            light = sample_lights(rng_s, cfg.lights)
-            self.ms.set_camera(T_c2w)
-            self.ms.set_lights(*light)
-            self.ms.set_object_pose("target", T_target)
-            if self.has_trigger:
-                self.ms.set_object_pose("trigger", None)
+            T_c2w, T_target = self.pose_scene(rng_s)
             scenery = self._apply_scenery(rng_r, T_target)
             if self.cfg.rand is not None and self.cfg.rand.physics:
                 T_target = self._settle(rng_r, T_target, scenery)
