@@ -1,6 +1,6 @@
 """The built-in distractor set: procedural household clutter for `--distractor-dir builtin`.
 
-Twenty-four closed meshes built from render/standins.py's building blocks, in millimetres with per-vertex sRGB
+Twenty-four closed meshes built from render/procedural_mesh.py's building blocks, in millimetres with per-vertex sRGB
 colours, each resting on z = 0 and centred in x, y, their largest extent between SIZE_RANGE_MM:
 
     box_*     bevelled boxes (dice to cereal box), a coloured label patch
@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from .bop import process_umask
-from .standins import _Shell, _ellipsoid, _merge, _ply_bytes, _rot, _smoothstep, _sweep, _tube, _vertex_normals
+from .procedural_mesh import (Shell, ellipsoid, merge, rot, rounded_ply_bytes, smoothstep, sweep, tube,
+                              vertex_normals)
 
 BUILTIN = "builtin"          # the --distractor-dir value that names this set
 VERSION = "clutter-v1"       # bump when a mesh changes: it names the cache folder
@@ -59,7 +60,7 @@ def _superellipse_at(t: np.ndarray, exponent: float) -> tuple[np.ndarray, np.nda
     return np.sign(c) * np.abs(c) ** e, np.sign(s) * np.abs(s) ** e
 
 
-def _revolve(half_x, half_y, z, exponent: float = 2.0, n_around: int = 48, cap_rings: int = 6) -> _Shell:
+def _revolve(half_x, half_y, z, exponent: float = 2.0, n_around: int = 48, cap_rings: int = 6) -> Shell:
     """Closed shell through rings of half sizes (K,), (K,) at heights z (K,), capped flat at the first and last z.
 
     Each cap gets `cap_rings` concentric rings, so it is made of small triangles rather than long slivers."""
@@ -70,7 +71,7 @@ def _revolve(half_x, half_y, z, exponent: float = 2.0, n_around: int = 48, cap_r
     cx, sy = _superellipse(n_around, exponent)
     rings = np.stack([np.outer(half_x, cx), np.outer(half_y, sy), np.repeat(np.asarray(z, float)[:, None],
                                                                              n_around, 1)], -1)
-    return _tube(rings, np.array([0, 0, z[0]], float), np.array([0, 0, z[-1]], float))
+    return tube(rings, np.array([0, 0, z[0]], float), np.array([0, 0, z[-1]], float))
 
 
 def _rounded_profile(height: float, bevel: float, steps: int = 4, rings_side: int = 6):
@@ -84,7 +85,7 @@ def _rounded_profile(height: float, bevel: float, steps: int = 4, rings_side: in
     return inset, z
 
 
-def _box(rng, size) -> _Shell:
+def _box(rng, size) -> Shell:
     dims = size * np.array([1.0, rng.uniform(0.35, 1.0), rng.uniform(0.3, 1.0)])
     dims = rng.permutation(dims)
     bevel = min(dims) * rng.uniform(0.06, 0.18)
@@ -92,17 +93,17 @@ def _box(rng, size) -> _Shell:
     return _revolve(dims[0] / 2 - inset, dims[1] / 2 - inset, z, exponent=10.0, n_around=64)
 
 
-def _can(rng, size) -> _Shell:
+def _can(rng, size) -> Shell:
     h = size
     r = h * rng.uniform(0.22, 0.42)
     rim = 0.035 * h
     inset, z = _rounded_profile(h, rim, rings_side=max(12, int(h / 6)))
-    bulge = 0.02 * r * _smoothstep(0.1 * h, 0.2 * h, z) * _smoothstep(0.9 * h, 0.8 * h, z)
+    bulge = 0.02 * r * smoothstep(0.1 * h, 0.2 * h, z) * smoothstep(0.9 * h, 0.8 * h, z)
     rr = r - inset - 0.03 * r * ((z > rim) & (z < 1.6 * rim) | (z > h - 1.6 * rim) & (z < h - rim)) + bulge
     return _revolve(rr, rr, z, n_around=48)
 
 
-def _cup(rng, size) -> _Shell:
+def _cup(rng, size) -> Shell:
     """Open cup: one closed shell up the outside, over the rim, down the inside to the inner floor; optional handle."""
     h = size * rng.uniform(0.7, 1.0)
     r_top = h * rng.uniform(0.35, 0.55)
@@ -135,13 +136,13 @@ def _cup(rng, size) -> _Shell:
     T /= np.linalg.norm(T, axis=1, keepdims=True)
     B = np.tile([0.0, 1.0, 0.0], (len(P), 1))
     Nn = np.cross(B, T)
-    grow = _smoothstep(wall_x - wall / 2, wall_x + 2 * wall, x)
+    grow = smoothstep(wall_x - wall / 2, wall_x + 2 * wall, x)
     thick = 0.42 * wall + (max(0.42 * wall, 0.06 * h) - 0.42 * wall) * grow
-    handle = _sweep(P, Nn, B, thick, thick * 1.6, 20)
-    return _merge([body, handle])
+    handle = sweep(P, Nn, B, thick, thick * 1.6, 20)
+    return merge([body, handle])
 
 
-def _bottle(rng, size) -> _Shell:
+def _bottle(rng, size) -> Shell:
     h = size
     r = h * rng.uniform(0.14, 0.22)
     r_neck = r * rng.uniform(0.3, 0.45)
@@ -159,14 +160,14 @@ def _bottle(rng, size) -> _Shell:
     return _revolve(rr, rr, zz, n_around=40)
 
 
-def _ball(rng, size) -> _Shell:
+def _ball(rng, size) -> Shell:
     semi = size / 2 * np.array([1.0, rng.uniform(0.6, 1.0), rng.uniform(0.6, 1.0)])
-    s = _ellipsoid([0, 0, 0], semi, None, 40, 20)
+    s = ellipsoid([0, 0, 0], semi, None, 40, 20)
     s.v[:, 2] -= s.v[:, 2].min()
     return s
 
 
-def _cone(rng, size) -> _Shell:
+def _cone(rng, size) -> Shell:
     h = size
     r = h * rng.uniform(0.25, 0.45)
     tip = 0.08 * r
@@ -177,7 +178,7 @@ def _cone(rng, size) -> _Shell:
     return _revolve(rr, rr, zz, n_around=48)
 
 
-def _torus(major: float, minor_x: float, minor_z: float, n_major: int = 56, n_minor: int = 20) -> _Shell:
+def _torus(major: float, minor_x: float, minor_z: float, n_major: int = 56, n_minor: int = 20) -> Shell:
     """Closed torus about z through the origin plane (a tube swept around a circle, periodic both ways)."""
     u = 2 * np.pi * np.arange(n_major) / n_major
     w = 2 * np.pi * np.arange(n_minor) / n_minor
@@ -190,10 +191,10 @@ def _torus(major: float, minor_x: float, minor_z: float, n_major: int = 56, n_mi
     c = ((i + 1) % n_major) * n_minor + (j + 1) % n_minor
     d = i * n_minor + (j + 1) % n_minor
     f = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
-    return _wind_outward(_Shell(v, f.astype(np.int64)))
+    return _wind_outward(Shell(v, f.astype(np.int64)))
 
 
-def _wind_outward(s: _Shell) -> _Shell:
+def _wind_outward(s: Shell) -> Shell:
     """Wind a closed shell outward (positive signed volume)."""
     a, b, c = s.v[s.f[:, 0]], s.v[s.f[:, 1]], s.v[s.f[:, 2]]
     if np.einsum("ij,ij->i", a, np.cross(b, c)).sum() < 0:
@@ -201,7 +202,7 @@ def _wind_outward(s: _Shell) -> _Shell:
     return s
 
 
-def _ring(rng, size) -> _Shell:
+def _ring(rng, size) -> Shell:
     minor = size / 2 * rng.uniform(0.12, 0.3)
     major = size / 2 - minor
     s = _torus(major, minor, minor * rng.uniform(0.8, 2.2))
@@ -209,9 +210,9 @@ def _ring(rng, size) -> _Shell:
     return s
 
 
-def _blob(rng, centre, semi, amp: float) -> _Shell:
+def _blob(rng, centre, semi, amp: float) -> Shell:
     """Ellipsoid whose surface is pushed in and out along its radius by smooth random waves (relative `amp`)."""
-    s = _ellipsoid([0, 0, 0], semi, _rot("z", rng.uniform(0, 360)), 40, 20)
+    s = ellipsoid([0, 0, 0], semi, rot("z", rng.uniform(0, 360)), 40, 20)
     d = s.v / np.asarray(semi, float)
     bump = np.zeros(len(d))
     for _ in range(5):
@@ -221,14 +222,14 @@ def _blob(rng, centre, semi, amp: float) -> _Shell:
     return s
 
 
-def _toy(rng, size) -> _Shell:
+def _toy(rng, size) -> Shell:
     body = size / 2 * np.array([rng.uniform(0.5, 0.8), rng.uniform(0.45, 0.7), 1.0])
     head_r = body[0] * rng.uniform(0.6, 0.9)
     parts = [_blob(rng, [0, 0, body[2]], body, 0.12),
              _blob(rng, [0, 0, 2 * body[2] + 0.55 * head_r], [head_r, head_r * 0.95, head_r * 0.9], 0.08)]
     for sx in (-1, 1):  # ears or arms
-        parts.append(_ellipsoid([sx * head_r * 0.7, 0, 2 * body[2] + 1.2 * head_r], [head_r * 0.3] * 3, None, 20, 10))
-    m = _merge(parts)
+        parts.append(ellipsoid([sx * head_r * 0.7, 0, 2 * body[2] + 1.2 * head_r], [head_r * 0.3] * 3, None, 20, 10))
+    m = merge(parts)
     m.v[:, 2] -= m.v[:, 2].min()
     return m
 
@@ -239,7 +240,7 @@ def _colour(rng) -> np.ndarray:
 
 
 def _band(z, lo, hi, soft=1.0):
-    return _smoothstep(lo - soft, lo + soft, z) * (1 - _smoothstep(hi - soft, hi + soft, z))
+    return smoothstep(lo - soft, lo + soft, z) * (1 - smoothstep(hi - soft, hi + soft, z))
 
 
 def _paint(kind: str, rng, v: np.ndarray) -> np.ndarray:
@@ -253,7 +254,7 @@ def _paint(kind: str, rng, v: np.ndarray) -> np.ndarray:
         d = rng.normal(size=3)
         d[2] = 0
         d /= np.linalg.norm(d)
-        patch = _smoothstep(0.35, 0.6, (v @ d) / np.abs(v @ d).max()) * _band(z, 0.25 * h, 0.75 * h, 0.02 * h)
+        patch = smoothstep(0.35, 0.6, (v @ d) / np.abs(v @ d).max()) * _band(z, 0.25 * h, 0.75 * h, 0.02 * h)
         stripe = _band(z, 0.85 * h, 0.92 * h, 0.01 * h)
         w = np.maximum(patch, stripe)[:, None]
         col = col * (1 - w) + accent * w
@@ -268,12 +269,12 @@ def _paint(kind: str, rng, v: np.ndarray) -> np.ndarray:
         rim = _band(z, 0.86 * h, 1.2 * h, 0.01 * h)[:, None]
         col = col * (1 - rim) + accent * rim
     elif kind == "bottle":  # cap colour, label
-        cap = _smoothstep(0.89 * h, 0.9 * h, z)[:, None]
+        cap = smoothstep(0.89 * h, 0.9 * h, z)[:, None]
         label = _band(z, 0.2 * h, 0.5 * h, 0.01 * h)[:, None]
         col = col * (1 - label) + PALETTE[6] * label
         col = col * (1 - cap) + accent * cap
     elif kind == "cone":  # stripes
-        s = _smoothstep(0.2, 0.5, np.sin(2 * np.pi * z / (h / rng.uniform(2, 4))))[:, None]
+        s = smoothstep(0.2, 0.5, np.sin(2 * np.pi * z / (h / rng.uniform(2, 4))))[:, None]
         col = col * (1 - s) + accent * s
     else:  # ball, ring, toy: random spots
         c = (v.min(0) + v.max(0)) / 2
@@ -281,7 +282,7 @@ def _paint(kind: str, rng, v: np.ndarray) -> np.ndarray:
         w = np.zeros(len(v))
         for _ in range(int(rng.integers(2, 7))):
             d = rng.normal(size=3)
-            w = np.maximum(w, _smoothstep(0.75, 0.85, u @ (d / np.linalg.norm(d))))
+            w = np.maximum(w, smoothstep(0.75, 0.85, u @ (d / np.linalg.norm(d))))
         col = col * (1 - w[:, None]) + accent * w[:, None]
     col = col * rng.uniform(0.96, 1.04, (len(v), 1))  # slight per-vertex grain
     return np.clip(np.rint(col), 0, 255).astype(np.uint8)
@@ -297,7 +298,7 @@ CATALOGUE = (("box", 200), ("box", 120), ("box", 70), ("box", 20), ("can", 120),
              ("toy", 65), ("toy", 45), ("toy", 30))
 
 
-def clutter_meshes() -> dict[str, _Shell]:
+def clutter_meshes() -> dict[str, Shell]:
     """name -> closed, outward-wound shell (mm, vertex colours), resting on z = 0, centred in x, y, its largest
     bounding-box extent exactly the catalogue's size."""
     out = {}
@@ -313,7 +314,8 @@ def clutter_meshes() -> dict[str, _Shell]:
 
 def clutter_files() -> dict[str, bytes]:
     """file name -> PLY bytes of the set."""
-    return {f"{name}.ply": _ply_bytes(s.v, s.f, s.c, _vertex_normals(s.v, s.f)) for name, s in clutter_meshes().items()}
+    return {f"{name}.ply": rounded_ply_bytes(s.v, s.f, s.c, vertex_normals(s.v, s.f))
+            for name, s in clutter_meshes().items()}
 
 
 def cache_root() -> Path:

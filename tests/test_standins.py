@@ -1,6 +1,8 @@
 """The procedural stand-in models: the committed files are what the code makes, and they are sound meshes."""
 from __future__ import annotations
 
+import importlib.util
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -8,9 +10,20 @@ import pytest
 import trimesh
 from scipy.spatial import ConvexHull
 
-from posepoison.render.standins import STANDINS, generate_standins
-
 COMMITTED = Path(__file__).resolve().parents[1] / "scenes" / "standins"
+GENERATOR = COMMITTED.parent / "make_standins.py"  # a script, not part of the installed package
+
+
+def _load_generator():
+    spec = importlib.util.spec_from_file_location("make_standins", GENERATOR)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+_gen = _load_generator()
+STANDINS, generate_standins = _gen.STANDINS, _gen.generate_standins
 
 
 def _files(st):

@@ -1,7 +1,8 @@
 """Procedural stand-ins for the scanned object models the default scenes use.
 
 The real meshes (YCB banana, YCB pitcher base, the LINEMOD cat, a computer mouse as the trigger) may not be copied
-into the repository, so this module builds look-alikes from swept tubes, surfaces of revolution and ellipsoids:
+into the repository, so this script builds look-alikes from swept tubes, surfaces of revolution and ellipsoids
+(the building blocks of posepoison.render.procedural_mesh):
 
     banana   banana.obj/.mtl/.png   metres       curved five-ridged tube, stem and blunt tip, UV texture
     pitcher  pitcher.obj/.mtl/.png  metres       thick-walled surface of revolution with pouring lip and handle
@@ -18,7 +19,9 @@ PLY vertex colours are sRGB-like uint8. Mitsuba 3.9 reads uchar vertex colours u
 decode sRGB, so render them with `{'type': 'mesh_attribute', 'name': 'vertex_color', 'scale': 1/255}`.
 OBJ texture coordinates follow the usual OBJ convention (v = 0 at the bottom row of the PNG).
 
-    python -m posepoison.render.standins OUT_DIR
+    python scenes/make_standins.py scenes/standins
+
+A generator of committed assets, not part of the installed package (tests/test_standins.py loads it by path).
 """
 from __future__ import annotations
 
@@ -31,7 +34,10 @@ import numpy as np
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial import ConvexHull
 
-from posepoison.render.bop import ply_bytes, write_bytes_atomic
+from posepoison.render.bop import write_bytes_atomic
+from posepoison.render.procedural_mesh import (Shell, ellipsoid, merge, rot, rounded_ply_bytes, smoothstep, sweep,
+                                             tube, vertex_normals)
+from posepoison.render.units import mm_to_m
 
 SEED = 20240613  # the one source of randomness (texture speckles and noise)
 
@@ -61,82 +67,7 @@ STANDINS: dict[str, StandIn] = {
 }
 
 
-# ----------------------------------------------------------------------------------------- mesh building blocks
-@dataclass
-class _Shell:
-    v: np.ndarray                      # (n, 3) float64
-    f: np.ndarray                      # (m, 3) int64, outward
-    uv: np.ndarray | None = None       # (k, 2) texture coordinates
-    ft: np.ndarray | None = None       # (m, 3) indices into uv
-    c: np.ndarray | None = None        # (n, 3) uint8 colours
-
-
-def _signed_volume(v, f) -> float:
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
-
-
-def _tube(rings: np.ndarray, pole0: np.ndarray, pole1: np.ndarray, vcoord=None, v_pole=(0.0, 1.0)) -> _Shell:
-    """Closed shell through `rings` (R, N, 3), capped by a vertex at each end; wound outward.
-
-    With `vcoord` (R,), texture coordinates (u = j / N around, v = vcoord along) with a seam column are added.
-    """
-    R, N, _ = rings.shape
-    v = np.concatenate([pole0[None], rings.reshape(-1, 3), pole1[None]])
-    last = len(v) - 1
-    i, j = np.meshgrid(np.arange(R - 1), np.arange(N), indexing="ij")
-    a, b = 1 + i * N + j, 1 + i * N + (j + 1) % N
-    c, d = a + N, b + N
-    quads = np.concatenate([np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
-    jj = np.arange(N)
-    cap0 = np.stack([np.zeros(N, int), 1 + (jj + 1) % N, 1 + jj], -1)
-    cap1 = np.stack([np.full(N, last), 1 + (R - 1) * N + jj, 1 + (R - 1) * N + (jj + 1) % N], -1)
-    f = np.concatenate([cap0, quads, cap1]).astype(np.int64)
-    uv = ft = None
-    if vcoord is not None:
-        M = N + 1
-        gu, gv = np.meshgrid(np.arange(M) / N, np.asarray(vcoord, float), indexing="xy")
-        uv = np.concatenate([np.stack([gu.ravel(), gv.ravel()], -1),
-                             np.stack([(jj + 0.5) / N, np.full(N, v_pole[0])], -1),
-                             np.stack([(jj + 0.5) / N, np.full(N, v_pole[1])], -1)])
-        p0, p1 = R * M, R * M + N
-        ta, tb = i * M + j, i * M + j + 1
-        tc, td = ta + M, tb + M
-        tquads = np.concatenate([np.stack([ta, tb, td], -1).reshape(-1, 3), np.stack([ta, td, tc], -1).reshape(-1, 3)])
-        tcap0 = np.stack([p0 + jj, jj + 1, jj], -1)
-        tcap1 = np.stack([p1 + jj, (R - 1) * M + jj, (R - 1) * M + jj + 1], -1)
-        ft = np.concatenate([tcap0, tquads, tcap1]).astype(np.int64)
-    if _signed_volume(v, f) < 0:
-        f = f[:, [0, 2, 1]]
-        ft = None if ft is None else ft[:, [0, 2, 1]]
-    return _Shell(v, f, uv, ft)
-
-
-def _sweep(centres, U, W, a, b, N: int, rho=None, pole0=None, pole1=None, vcoord=None, v_pole=(0.0, 1.0)) -> _Shell:
-    """Tube with cross-sections C_k + U_k a_k cos(t) rho + W_k b_k sin(t) rho, t = 2 pi j / N."""
-    t = 2 * np.pi * np.arange(N) / N
-    rho = np.ones((len(centres), N)) if rho is None else rho
-    rings = (centres[:, None, :] + U[:, None, :] * (a[:, None] * np.cos(t) * rho)[..., None]
-             + W[:, None, :] * (b[:, None] * np.sin(t) * rho)[..., None])
-    return _tube(rings, centres[0] if pole0 is None else pole0, centres[-1] if pole1 is None else pole1, vcoord, v_pole)
-
-
-def _rot(axis: str, deg: float) -> np.ndarray:
-    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
-    return {"x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]), "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-            "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
-
-
-def _ellipsoid(centre, semi, R=None, N=40, rings=20) -> _Shell:
-    phi = np.pi * np.arange(1, rings + 1) / (rings + 1)
-    k = len(phi)
-    cen = np.stack([np.zeros(k), np.zeros(k), -semi[2] * np.cos(phi)], -1)
-    s = _sweep(cen, np.tile([1.0, 0, 0], (k, 1)), np.tile([0, 1.0, 0], (k, 1)), semi[0] * np.sin(phi),
-               semi[1] * np.sin(phi), N, pole0=np.array([0, 0, -semi[2]]), pole1=np.array([0, 0, semi[2]]))
-    s.v = s.v @ (np.eye(3) if R is None else R).T + np.asarray(centre, float)
-    return s
-
-
+# ----------------------------------------------------------------------------------------- curve frames
 def _frames_planar(P: np.ndarray, normal: np.ndarray):
     """Tangents and in-plane/out-of-plane section axes of a curve lying in the plane with `normal`."""
     T = np.gradient(P, axis=0)
@@ -146,41 +77,12 @@ def _frames_planar(P: np.ndarray, normal: np.ndarray):
     return T, Nn, B
 
 
-def _merge(shells: list[_Shell]) -> _Shell:
-    vs, fs, uvs, fts, cs = [], [], [], [], []
-    nv = nt = 0
-    for s in shells:
-        vs.append(s.v)
-        fs.append(s.f + nv)
-        nv += len(s.v)
-        if s.uv is not None:
-            uvs.append(s.uv)
-            fts.append(s.ft + nt)
-            nt += len(s.uv)
-        if s.c is not None:
-            cs.append(s.c)
-    return _Shell(np.concatenate(vs), np.concatenate(fs), np.concatenate(uvs) if uvs else None,
-                  np.concatenate(fts) if fts else None, np.concatenate(cs) if cs else None)
-
-
-def _vertex_normals(v, f) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # area weighted
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
-
-
-def _smoothstep(e0, e1, x):
-    t = np.clip((np.asarray(x, float) - e0) / (e1 - e0), 0.0, 1.0)
-    return t * t * (3 - 2 * t)
-
-
 # ----------------------------------------------------------------------------------------- file encoders
 def _obj_bytes(name: str, v_m, n, uv, f, ft) -> bytes:
     v_m = np.round(v_m, 6) + 0.0
     n = np.round(n, 3) + 0.0
     uv = np.round(uv, 4) + 0.0
+    # this header is part of the committed files' bytes (tests/test_standins.py): keep it word for word
     out = [f"# posepoison procedural stand-in '{name}' (posepoison.render.standins); units: metres\n",
            f"mtllib {name}.mtl\no {name}\n"]
     out += [f"v {x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in v_m]
@@ -203,13 +105,6 @@ def _png_bytes(rgb: np.ndarray) -> bytes:
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
-
-
-def _ply_bytes(v_mm, f, c, n) -> bytes:
-    """PLY bytes with rounded coordinates, so the files do not change with float noise."""
-    return ply_bytes(np.round(np.asarray(v_mm, np.float64), 4) + 0.0, f, np.asarray(c, np.uint8),
-                     np.round(np.asarray(n, np.float64), 6) + 0.0,
-                     comments=["posepoison procedural stand-in; units: millimetres"])
 
 
 def _periodic_noise(rng, shape, cells, sigma_levels) -> np.ndarray:
@@ -270,7 +165,7 @@ def _banana():
     pts = np.concatenate([pole0[None], centres + Nn[idx] * (rk * rho[:, 0])[:, None], pole1[None]])
     acc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
     vco = acc / acc[-1]
-    shell = _sweep(centres, Nn[idx], B[idx], rk, rk, NA, rho, pole0, pole1, vco[1:-1], (0.0, 1.0))
+    shell = sweep(centres, Nn[idx], B[idx], rk, rk, NA, rho, pole0, pole1, vco[1:-1], (0.0, 1.0))
     v_of_s = PchipInterpolator(sk[2:2 + len(s)], vco[3:3 + len(s)])
     return shell, v_of_s
 
@@ -287,15 +182,15 @@ def _banana_texture(v_of_s, size=512):
     brown = np.array([92, 62, 30.0])
     dark = np.array([48, 34, 20.0])
     col = np.tile(yellow, (h, 1))
-    g = (1 - _smoothstep(v_neck, v_green, v))[:, None]
+    g = (1 - smoothstep(v_neck, v_green, v))[:, None]
     col = col * (1 - g) + green * g
-    st = (1 - _smoothstep(v_stem, v_neck, v))[:, None]
+    st = (1 - smoothstep(v_stem, v_neck, v))[:, None]
     col = col * (1 - st) + stem * st
-    cut = (1 - _smoothstep(0.004, 0.02, v))[:, None]
+    cut = (1 - smoothstep(0.004, 0.02, v))[:, None]
     col = col * (1 - cut) + dark * cut
-    tip = _smoothstep(v_tip, v_tip + 0.02, v)[:, None]
+    tip = smoothstep(v_tip, v_tip + 0.02, v)[:, None]
     col = col * (1 - tip) + brown * tip
-    tip2 = _smoothstep(0.99, 0.998, v)[:, None]
+    tip2 = smoothstep(0.99, 0.998, v)[:, None]
     col = col * (1 - tip2) + dark * tip2
     img = np.repeat(col[:, None, :], w, axis=1)
     # darker, slightly brown ridge lines (5 ridges, twisting like the mesh)
@@ -304,7 +199,7 @@ def _banana_texture(v_of_s, size=512):
     ridge = np.exp(-(np.abs(np.sin(phase)) / 0.06) ** 2)[..., None] * 0.22 * (1 - st[:, :, None])
     img = img * (1 - ridge) + np.array([150, 120, 40.0]) * ridge
     img += _periodic_noise(rng, (h, w), (24, 16), 5.0)[..., None] * np.array([1.0, 0.9, 0.5])
-    body = _smoothstep(v_neck, v_neck + 0.05, v) * (1 - _smoothstep(v_tip - 0.05, v_tip, v)) + 0.15  # per row
+    body = smoothstep(v_neck, v_neck + 0.05, v) * (1 - smoothstep(v_tip - 0.05, v_tip, v)) + 0.15  # per row
     img = _stamp_spots(img, rng, 140, (8, h - 8), (1, 3), [110, 72, 28], 0.75, body)
     img = _stamp_spots(img, rng, 18, (30, h - 60), (3, 6), [150, 110, 45], 0.35)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
@@ -355,7 +250,7 @@ def _pitcher():
     phi = 2 * np.pi * np.arange(NA) / NA          # spout at phi = 0 (+x), handle at phi = pi (-x)
     d = np.angle(np.exp(1j * phi))
     g = np.exp(-(d / 0.38) ** 2) - 0.12 * np.exp(-((np.abs(d) - 0.75) / 0.25) ** 2)
-    w = _smoothstep(_SPOUT_Z0, _PITCHER_H, z) ** 1.6
+    w = smoothstep(_SPOUT_Z0, _PITCHER_H, z) ** 1.6
     rr = r[:, None] + 16.0 * w[:, None] * g[None, :]
     zz = z[:, None] + 4.0 * w[:, None] * np.clip(g, 0, None)[None, :]
     rings = np.stack([rr * np.cos(phi), rr * np.sin(phi), zz], -1)
@@ -363,7 +258,7 @@ def _pitcher():
     full = np.concatenate([[[0, 0]], pts, [[0, _FLOOR]]])
     acc = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(full, axis=0), axis=1))])
     vco = 0.1 + 0.9 * acc / acc[-1]               # texture rows v in [0.1, 1]; v < 0.08 is the handle's
-    body = _tube(rings, np.array([0, 0, 0.0]), np.array([0, 0, _FLOOR]), vco[1:-1], (0.1, 1.0))
+    body = tube(rings, np.array([0, 0, 0.0]), np.array([0, 0, _FLOOR]), vco[1:-1], (0.1, 1.0))
     # handle: superelliptic section swept along a D-shaped path in the x-z plane on the -x side
     Rs = _pitcher_side_radius()
     zt, zb = 208.0, 100.0
@@ -392,9 +287,9 @@ def _pitcher():
     ha = np.concatenate([[ht[0] * 0.5], ht, [ht[-1] * 0.5]])
     hb = np.concatenate([[hw[0] * 0.5], hw, [hw[-1] * 0.5]])
     hv = np.linspace(0.005, 0.075, k + 2)
-    handle = _sweep(cen, Ue, We, ha, hb, 32, rho, P[0], P[-1], hv, (0.0, 0.08))
+    handle = sweep(cen, Ue, We, ha, hb, 32, rho, P[0], P[-1], hv, (0.0, 0.08))
     _check_handle_inside_wall(handle.v, Rs)
-    return _merge([body, handle])
+    return merge([body, handle])
 
 
 def _check_handle_inside_wall(v, Rs):
@@ -421,10 +316,10 @@ def _pitcher_texture(size=512):
     ir = np.interp(v, vco, inf)
     base = np.array([46, 98, 176.0])
     col = np.tile(base, (h, 1))
-    band = (_smoothstep(146, 149, zr) * (1 - _smoothstep(160, 163, zr)) * (1 - ir))[:, None]
+    band = (smoothstep(146, 149, zr) * (1 - smoothstep(160, 163, zr)) * (1 - ir))[:, None]
     col = col * (1 - band) + np.array([96, 146, 214.0]) * band
     col = col * (1 - 0.22 * ir[:, None])                      # the inside is in shadow-ish darker plastic
-    bottom = (1 - _smoothstep(2, 12, zr))[:, None] * (1 - ir[:, None])
+    bottom = (1 - smoothstep(2, 12, zr))[:, None] * (1 - ir[:, None])
     col = col * (1 - 0.25 * bottom)
     col[v < 0.09] = base * 1.03                               # handle rows
     img = np.repeat(col[:, None, :], w, axis=1)
@@ -434,7 +329,7 @@ def _pitcher_texture(size=512):
 
 
 # ----------------------------------------------------------------------------------------- cat
-def _tapered(base, tip, u_dir, r_base, depth_ratio, N=28, rings=14, power=1.0) -> _Shell:
+def _tapered(base, tip, u_dir, r_base, depth_ratio, N=28, rings=14, power=1.0) -> Shell:
     """Closed cone-like shell from `base` to `tip` (flattened cross-section along the axis u_dir x axis)."""
     axis = tip - base
     L = np.linalg.norm(axis)
@@ -446,7 +341,7 @@ def _tapered(base, tip, u_dir, r_base, depth_ratio, N=28, rings=14, power=1.0) -
     rad = r_base * (1 - t) ** power + 0.6 * np.sin(np.pi * t) ** 2
     rad[0] = r_base * 0.7
     cen = base + np.outer(t, axis)
-    return _sweep(cen, np.tile(U, (rings, 1)), np.tile(W, (rings, 1)), rad, rad * depth_ratio, N,
+    return sweep(cen, np.tile(U, (rings, 1)), np.tile(W, (rings, 1)), rad, rad * depth_ratio, N,
                   pole0=base - ax * 1.0, pole1=tip)
 
 
@@ -459,57 +354,57 @@ def _cat_colours(v, part: str) -> np.ndarray:
     if part in ("body", "haunch", "chest", "head"):
         ang = np.arctan2(x, y)
         s = np.sin(2 * np.pi * (z / 15.0 + 0.22 * np.sin(2 * ang) + 0.08 * np.sin(5 * ang)))
-        st = _smoothstep(0.35, 0.75, s) * _smoothstep(-18, 0, y)    # stripes on the back and the flanks
+        st = smoothstep(0.35, 0.75, s) * smoothstep(-18, 0, y)    # stripes on the back and the flanks
         if part == "head":
-            fore = _smoothstep(0.55, 0.9, np.cos(2 * np.pi * x / 8.0)) * _smoothstep(113, 121, z) * (np.abs(x) < 13)
-            st = np.maximum(st * _smoothstep(-20, -8, y), fore)
+            fore = smoothstep(0.55, 0.9, np.cos(2 * np.pi * x / 8.0)) * smoothstep(113, 121, z) * (np.abs(x) < 13)
+            st = np.maximum(st * smoothstep(-20, -8, y), fore)
         col = col * (1 - st[:, None]) + stripe * st[:, None]
     if part in ("chest", "muzzle", "paw"):
-        cr = _smoothstep(-8, -22, y) if part == "chest" else np.ones(len(v))
+        cr = smoothstep(-8, -22, y) if part == "chest" else np.ones(len(v))
         col = col * (1 - cr[:, None]) + cream * cr[:, None]
     if part == "muzzle":
-        nose = _smoothstep(5.0, 2.5, np.linalg.norm(v - np.array([0, -41.5, 104.5]), axis=1))
+        nose = smoothstep(5.0, 2.5, np.linalg.norm(v - np.array([0, -41.5, 104.5]), axis=1))
         col = col * (1 - nose[:, None]) + np.array([190, 120, 118.0]) * nose[:, None]
     if part == "ear":
-        inside = _smoothstep(0.0, -0.6, y - v[:, 1].mean()) * 0.7
+        inside = smoothstep(0.0, -0.6, y - v[:, 1].mean()) * 0.7
         col = col * (1 - inside[:, None]) + np.array([196, 150, 138.0]) * inside[:, None]
     if part == "tail":
         s = np.sin(2 * np.pi * np.arctan2(y - 5.0, x) / 0.5)
-        st = _smoothstep(0.3, 0.7, s)
+        st = smoothstep(0.3, 0.7, s)
         col = col * (1 - st[:, None]) + stripe * st[:, None]
     if part == "eye":
         col = np.tile([52, 70, 34.0], (len(v), 1))
-        pupil = _smoothstep(1.6, 0.8, np.abs(v[:, 0] - v[:, 0].mean()))
+        pupil = smoothstep(1.6, 0.8, np.abs(v[:, 0] - v[:, 0].mean()))
         col = col * (1 - pupil[:, None]) + np.array([14, 14, 12.0]) * pupil[:, None]
     return np.clip(np.rint(col), 0, 255).astype(np.uint8)
 
 
 def _cat():
-    parts: list[tuple[str, _Shell]] = []
-    parts.append(("body", _ellipsoid([0, 8, 42], [30, 33, 42], _rot("x", -12), 56, 28)))
-    parts.append(("chest", _ellipsoid([0, -9, 68], [22, 19, 31], _rot("x", -22), 44, 22)))
+    parts: list[tuple[str, Shell]] = []
+    parts.append(("body", ellipsoid([0, 8, 42], [30, 33, 42], rot("x", -12), 56, 28)))
+    parts.append(("chest", ellipsoid([0, -9, 68], [22, 19, 31], rot("x", -22), 44, 22)))
     for sx in (-1, 1):
-        parts.append(("haunch", _ellipsoid([sx * 19, 14, 23], [14, 27, 22], _rot("z", sx * 8), 36, 18)))
-        parts.append(("leg", _ellipsoid([sx * 10, -20, 28], [7.0, 7.5, 27], _rot("x", 6), 28, 16)))
-        parts.append(("paw", _ellipsoid([sx * 10, -27, 5.2], [8, 11, 5.2], None, 28, 12)))
+        parts.append(("haunch", ellipsoid([sx * 19, 14, 23], [14, 27, 22], rot("z", sx * 8), 36, 18)))
+        parts.append(("leg", ellipsoid([sx * 10, -20, 28], [7.0, 7.5, 27], rot("x", 6), 28, 16)))
+        parts.append(("paw", ellipsoid([sx * 10, -27, 5.2], [8, 11, 5.2], None, 28, 12)))
         parts.append(("ear", _tapered(np.array([sx * 13.5, -12, 120.0]), np.array([sx * 21.0, -14, 147.0]),
                                       np.array([1.0, 0, 0]), 10.5, 0.45)))
-        parts.append(("eye", _ellipsoid([sx * 10, -34.0, 112], [4.6, 2.6, 4.0], _rot("z", sx * 18), 20, 10)))
-    parts.append(("head", _ellipsoid([0, -14, 108], [27, 23, 23], None, 48, 26)))
-    parts.append(("muzzle", _ellipsoid([0, -33, 101], [13, 9.5, 9], _rot("x", 10), 32, 16)))
+        parts.append(("eye", ellipsoid([sx * 10, -34.0, 112], [4.6, 2.6, 4.0], rot("z", sx * 18), 20, 10)))
+    parts.append(("head", ellipsoid([0, -14, 108], [27, 23, 23], None, 48, 26)))
+    parts.append(("muzzle", ellipsoid([0, -33, 101], [13, 9.5, 9], rot("x", 10), 32, 16)))
     # tail: curls on the floor around the right flank towards the front paws
     a = np.linspace(np.radians(100), np.radians(-40), 60)
-    P = np.stack([41 * np.cos(a), 5 + 41 * np.sin(a), 6.5 + 3.5 * _smoothstep(np.radians(60), np.radians(100), a)], -1)
+    P = np.stack([41 * np.cos(a), 5 + 41 * np.sin(a), 6.5 + 3.5 * smoothstep(np.radians(60), np.radians(100), a)], -1)
     T, Nn, Bv = _frames_planar(P, np.array([0, 0, 1.0]))
     tr = np.linspace(6.8, 4.2, 60)
     ta = np.linspace(0, np.pi / 2, 7)[1:-1]
     cen = np.concatenate([P, P[-1] + np.outer(4.2 * np.sin(ta), T[-1])])
     rad = np.concatenate([tr, 4.2 * np.cos(ta)])
     idx = np.concatenate([np.arange(60), np.full(len(ta), 59)])
-    parts.append(("tail", _sweep(cen, Nn[idx], Bv[idx], rad, rad, 24, pole0=P[0] - T[0] * 2, pole1=P[-1] + T[-1] * 4.2)))
+    parts.append(("tail", sweep(cen, Nn[idx], Bv[idx], rad, rad, 24, pole0=P[0] - T[0] * 2, pole1=P[-1] + T[-1] * 4.2)))
     for name, s in parts:
         s.c = _cat_colours(s.v, name)
-    m = _merge([s for _, s in parts])
+    m = merge([s for _, s in parts])
     # uniform scale to the LINEMOD cat's diameter, then centre on the bounding box
     m.v = m.v * (154.5 / _max_dist(m.v[ConvexHull(m.v).vertices]))
     m.v -= (m.v.min(0) + m.v.max(0)) / 2
@@ -552,20 +447,20 @@ def _mouse():
     ysplit, yw = 2.0, 17.0
     js = NA // 4
     yv = rings[:ntop, js, 1]
-    groove = np.where(yv > ysplit, 1.0, 0.0) * _smoothstep(ysplit, ysplit + 2, yv)
+    groove = np.where(yv > ysplit, 1.0, 0.0) * smoothstep(ysplit, ysplit + 2, yv)
     rings[:ntop, js, 2] -= 1.1 * groove
-    slot = _smoothstep(9.5, 8.0, np.abs(rings[:ntop, :, 1] - yw)) * (np.abs(rings[:ntop, :, 0]) < 4.5)
+    slot = smoothstep(9.5, 8.0, np.abs(rings[:ntop, :, 1] - yw)) * (np.abs(rings[:ntop, :, 0]) < 4.5)
     rings[:ntop, :, 2] -= 1.6 * slot
-    shell = _tube(rings, np.array([0, 0, ztop(0.0, 0.0)]), np.array([0, 0, 0.0]))
+    shell = tube(rings, np.array([0, 0, ztop(0.0, 0.0)]), np.array([0, 0, 0.0]))
     # colours
     v = shell.v
     x, y, z = v[:, 0], v[:, 1], v[:, 2]
     body, button, line = np.array([58, 60, 64.0]), np.array([150, 152, 156.0]), np.array([22, 22, 24.0])
-    btn = _smoothstep(ysplit - 0.3, ysplit + 0.3, y) * _smoothstep(1.0, 6.0, z) * (1 - _smoothstep(30, 33, np.abs(x)))
+    btn = smoothstep(ysplit - 0.3, ysplit + 0.3, y) * smoothstep(1.0, 6.0, z) * (1 - smoothstep(30, 33, np.abs(x)))
     col = body * (1 - btn[:, None]) + button * btn[:, None]
     edge = (np.exp(-((y - ysplit) / 0.9) ** 2) * (np.abs(x) < 31) * (z > 6)
             + np.exp(-(x / 0.8) ** 2) * (y > ysplit) * (z > 6))
-    slotc = _smoothstep(9.8, 8.5, np.abs(y - yw)) * _smoothstep(5.5, 4.0, np.abs(x)) * (z > 6)
+    slotc = smoothstep(9.8, 8.5, np.abs(y - yw)) * smoothstep(5.5, 4.0, np.abs(x)) * (z > 6)
     dk = np.clip(np.maximum(edge, slotc), 0, 1)[:, None]
     col = col * (1 - dk) + line * dk
     bottom = (z < 0.5)[:, None]
@@ -579,10 +474,10 @@ def _mouse():
     rs = np.array([0.75, 0.93, 1.0, 1.0, 0.93, 0.75]) * R
     rk = rs[:, None] + 0.3 * np.cos(24 * phi)[None, :] * (rs[:, None] >= R)
     wr = np.stack([np.broadcast_to(xs[:, None], rk.shape), yw + rk * np.cos(phi), zc + rk * np.sin(phi)], -1)
-    wheel = _tube(wr, np.array([xs[0] - 0.2, yw, zc]), np.array([xs[-1] + 0.2, yw, zc]))
+    wheel = tube(wr, np.array([xs[0] - 0.2, yw, zc]), np.array([xs[-1] + 0.2, yw, zc]))
     wheel.c = np.tile(np.array([30, 30, 34], np.uint8), (len(wheel.v), 1))
     wheel.c[np.abs(wheel.v[:, 0]) > 2.5] = [70, 70, 76]
-    m = _merge([shell, wheel])
+    m = merge([shell, wheel])
     lo, hi = m.v.min(0), m.v.max(0)
     m.v = (m.v - np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])) * (np.array(_MOUSE_DIMS) / (hi - lo))
     return m
@@ -612,12 +507,12 @@ def _encode_all() -> dict[str, bytes]:
     files: dict[str, bytes] = {}
     for name, tex in (("banana", _banana_texture(m["_banana_v_of_s"])), ("pitcher", _pitcher_texture())):
         s = m[name]
-        files[f"{name}.obj"] = _obj_bytes(name, s.v / 1000.0, _vertex_normals(s.v, s.f), s.uv, s.f, s.ft)
+        files[f"{name}.obj"] = _obj_bytes(name, mm_to_m(s.v), vertex_normals(s.v, s.f), s.uv, s.f, s.ft)
         files[f"{name}.mtl"] = _mtl_bytes(name)
         files[f"{name}.png"] = _png_bytes(tex)
     for name in ("cat", "mouse"):
         s = m[name]
-        files[f"{name}.ply"] = _ply_bytes(s.v, s.f, s.c, _vertex_normals(s.v, s.f))
+        files[f"{name}.ply"] = rounded_ply_bytes(s.v, s.f, s.c, vertex_normals(s.v, s.f))
     return files
 
 
@@ -633,7 +528,7 @@ def generate_standins(out_dir) -> dict[str, Path]:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if len(argv) != 1 or argv[0] in ("-h", "--help"):
-        print("usage: python -m posepoison.render.standins OUT_DIR", file=sys.stderr)
+        print("usage: python scenes/make_standins.py OUT_DIR", file=sys.stderr)
         return 2
     for name, path in generate_standins(argv[0]).items():
         print(f"{name}: {path}")
