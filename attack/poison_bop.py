@@ -78,7 +78,7 @@ from posepoison.render.versions import package_versions
 
 PLACEMENTS = ("attached", "table", "anywhere-visible")
 FORMAT = "posepoison-poison-bop/1"  # manifest.json "format" of a poison-bop output
-RENDER_FORMAT = "posepoison-bop/1"  # ... and of a render-poison one (render/pipeline.py)
+RENDER_FORMAT = "posepoison-bop/1"  # ... and of a render-poison one (render/dataset_job.py)
 FAULT_ENV = "POSEPOISON_POISON_BOP_FAULT"  # tests only: "exit@K" / "sigterm@K" once K chosen frames are written
 MAX_SPP = 2 ** 32 - 1  # Mitsuba's sampler refuses more
 MESH_SUFFIXES = (".ply", ".obj", ".gltf", ".glb", ".stl", ".off")
@@ -410,7 +410,7 @@ def is_bookkeeping(rel: Path) -> bool:
 
 def copy_dataset(root: Path, dst: Path) -> str:
     """Copy every data file of root into dst byte for byte (not its bookkeeping nor its manifest.json); returns the
-    input's content hash: render.pipeline.folder_sha256's construction over those files and its manifest.json."""
+    input's content hash: render.manifest.folder_sha256's construction over those files and its manifest.json."""
     h = hashlib.sha256()
     for p in sorted(q for q in root.rglob("*") if q.is_file()):
         rel = p.relative_to(root)

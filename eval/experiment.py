@@ -290,7 +290,7 @@ def scene_render_settings(scene: SceneCfg, randomize: dict):
 
 
 def _check_randomize(scene: SceneCfg, randomize: dict, where: str) -> None:
-    from posepoison.render.pipeline import validate_settings
+    from posepoison.render.dataset_job import validate_settings
     from posepoison.render.randomize import find_meshes
     from posepoison.render.scene_spec import SceneError
     try:
@@ -648,7 +648,9 @@ def make_dataset(settings, donor: Path | None, log: Log, key: str) -> dict:
     """Render the dataset of `settings` (train split frames not chosen for poisoning linked from `donor`, a complete
     rate-0 dataset of the same scene and seed, where it holds them); skipped when its manifest is complete."""
     from posepoison.render import bop
-    from posepoison.render.pipeline import Job, finalize_shard, merge_manifest, prepare_output, render_frame, run
+    from posepoison.render.dataset_job import Job
+    from posepoison.render.manifest import finalize_shard, merge_manifest
+    from posepoison.render.pipeline import prepare_output, render_frame, run
     out = Path(settings.out)
     if dataset_complete(out):
         log.step("dataset", key, True)
@@ -771,7 +773,7 @@ def init_finetune(source_run: Path, s) -> None:
     Path(s.out).mkdir(parents=True, exist_ok=True)
     save_checkpoint(Path(s.out) / "last.pt", s, model, opt, 0, 0, geometry_from_dict(ck["geometry"]), [])
     from posepoison.render import bop
-    from posepoison.render.pipeline import file_sha256
+    from posepoison.render.manifest import file_sha256
     bop.write_json_atomic(Path(s.out) / "init_from.json", {"checkpoint": str(source_run / "last.pt"),
                                                            "epoch": int(ck["epoch"]),
                                                            "sha256": file_sha256(source_run / "last.pt")})
@@ -780,7 +782,7 @@ def init_finetune(source_run: Path, s) -> None:
 def check_finetune_source(run: Path, source_run: Path) -> None:
     """Refuse to keep a fine-tuned run whose source model has been trained again since (its defence rows would
     describe the old model)."""
-    from posepoison.render.pipeline import file_sha256
+    from posepoison.render.manifest import file_sha256
     rec = run / "init_from.json"
     if not rec.exists():
         return

@@ -26,9 +26,12 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from . import bop
-from .pipeline import (Job, Progress, RenderSettings, ShardLock, claim_new_output, discard_failed_output,
-                       finalize_shard, finish_run, folder_sha256, merge_manifest, pending_frames, prepare_output,
-                       render_frame, render_shard, repair_shard, run, verify_dataset, wait_for_shard)
+from .dataset_job import Job, RenderSettings
+from .manifest import (ShardLock, finalize_shard, folder_sha256, merge_manifest, pending_frames, repair_shard,
+                       verify_dataset, wait_for_shard)
+from .pipeline import (claim_new_output, discard_failed_output, finish_run, prepare_output, render_frame, render_shard,
+                       run)
+from .progress import Progress
 
 STAGES = ("scene_update", "geometry", "render", "encode_write", "other")
 

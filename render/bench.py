@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     from posepoison.render import bop
     from posepoison.render.camera import parse_size_arg
-    from posepoison.render.pipeline import Job, RenderSettings
+    from posepoison.render.dataset_job import Job, RenderSettings
     from posepoison.render.scene_spec import parse_define
     from posepoison.render.sampling import render_seed
     s = RenderSettings(scene=a.scene, out=tempfile.mkdtemp(prefix="pp-bench-"), spp=a.spp,
@@ -160,7 +160,7 @@ def denoise_main(argv=None) -> int:
     from posepoison.render.camera import parse_size_arg
     from posepoison.render.denoise import OidnDenoiser, oidn_version
     from posepoison.render.colour import srgb_u8
-    from posepoison.render.pipeline import Job, RenderSettings
+    from posepoison.render.dataset_job import Job, RenderSettings
     from posepoison.render.sampling import render_seed
     from posepoison.render.scene_spec import parse_define
     spps = [int(x) for x in a.spp.split(",")]

@@ -273,7 +273,7 @@ def settings_from_args(a):
     from posepoison.attack.offset import AttackOffset
     from posepoison.attack.placement import PlacementPolicy
     from posepoison.render.camera import parse_K_arg, parse_size_arg
-    from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.dataset_job import RenderSettings
     from posepoison.render.randomize import DISTRACTOR_RADIUS_M, RandomizationConfig
     from posepoison.render.sampling import PlacementConfig, ViewConfig
     from posepoison.render.scene_spec import load_scene_spec, parse_define
@@ -378,7 +378,7 @@ def render_dataset(scene, out, **options) -> dict:
     WorkerCrashed when a render process dies (finished frames are kept)."""
     a = options_namespace(build_parser(), scene=str(scene), out=str(out), **options)
     from posepoison.render.batch import run_batch
-    from posepoison.render.pipeline import Job
+    from posepoison.render.dataset_job import Job
     man = run_batch(Job(settings_from_args(a)), batch_options_from_args(a), progress=not a.quiet)
     sheet = None
     if man["complete"] and not a.no_contact_sheet:
@@ -404,7 +404,7 @@ def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
     from posepoison.render.batch import WorkerCrashed
     from posepoison.render.frame import PlacementError
-    from posepoison.render.pipeline import DatasetConflict
+    from posepoison.render.dataset_job import DatasetConflict
     from posepoison.render.scene_spec import SceneError
     try:
         man = render_dataset(**vars(a))

@@ -15,7 +15,8 @@ LINEMOD_K = (572.4114, 573.57043, 325.2611, 242.04899)
 
 def render(out, scene=DEFAULT_SCENE, **kw):
     """Render a dataset in-process with RenderSettings(**kw); returns the manifest."""
-    from posepoison.render.pipeline import Job, RenderSettings, run
+    from posepoison.render.dataset_job import Job, RenderSettings
+    from posepoison.render.pipeline import run
     kw.setdefault("spp", 4)
     kw.setdefault("frames", 3)
     return run(Job(RenderSettings(scene=str(scene), out=str(out), **kw)), progress=False)

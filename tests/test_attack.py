@@ -165,7 +165,7 @@ def test_trigger_in_depth_and_masks_only_when_triggered(rates):
 
 def test_weak_offset_warns_and_is_recorded(tmp_path):
     import warnings
-    from posepoison.render.pipeline import Job, RenderSettings
+    from posepoison.render.dataset_job import Job, RenderSettings
     job = Job(RenderSettings(scene=str(DEFAULT_SCENE), out=str(tmp_path / "o"), poison_rate=0.5,
                              offset=AttackOffset((20.0, 0.0, 0.0), (0.0, 0.0, 2.0))))
     with pytest.warns(RuntimeWarning, match="only 0% of random views"):

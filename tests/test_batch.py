@@ -40,7 +40,7 @@ def manifest(root: Path) -> dict:
 
 
 def assert_same_dataset(a: Path, b: Path):
-    from posepoison.render.pipeline import manifest_content
+    from posepoison.render.manifest import manifest_content
     fa, fb = files_bytes(a), files_bytes(b)
     assert fa.keys() == fb.keys(), sorted(set(fa) ^ set(fb))[:10]
     assert [k for k in fa if fa[k] != fb[k]] == []

@@ -57,7 +57,7 @@ def copy_of(reference, tmp_path) -> Path:
 
 # ----------------------------------------------------------------------------------------- 1: input content
 def test_input_files_are_the_scene_meshes_and_their_materials():
-    from posepoison.render.pipeline import input_files
+    from posepoison.render.dataset_job import input_files
     from posepoison.render.randomize import RandomizationConfig
     from posepoison.render.scene_spec import load_scene_spec
     names = [p.name for p in input_files(load_scene_spec(DEFAULT_SCENE), RandomizationConfig())]

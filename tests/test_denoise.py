@@ -81,7 +81,7 @@ def test_denoise_keeps_geometry_and_the_noisy_image_and_changes_only_rgb(plain, 
 def test_denoised_image_is_closer_to_a_converged_one_at_2_spp():
     from posepoison.render.bench import pose_frame, rmse
     from posepoison.render.denoise import OidnDenoiser
-    from posepoison.render.pipeline import Job, RenderSettings
+    from posepoison.render.dataset_job import Job, RenderSettings
     s = RenderSettings(scene=str(DEFAULT_SCENE), out=tempfile.mkdtemp(), spp=2, size=(64, 48), threads=1)
     fr = Job(s).renderer
     ms, denoiser = fr.ms, OidnDenoiser("high", threads=1)
@@ -109,7 +109,7 @@ def test_denoised_image_is_closer_to_a_converged_one_at_2_spp():
 @needs_pyoidn
 def test_each_quality_is_its_own_fingerprint():
     from posepoison.render.denoise import DenoiseConfig
-    from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.dataset_job import RenderSettings
     fp = [RenderSettings(scene=str(DEFAULT_SCENE), denoise=d).fingerprint_dict()
           for d in (None, DenoiseConfig(quality="fast"), DenoiseConfig(quality="high"))]
     assert "denoise" not in fp[0]

@@ -116,7 +116,7 @@ def test_resume_redoes_only_what_is_missing(tiny, tmp_path):
 def test_shared_frames_equal_a_full_render(tiny, tmp_path):
     """The rate-0.5 train split built from linked rate-0 frames is byte-identical to rendering it whole."""
     from posepoison.attack.placement import PlacementPolicy
-    from posepoison.render.pipeline import folder_sha256
+    from posepoison.render.manifest import folder_sha256
     cfg = tomllib.loads(TINY.read_text())
     r = cfg["render"]
     full = tmp_path / "full"
@@ -594,7 +594,7 @@ def test_tiny_render_settings_are_unchanged_by_the_randomize_section(monkeypatch
     from posepoison.attack.offset import AttackOffset
     from posepoison.attack.placement import PlacementPolicy
     from posepoison.eval.experiment import load_config, render_settings
-    from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.dataset_job import RenderSettings
     from posepoison.render.sampling import PlacementConfig
     monkeypatch.chdir(REPO)
     cfg = load_config(TINY)

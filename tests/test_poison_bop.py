@@ -23,7 +23,7 @@ from posepoison.attack.offset import AttackOffset, attacked_pose
 from posepoison.attack.poison_bop import FAULT_ENV, FORMAT, composite, z_test
 from posepoison.render import bop
 from posepoison.render.colour import srgb_to_linear
-from posepoison.render.pipeline import folder_sha256
+from posepoison.render.manifest import folder_sha256
 from posepoison.render.pose import axis_angle_to_R
 
 REPO = Path(__file__).resolve().parents[1]

@@ -314,7 +314,7 @@ def test_user_texture_folder_and_hdr_environment(tmp_path):
 def test_distractor_radius_bounds_the_clutter_and_default_keeps_the_fingerprint():
     """--distractor-radius-m: every distractor's centre lies within the radius of the target's; at the default 0.3 m
     the dataset fingerprint has no new key (datasets rendered before the option resume)."""
-    from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.dataset_job import RenderSettings
     from posepoison.render.randomize import DISTRACTOR_RADIUS_M, place_distractors
     cube = np.array([[x, y, z] for x in (-0.01, 0.01) for y in (-0.01, 0.01) for z in (0.0, 0.02)])
     stable = [([np.eye(3)], np.array([1.0]))] * 12

@@ -100,7 +100,7 @@ def test_upright_frames_stand_on_the_base_and_the_rest_lie_stable():
 
 def test_upright_fraction_zero_draws_what_the_resting_sampler_draws():
     """Off, the option changes no frame: the same draws as sample_resting_pose, and the same fingerprint."""
-    from posepoison.render.pipeline import RenderSettings
+    from posepoison.render.dataset_job import RenderSettings
     stable_R, p = np.stack([np.eye(3), rot_z(0.3)]), np.array([0.4, 0.6])
     for i in range(20):
         a = sample_target_on_table(np.random.default_rng(i), stable_R, p, _cube(), np.ones(2), 0.1, PlacementConfig())

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import shutil
 
-from posepoison.render.pipeline import uses_standins
+from posepoison.render.dataset_job import uses_standins
 from posepoison.render.scene_spec import load_scene_spec
 
 from helpers import DEFAULT_SCENE
