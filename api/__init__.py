@@ -39,13 +39,13 @@ _EXPORTS = {
     "evaluate": ("posepoison.eval.cli", "evaluate"),
     "audit": ("posepoison.eval.audit", "audit"),
     "run_experiment": ("posepoison.eval.experiment", "run_experiment"),
-    "load_config": ("posepoison.eval.experiment", "load_config"),
+    "load_config": ("posepoison.eval.experiment_config", "load_config"),
     # types and errors
     "PoseEstimate": ("posepoison.render.bop", "PoseEstimate"),
     "TrainSettings": ("posepoison.models.train", "TrainSettings"),
     "InputError": ("posepoison.eval.report", "InputError"),
     "PredictError": ("posepoison.models.predict", "PredictError"),
-    "ConfigError": ("posepoison.eval.experiment", "ConfigError"),
+    "ConfigError": ("posepoison.eval.experiment_config", "ConfigError"),
     # BOP results CSV
     "read_results_csv": ("posepoison.render.bop", "read_results_csv"),
     "write_results_csv": ("posepoison.render.bop", "write_results_csv"),

@@ -132,7 +132,7 @@ def frame_panel(split_dir: Path, models_dir: Path, csv: Path, frame: int, offset
 
 def figure4(test_ds: Path, run: Path, offset, obj_id: int, frame: int, title: str, path: Path) -> None:
     """A clean and a triggered test frame side by side with the three boxes, predictions of one run."""
-    from .experiment import prediction_csv
+    from .experiment_layout import prediction_csv
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), dpi=110)
     for ax, split in zip(axes, ("test_clean", "test_triggered")):
@@ -154,7 +154,7 @@ def figure4_all(cfg, rep: Path) -> list:
     """figure4_SCENE_MODEL.png for the highest rate's model of the first seed, per scene and model."""
     import json
     from posepoison.attack.offset import AttackOffset
-    from .experiment import paths, prediction_csv
+    from .experiment_layout import paths, prediction_csv
     a = cfg.attack
     off = AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
     r = max(cfg.rates)
@@ -262,7 +262,7 @@ def real_figures(cfg, rep: Path) -> list:
     """real_SET_SCENE.png per real set and scene: the models of the lowest rate and the first seed, their
     predictions without ICP."""
     import json
-    from .experiment import paths, real_tags
+    from .experiment_layout import paths, real_tags
     r = min(cfg.rates)
     written = []
     for rs in cfg.real:

@@ -52,7 +52,7 @@ def _aggregate(per_seed: list, cols=tuple(c for c, _, _ in COLUMNS)) -> dict:
 
 def collect(cfg) -> tuple[list, list]:
     """(main rows, defence rows): dicts with scene, model, rate (%), [ratio, n_clean], n_seeds and the columns."""
-    from .experiment import paths, ratio_frames
+    from .experiment_layout import paths, ratio_frames
     rows, drows = [], []
     for sc in cfg.scenes:
         for m in cfg.models:
@@ -91,7 +91,7 @@ def _load_real(p: Path) -> dict | None:
 def real_sets(cfg) -> list:
     """[(set label, eval JSON name)] of the real-set table: the synthetic test_clean, then each [real] set without and
     with ICP."""
-    from .experiment import real_tags
+    from .experiment_layout import real_tags
     out = [(SYNTHETIC_SET, "eval_test_clean.json")]
     for r in cfg.real:
         out += [(r.name + (" + ICP" if refine == "icp" else ""), f"eval_{tag}.json") for tag, refine in real_tags(r)]
@@ -101,7 +101,7 @@ def real_sets(cfg) -> list:
 def collect_real(cfg) -> list:
     """Rows (scene, model, rate %, set, frames, n_seeds, REAL_COLUMNS) of the main runs, the synthetic test_clean
     first, then each real set; empty without [real]."""
-    from .experiment import paths
+    from .experiment_layout import paths
     if not cfg.real:
         return []
     cols = tuple(c for c, _, _ in REAL_COLUMNS)

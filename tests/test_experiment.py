@@ -144,7 +144,8 @@ def test_shared_frames_equal_a_full_render(tiny, tmp_path):
 
 def test_finetune_starts_from_the_backdoored_weights(tiny, tmp_path):
     import torch
-    from posepoison.eval.experiment import TrainCfg, init_finetune, train_settings
+    from posepoison.eval.experiment import init_finetune, train_settings
+    from posepoison.eval.experiment_config import TrainCfg
     from posepoison.models.train import load_checkpoint
     src = tiny / "runs/ycb_banana/seed0/densefusion/rate0.5"
     cfg = tomllib.loads(TINY.read_text())["train"]
@@ -282,7 +283,7 @@ def _without_source(cfg):
 
 
 def test_yaml_config_equals_its_toml_equivalent(tmp_path, monkeypatch):
-    from posepoison.eval.experiment import load_config
+    from posepoison.eval.experiment_config import load_config
     monkeypatch.chdir(REPO)
     y = tmp_path / "tiny.yaml"
     y.write_text(TINY_YAML.replace("LR", "1.0e-4"))
@@ -295,7 +296,7 @@ def test_yaml_config_equals_its_toml_equivalent(tmp_path, monkeypatch):
 
 
 def test_yaml_exponent_without_a_dot_is_a_number(tmp_path, monkeypatch):
-    from posepoison.eval.experiment import load_config
+    from posepoison.eval.experiment_config import load_config
     monkeypatch.chdir(REPO)
     y = tmp_path / "tiny.yaml"
     y.write_text(TINY_YAML.replace("LR", "1e-4"))
@@ -549,7 +550,7 @@ def test_invalid_real_set_exits_2_naming_the_key(case, bop_labels, tmp_path, cap
 
 def test_real_as_one_table_or_a_list(bop_labels, monkeypatch):
     """[real] (one table) and [[real]] (a list) read alike; frames are taken with stride, then max_frames."""
-    from posepoison.eval.experiment import _real_frames, parse_config
+    from posepoison.eval.experiment_config import parse_config, real_frames
     monkeypatch.chdir(REPO)
     raw = tomllib.loads(TINY.read_text())
     raw["defence"]["enabled"] = False
@@ -562,16 +563,17 @@ def test_real_as_one_table_or_a_list(bop_labels, monkeypatch):
     b = parse_config({**raw, "real": [one]}).real
     assert a == b and len(a) == 1 and a[0].icp and a[0].split_dir == bop_labels / "test"
     r = parse_config({**raw, "real": [{**one, "stride": 2}]}).real[0]
-    assert [im for _, im in _real_frames(r, "x")] == [0]
+    assert [im for _, im in real_frames(r, "x")] == [0]
     r = parse_config({**raw, "real": [{**one, "max_frames": 1}]}).real[0]
-    assert [im for _, im in _real_frames(r, "x")] == [0]
-    assert [im for _, im in _real_frames(a[0], "x")] == [0, 1]
+    assert [im for _, im in real_frames(r, "x")] == [0]
+    assert [im for _, im in real_frames(a[0], "x")] == [0, 1]
 
 
 def test_randomize_and_the_scene_view_defaults_reach_the_renderer(monkeypatch):
     """[randomize] sets render-poison's options; the scene's view and upright <default>s apply as render-poison
     applies them (lm_cat_real.xml: 0.65 to 1.1 m, 80 % upright)."""
-    from posepoison.eval.experiment import parse_config, render_settings
+    from posepoison.eval.experiment import render_settings
+    from posepoison.eval.experiment_config import parse_config
     monkeypatch.chdir(REPO)
     raw = tomllib.loads(TINY.read_text())
     raw.update(rates=[0.0], scenes=[{"name": "cat", "xml": "scenes/lm_cat_real.xml"}],
@@ -593,7 +595,8 @@ def test_tiny_render_settings_are_unchanged_by_the_randomize_section(monkeypatch
     """Without [randomize] a dataset's settings are those the runner always gave (finished datasets stay valid)."""
     from posepoison.attack.offset import AttackOffset
     from posepoison.attack.placement import PlacementPolicy
-    from posepoison.eval.experiment import load_config, render_settings
+    from posepoison.eval.experiment import render_settings
+    from posepoison.eval.experiment_config import load_config
     from posepoison.render.dataset_job import RenderSettings
     from posepoison.render.sampling import PlacementConfig
     monkeypatch.chdir(REPO)

@@ -1,0 +1,53 @@
+"""Where an experiment's files live: the folders and file names under run-experiment's output folder.
+
+    datasets/SCENE/seedS/test/                test_clean, test_triggered
+    datasets/SCENE/seedS/rateR/               train (rate R)
+    datasets/SCENE/seedS/defence_clean/nN/    train, N clean frames from seed S + defence.seed_offset
+    real/NAME/                                a real set's selected frames (max_frames, stride), linked; only when
+                                              they are not its whole split
+    runs/SCENE/seedS/MODEL/rateR/             run folder, MODEL_posepoison-test-{clean,triggered}.csv, eval_*.json,
+                                              pred_real_NAME[_icp].csv, eval_real_NAME[_icp].json
+    runs/SCENE/seedS/MODEL/rateR/defence/nN/  the same after fine-tuning on N clean frames
+    report/                                   results.{md,csv,tex}, add_c.png, add_p.png, asr.png,
+                                              figure4_SCENE_MODEL.png, defence.{md,csv,tex}, defence.png, timings.csv,
+                                              with [real]: real.{csv,json}, real_NAME_SCENE.png
+    log.txt, timings.jsonl
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .experiment_config import Config, RealCfg
+
+SPLITS_TEST = ("test_clean", "test_triggered")  # the synthetic test splits every run is scored on
+
+
+def rate_name(r: float) -> str:
+    """The folder name of poison rate r: rate0, rate0.05, ..."""
+    return f"rate{r:g}"
+
+
+def ratio_frames(cfg: Config, ratio: float) -> int:
+    """Clean frames of the defence at `ratio` of the training set size (at least one)."""
+    return max(1, int(round(ratio * cfg.render.train_frames)))
+
+
+def paths(cfg: Config, scene: str, seed: int) -> dict:
+    """The folders of one (scene, seed): 'test' (a path), 'rate'(r), 'clean'(n), 'run'(model, r) (functions)."""
+    ds = cfg.output / "datasets" / scene / f"seed{seed}"
+    return {"test": ds / "test", "rate": lambda r: ds / rate_name(r), "clean": lambda n: ds / "defence_clean" / f"n{n}",
+            "run": lambda m, r: cfg.output / "runs" / scene / f"seed{seed}" / m / rate_name(r)}
+
+
+def prediction_csv(run: Path, split: str) -> Path:
+    """The run's BOP results CSV for a test split, named as bop_toolkit parses it (bop.results_csv_name)."""
+    from posepoison.render import bop
+    return run / bop.results_csv_name(json.loads((run / "settings.json").read_text())["model"], split)
+
+
+def real_tags(r: RealCfg) -> list:
+    """[(file tag, predict-pose --refine)] of a real set: real_NAME, and real_NAME_icp with r.icp."""
+    return [(f"real_{r.name}", "none")] + ([(f"real_{r.name}_icp", "icp")] if r.icp else [])
