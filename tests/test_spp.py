@@ -38,7 +38,7 @@ def test_agrees_with_mitsubas_samplers():
 
 def test_manifest_records_requested_and_effective_spp(tmp_path, monkeypatch):
     from helpers import DEFAULT_SCENE
-    from posepoison.render.pipeline import Job, RenderSettings
+    from posepoison.render.dataset_job import Job, RenderSettings
     monkeypatch.setattr(Job, "offset_check", lambda self: {})   # 200 projected views, unrelated to spp
     base = Job(RenderSettings(scene=str(DEFAULT_SCENE), out=str(tmp_path / "o"), spp=5)).manifest_base()
     assert (base["spp_requested"], base["spp_effective"], base["settings"]["spp"]) == (5, 6, 5)
