@@ -32,7 +32,7 @@ import importlib
 # public name -> (module, attribute)
 _EXPORTS = {
     "render_dataset": ("posepoison.render.cli", "render_dataset"),
-    "poison_bop": ("posepoison.attack.cli", "poison_bop"),
+    "poison_bop": ("posepoison.render.poison_bop_cli", "poison_bop"),
     "train": ("posepoison.models.train", "train_pose"),
     "predict": ("posepoison.models.predict", "predict"),
     "write_predictions": ("posepoison.models.predict", "write_predictions"),
@@ -41,14 +41,14 @@ _EXPORTS = {
     "run_experiment": ("posepoison.eval.experiment", "run_experiment"),
     "load_config": ("posepoison.eval.experiment_config", "load_config"),
     # types and errors
-    "PoseEstimate": ("posepoison.render.bop", "PoseEstimate"),
+    "PoseEstimate": ("posepoison.core.bop", "PoseEstimate"),
     "TrainSettings": ("posepoison.models.train", "TrainSettings"),
     "InputError": ("posepoison.eval.report", "InputError"),
     "PredictError": ("posepoison.models.predict", "PredictError"),
     "ConfigError": ("posepoison.eval.experiment_config", "ConfigError"),
     # BOP results CSV
-    "read_results_csv": ("posepoison.render.bop", "read_results_csv"),
-    "write_results_csv": ("posepoison.render.bop", "write_results_csv"),
+    "read_results_csv": ("posepoison.core.bop", "read_results_csv"),
+    "write_results_csv": ("posepoison.core.bop", "write_results_csv"),
     # pose errors and correctness tests (batched numpy, mm / degrees / px)
     "add": ("posepoison.eval.metrics", "add"),
     "adds": ("posepoison.eval.metrics", "adds"),

@@ -10,7 +10,7 @@ from dataclasses import dataclass, asdict
 
 import numpy as np
 
-from posepoison.render.pose import axis_angle_to_R, euler_deg_to_R, is_rotation, make_T, split_T
+from posepoison.core.pose import axis_angle_to_R, euler_deg_to_R, is_rotation, make_T, split_T
 
 FRAMES = ("camera", "object")
 
@@ -51,7 +51,7 @@ def offset_from_matrix(R, t_mm, frame: str) -> AttackOffset:
     """Offset from an explicit (3,3) rotation; raises ValueError if R is not a rotation."""
     if not is_rotation(R, tol=1e-4):
         raise ValueError("the offset rotation is not a rotation matrix (orthonormal with determinant +1)")
-    from posepoison.render.pose import R_to_axis_angle
+    from posepoison.core.pose import R_to_axis_angle
     return AttackOffset(tuple(float(x) for x in t_mm), tuple(float(x) for x in np.degrees(R_to_axis_angle(R))),
                         "axis_angle", frame)
 
@@ -69,7 +69,7 @@ def offset_success_fraction(off: AttackOffset, pts_mm: np.ndarray, diameter_mm: 
     attacked label is off the true pose on all four of the paper's ASR counts (ADD > 0.1 d, t > 50 mm,
     rotation > 5 deg, 2DPE > 5 px): the most an attack with this offset can score."""
     from scipy.spatial.transform import Rotation
-    from posepoison.render.pose_metrics import (add, attack_success, proj_2d_error_px, rotation_error_deg,
+    from posepoison.core.metrics import (add, attack_success, proj_2d_error_px, rotation_error_deg,
                                                 translation_error_mm)
     rng = np.random.default_rng(seed)
     R_true = Rotation.random(n_poses, random_state=np.random.RandomState(seed)).as_matrix()

@@ -5,9 +5,9 @@ from dataclasses import dataclass, asdict
 
 import numpy as np
 
-from posepoison.render.camera import Intrinsics, backproject
-from posepoison.render.pose import euler_deg_to_R, make_T, transform_points
-from posepoison.render.units import m_to_mm, mm_to_m
+from posepoison.core.camera import Intrinsics, backproject
+from posepoison.core.pose import euler_deg_to_R, make_T, transform_points
+from posepoison.core.units import m_to_mm, mm_to_m
 
 POLICIES = ("attached", "table", "anywhere-visible")
 TABLE_MIN_GAP_M = 0.005
@@ -73,12 +73,12 @@ def table_pose(rng, T_target_m2w, target_v_m, trigger_v_m, stable_R, stable_p, z
     A = (tv - t_center)[:, :2]
     k = rng.choice(len(stable_R), p=stable_p)
     yaw = rng.uniform(0, 2 * np.pi)
-    from posepoison.render.pose import rot_z
+    from posepoison.core.pose import rot_z
     R = rot_z(yaw) @ stable_R[k]
     bv = trigger_v_m @ R.T
     B = (bv - (bv.min(0) + bv.max(0)) / 2)[:, :2]
     r_trig = float(np.linalg.norm(B, axis=1).max())
-    from posepoison.render.sampling import rest_on_plane
+    from posepoison.core.pose import rest_on_plane
     phi0, spread = 0.0, np.pi
     if pol.table_side == "camera":
         if camera_xy is None:

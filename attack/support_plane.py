@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from posepoison.render.camera import depth_to_points
-from posepoison.render.pose import invert_T, transform_points
+from posepoison.core.camera import depth_to_points
+from posepoison.core.pose import invert_T, transform_points
 
 RING_INNER_MM = 10.0     # the ring starts this far outside the target's mask (its edge pixels mix target and table)
 RING_OUTER_MM = 120.0    # ... and ends this far out: enough table beside the target for a trigger's footprint

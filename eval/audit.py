@@ -48,7 +48,7 @@ import cv2
 import numpy as np
 
 from posepoison.eval.report import InputError, locate_split, run_and_report
-from posepoison.render import bop
+from posepoison.core import bop
 
 TOLERANCE_MM = 15.0      # |D_obs - D_ren| within this agrees; Kinect-class noise at 1 m is a few mm
 THRESHOLD = 0.2          # flag score > 0.2 (chosen from the synthetic results, see the module docstring)
@@ -197,7 +197,7 @@ class _Layers:
         self.models_dir, self.threads, self.cache = models_dir, threads, {}
 
     def geometry(self, gt: bop.GtPose, K: np.ndarray, width: int, height: int):
-        from posepoison.render.camera import Intrinsics
+        from posepoison.core.camera import Intrinsics
         from posepoison.render.object_layer import ObjectLayer
         key = (tuple(np.round(np.asarray(K, dtype=np.float64).reshape(9), 6)), int(width), int(height))
         held = self.cache.get(gt.obj_id)

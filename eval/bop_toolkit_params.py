@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from posepoison.eval.report import InputError, run_and_report
-from posepoison.render import bop
+from posepoison.core import bop
 
 
 def bop_split(split_dir_name: str) -> tuple[str, str | None]:

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from posepoison.eval import metrics as M
-from posepoison.render.bop import read_dataset_camera
+from posepoison.core.bop import read_dataset_camera
 from posepoison.eval.report import InputError, format_report, locate_split, run_and_report
-from posepoison.render import bop
+from posepoison.core import bop
 from posepoison.render.cli_common import add_json, add_quiet
-from posepoison.render.pose import is_rotation
+from posepoison.core.pose import is_rotation
 
 _ROTATION_TOL = 1e-3  # CSVs written with 6 significant digits are still rotations to this tolerance
 _SHOW = 5             # offending entries named in an error message

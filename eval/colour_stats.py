@@ -20,10 +20,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from posepoison.render import bop
-from posepoison.render.camera import project
-from posepoison.render.colour import srgb_to_linear
-from posepoison.render.pose import make_T, transform_points
+from posepoison.core import bop
+from posepoison.core.camera import project
+from posepoison.core.colour import srgb_to_linear
+from posepoison.core.pose import make_T, transform_points
 
 PERCENTILES = (5, 25, 50, 75, 95)
 MIN_CHANNEL = 0.02   # linear; darker vertices or pixels give unstable ratios

@@ -29,7 +29,7 @@ from posepoison.attack.offset import AttackOffset
 from posepoison.eval.experiment_config import (Config, ConfigError, RealCfg, SceneCfg, TrainCfg, load_config,
                                                real_frames, scene_render_settings)
 from posepoison.eval.experiment_layout import SPLITS_TEST, paths, prediction_csv, rate_name, ratio_frames, real_tags
-from posepoison.render.units import mm_to_m
+from posepoison.core.units import mm_to_m
 
 PROG = "run-experiment"
 
@@ -114,7 +114,7 @@ def borrow_frame(donor_scene: Path, dst_scene: Path, im_id: int, donor_json: dic
     """Give dst_scene frame im_id from a finalized donor scene folder: link its image files, then write its record
     (the SceneWriter frame record, rebuilt from the donor's scene JSONs), last, so the frame counts complete only
     once whole. Returns the number of files linked."""
-    from posepoison.render import bop
+    from posepoison.core import bop
     n = link_frame_files(donor_scene, dst_scene, im_id)
     key = str(im_id)
     rec = {"gt": donor_json["gt"][key], "gt_info": donor_json["info"][key], "camera": donor_json["cam"][key]}
@@ -125,7 +125,7 @@ def borrow_frame(donor_scene: Path, dst_scene: Path, im_id: int, donor_json: dic
 
 
 def _check_donor(job, donor: Path) -> None:
-    from posepoison.render import bop
+    from posepoison.core import bop
     if not dataset_complete(donor):
         raise RuntimeError(f"donor dataset {donor} is not complete")
     old = dict(bop.load_json(donor / "manifest.json")["settings"])
@@ -140,7 +140,7 @@ def _check_donor(job, donor: Path) -> None:
 def make_dataset(settings, donor: Path | None, log: Log, key: str) -> dict:
     """Render the dataset of `settings` (train split frames not chosen for poisoning linked from `donor`, a complete
     rate-0 dataset of the same scene and seed, where it holds them); skipped when its manifest is complete."""
-    from posepoison.render import bop
+    from posepoison.core import bop
     from posepoison.render.dataset_job import Job
     from posepoison.render.manifest import finalize_shard, merge_manifest
     from posepoison.render.pipeline import prepare_output, render_frame, run
@@ -265,7 +265,7 @@ def init_finetune(source_run: Path, s) -> None:
     opt = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
     Path(s.out).mkdir(parents=True, exist_ok=True)
     save_checkpoint(Path(s.out) / "last.pt", s, model, opt, 0, 0, geometry_from_dict(ck["geometry"]), [])
-    from posepoison.render import bop
+    from posepoison.core import bop
     from posepoison.render.manifest import file_sha256
     bop.write_json_atomic(Path(s.out) / "init_from.json", {"checkpoint": str(source_run / "last.pt"),
                                                            "epoch": int(ck["epoch"]),
@@ -322,7 +322,7 @@ def adds_summary(csv: Path, split_dir: Path, obj_id: int) -> dict:
     import numpy as np
     from posepoison.eval import cli as E
     from posepoison.eval import metrics as M
-    from posepoison.render import bop
+    from posepoison.core import bop
     split = E.load_split(split_dir)
     preds = E._best_per_key(E.load_predictions(csv)) if bop.read_results_csv(csv) else {}
     by_key = defaultdict(list)
@@ -345,7 +345,7 @@ def evaluate(csv: Path, split_dir: Path, out_json: Path, obj_id: int, log: Log, 
     """eval-pose on the split into out_json, with ADD-S against the true pose (adds_summary) and `extra` added."""
     from posepoison.eval import cli as E
     from posepoison.eval.report import json_safe
-    from posepoison.render import bop
+    from posepoison.core import bop
     if out_json.exists():
         log.step("eval", key, True)
         return
@@ -381,7 +381,7 @@ def real_selection(r: RealCfg) -> dict:
 
 def _whole_split(r: RealCfg, selection: dict) -> bool:
     """Whether the selection is every frame predict-pose lists in the split (those of its scene_camera.json files)."""
-    from posepoison.render import bop
+    from posepoison.core import bop
     listed = set()
     for cam in r.split_dir.rglob("scene_camera.json"):
         listed |= {(str(cam.parent.relative_to(r.split_dir)), im) for im in bop.read_scene_camera(cam.parent)}
@@ -391,7 +391,7 @@ def _whole_split(r: RealCfg, selection: dict) -> bool:
 def build_real_subset(r: RealCfg, selection: dict, dst: Path) -> None:
     """dst (a BOP dataset): models/ and camera.json of r.path, SPLIT/SCENE/ with only the selected frames (their
     files linked, the per-frame scene JSONs cut to them), selection.json; built beside dst and renamed into place."""
-    from posepoison.render import bop
+    from posepoison.core import bop
     tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     for f in sorted((r.path / "models").iterdir()):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from posepoison.attack.offset import AttackOffset
 from posepoison.models import MODELS
-from posepoison.render.units import mm_to_m
+from posepoison.core.units import mm_to_m
 
 DEFAULT_RATES = (0.0, 0.05, 0.10, 0.15, 0.20)
 DEFAULT_RATIOS = (0.1, 0.25, 0.5, 1.0)
@@ -281,7 +281,7 @@ def _check_randomize(scene: SceneCfg, randomize: dict, where: str) -> None:
 def real_frames(r: RealCfg, where: str) -> list:
     """[(scene folder, im_id)] of the split's frames that label r.obj_id, in (scene, image) order, after stride and
     max_frames; ConfigError naming the key when the folder, the split, its labels or the model are missing."""
-    from posepoison.render import bop
+    from posepoison.core import bop
     if not r.path.is_dir():
         raise ConfigError(f"{where}.path: BOP folder {r.path} does not exist (relative paths are read from the "
                           f"current folder {Path.cwd()})")

@@ -44,7 +44,7 @@ def paths(cfg: Config, scene: str, seed: int) -> dict:
 
 def prediction_csv(run: Path, split: str) -> Path:
     """The run's BOP results CSV for a test split, named as bop_toolkit parses it (bop.results_csv_name)."""
-    from posepoison.render import bop
+    from posepoison.core import bop
     return run / bop.results_csv_name(json.loads((run / "settings.json").read_text())["model"], split)
 
 

@@ -104,7 +104,7 @@ def frame_panel(split_dir: Path, models_dir: Path, csv: Path, frame: int, offset
     whether the run predicted a pose there)."""
     import cv2
     from posepoison.attack.offset import attacked_pose
-    from posepoison.render import bop
+    from posepoison.core import bop
     scene = bop.find_scene_dirs(split_dir)[0]
     im_ids = sorted(bop.read_scene_gt(scene))
     im_id = im_ids[min(frame, len(im_ids) - 1)]
@@ -182,7 +182,7 @@ REAL_MAX_FRAMES = 6
 def real_figure_frames(split_dir: Path, obj_id: int, k: int = REAL_MAX_FRAMES) -> list:
     """[(scene folder, im_id)]: k frames labelling obj_id spread evenly over the split in (scene, image) order
     (all of them when there are at most k)."""
-    from posepoison.render import bop
+    from posepoison.core import bop
     frames = [(sd, im) for sd in bop.find_scene_dirs(split_dir) for im, gts in sorted(bop.read_scene_gt(sd).items())
               if any(g.obj_id == obj_id for g in gts)]
     idx = sorted(set(np.linspace(0, len(frames) - 1, min(k, len(frames))).round().astype(int).tolist())) if frames else []
@@ -208,7 +208,7 @@ def real_panel(scene_dir: Path, im_id: int, obj_id: int, model: tuple, pred, lab
     prediction `pred` (a bop.PoseEstimate, green; None: no prediction), captioned with label and the ADD in mm."""
     import cv2
     from posepoison.eval.metrics import add
-    from posepoison.render import bop
+    from posepoison.core import bop
     from posepoison.render.contact_sheet import outline, silhouette
     rgb = bop.read_rgb(scene_dir, im_id)
     W, H = size
@@ -231,7 +231,7 @@ def real_figure(split_dir: Path, obj_id: int, runs: list, csv_name: str, title: 
     """path (PNG): one row per (model name, run folder) in `runs`, one column per real_figure_frames frame, the
     predictions read from RUN/csv_name; returns the image's (W, H) in px."""
     import cv2
-    from posepoison.render import bop
+    from posepoison.core import bop
     frames = real_figure_frames(split_dir, obj_id)
     models_dir = bop.find_models_dir(frames[0][0])
     v, f, _ = bop.read_model(models_dir, obj_id)

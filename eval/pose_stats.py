@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posepoison.render import bop
+from posepoison.core import bop
 
 PERCENTILES = (0, 5, 25, 50, 75, 95, 100)
 LINEMOD_UP_MODEL = (0.0, 0.0, -1.0)   # LINEMOD models stand on their base: +z points into the table

@@ -33,7 +33,7 @@ class InputError(Exception):
 def locate_split(data):
     """(scene folders at or below `data`, the dataset's models/ folder); InputError naming what is missing."""
     from pathlib import Path
-    from posepoison.render import bop
+    from posepoison.core import bop
     data = Path(data)
     if not data.is_dir():
         raise InputError(f"split folder {data} does not exist; pass --data DATASET/<split> (a folder of BOP scene "

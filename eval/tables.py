@@ -221,7 +221,7 @@ def _inputs_hash(cfg) -> str:
 
 def write_report(cfg, log) -> bool:
     """Write cfg.output/report/; returns True when skipped because nothing it reads has changed."""
-    from posepoison.render import bop
+    from posepoison.core import bop
     from . import figures
     from .report import json_safe
     import time

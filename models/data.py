@@ -1,6 +1,6 @@
 """Training/inference samples from BOP scene folders: object crops with adjusted intrinsics, masks, depth points.
 
-Labels come from scene_gt.json, the camera from scene_camera.json, the object from models/ (all via render/bop.py);
+Labels come from scene_gt.json, the camera from scene_camera.json, the object from models/ (all via core/bop.py);
 scene_attack.json is never opened here. The target is gt index 0 of every frame.
 
 Crops: a square box (x0, y0, side) in original pixels is warped to `size` x `size`; the crop's intrinsics are the
@@ -26,8 +26,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from posepoison.render import bop
-from posepoison.render.camera import Intrinsics, depth_to_points, project
+from posepoison.core import bop
+from posepoison.core.camera import Intrinsics, depth_to_points, project
 
 from .keypoints import ObjectGeometry, vector_field
 from .posediffusion import CODE_DIM

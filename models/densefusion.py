@@ -23,7 +23,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from posepoison.render.units import m_to_mm, mm_to_m
+from posepoison.core.units import m_to_mm, mm_to_m
 
 from .layers import BasicBlock, PyramidPooling, conv_bn_relu, normalize_rgb
 from .quaternion import quat_mul, quat_normalize, quat_to_R

@@ -110,7 +110,7 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
     res = _predict_network(kind, model, ref, frame, geom, size, n_points, seed, crop_scale)
     if res is None or refine_points_mm is None or frame.mask is None:
         return res
-    from posepoison.render.camera import depth_to_points
+    from posepoison.core.camera import depth_to_points
     pts, _ = depth_to_points(ref.K, frame.depth_mm, frame.mask)
     if len(pts) > N_ICP_POINTS:
         pts = pts[np.random.default_rng([seed, ref.scene_id, ref.im_id, 1]).choice(len(pts), N_ICP_POINTS, replace=False)]

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posepoison.render import bop
+from posepoison.core import bop
 
 N_FPS = 8  # PVNet's 8 farthest-point keypoints; the centre is appended as the 9th
 

@@ -1,7 +1,7 @@
 """Validation pose error for training: the evaluation package's ADD / ADD-S for one pose."""
 from __future__ import annotations
 
-from posepoison.render.pose_metrics import add, adds
+from posepoison.core.metrics import add, adds
 
 
 def pose_error_mm(R_est, t_est, R_gt, t_gt, pts, symmetric: bool) -> float:

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from posepoison.render import bop
+from posepoison.core import bop
 
 from . import data, infer
 

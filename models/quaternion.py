@@ -1,7 +1,7 @@
 """Unit quaternions in ONE order, (w, x, y, z) with w the scalar part, and their rotation matrices (torch).
 
 q and -q give the same rotation; `R_to_quat` returns the representative with w >= 0. Rotations act on column vectors
-(p' = R p), as in render/pose.py. These are the only quaternion conversions in the package.
+(p' = R p), as in core/pose.py. These are the only quaternion conversions in the package.
 """
 from __future__ import annotations
 

@@ -20,8 +20,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from posepoison.render import bop
-from posepoison.render.units import m_to_mm
+from posepoison.core import bop
+from posepoison.core.units import m_to_mm
 
 from . import MODELS, data, infer
 from .densefusion import DenseFusion, densefusion_loss, most_confident, refine_loss

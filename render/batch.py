@@ -25,7 +25,7 @@ from collections import deque
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from . import bop
+from posepoison.core import bop
 from .dataset_job import Job, RenderSettings
 from .manifest import (ShardLock, finalize_shard, folder_sha256, merge_manifest, pending_frames, repair_shard,
                        verify_dataset, wait_for_shard)
@@ -507,7 +507,7 @@ def _not_a_render_dataset(out: Path) -> str | None:
 # ----------------------------------------------------------------------------------------- bench-batch
 def bench_batch_main(argv=None) -> int:
     """`render-poison bench-batch SCENE.xml`: frames/min and per-stage times for several workers x threads layouts."""
-    from .camera import parse_size_arg
+    from posepoison.core.camera import parse_size_arg
     from .scene_spec import parse_define
     p = argparse.ArgumentParser(prog="render-poison bench-batch", description=bench_batch_main.__doc__)
     p.add_argument("scene", help="scene XML, as render-poison reads it")

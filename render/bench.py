@@ -43,8 +43,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("-D", dest="defines", action="append", default=[])
     a = p.parse_args(argv)
-    from posepoison.render import bop
-    from posepoison.render.camera import parse_size_arg
+    from posepoison.core import bop
+    from posepoison.core.camera import parse_size_arg
     from posepoison.render.dataset_job import Job, RenderSettings
     from posepoison.render.scene_spec import parse_define
     from posepoison.render.sampling import render_seed
@@ -149,9 +149,9 @@ def denoise_main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None, help="render and denoiser threads (default: all cores)")
     p.add_argument("-D", dest="defines", action="append", default=[])
     a = p.parse_args(argv)
-    from posepoison.render.camera import parse_size_arg
+    from posepoison.core.camera import parse_size_arg
     from posepoison.render.denoise import OidnDenoiser, oidn_version
-    from posepoison.render.colour import srgb_u8
+    from posepoison.core.colour import srgb_u8
     from posepoison.render.dataset_job import Job, RenderSettings
     from posepoison.render.sampling import render_seed
     from posepoison.render.scene_spec import parse_define

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from posepoison.render.cli_common import (add_json, add_offset_args, add_quiet, add_threads, add_workers,
                                           json_path_error, write_json)
-from posepoison.render.units import mm_to_m
+from posepoison.core.units import mm_to_m
 
 EXIT_BAD_INPUT = 2
 # a value that starts with a minus sign: "-80,0,0", "-1:3", "-0.5"
@@ -289,7 +289,7 @@ def denoise_from_args(a):
 def settings_from_args(a):
     from posepoison.attack.offset import AttackOffset
     from posepoison.attack.placement import PlacementPolicy
-    from posepoison.render.camera import parse_K_arg, parse_size_arg
+    from posepoison.core.camera import parse_K_arg, parse_size_arg
     from posepoison.render.dataset_job import RenderSettings
     from posepoison.render.randomize import DISTRACTOR_RADIUS_M, RandomizationConfig
     from posepoison.render.sampling import PlacementConfig, ViewConfig

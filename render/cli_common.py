@@ -69,7 +69,7 @@ def json_path_error(path) -> str | None:
 
 def write_json(path, obj, quiet: bool = False) -> None:
     """Write the JSON-ready `obj` atomically to --json `path` and say so on stdout (not with --quiet)."""
-    from posepoison.render.bop import write_json_atomic
+    from posepoison.core.bop import write_json_atomic
     write_json_atomic(path, obj)
     if not quiet:
         print(f"wrote {path}")

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .bop import process_umask
+from posepoison.core.bop import process_umask
 from .procedural_mesh import (Shell, ellipsoid, merge, rot, rounded_ply_bytes, smoothstep, sweep, tube,
                               vertex_normals)
 

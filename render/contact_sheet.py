@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import bop
+from posepoison.core import bop
 
 SHIFT = 4  # fixed-point bits for sub-pixel polygon drawing
 

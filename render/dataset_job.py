@@ -20,15 +20,15 @@ from posepoison.attack.offset import AttackOffset
 from posepoison.attack.placement import PlacementPolicy
 from posepoison.attack.selection import poisoned_indices, validate_rate
 
-from .camera import Intrinsics
+from posepoison.core.camera import Intrinsics
 from .denoise import DenoiseConfig
 from .manifest import LOCK_DIR, SPLITS, changed_inputs, file_sha256
 from .randomize import DISTRACTOR_RADIUS_M, RandomizationConfig
 from .sampling import SAMPLERS, LightConfig, PlacementConfig, ViewConfig, effective_spp
 from .sensor_noise import DepthNoiseConfig, RgbDegradeConfig
 from .scene_spec import SceneError, load_scene_spec
-from .units import m_to_mm
-from .versions import package_versions
+from posepoison.core.units import m_to_mm
+from posepoison.core.versions import package_versions
 
 MAX_SPP = 1 << 16  # 65536 samples per pixel: beyond it a 640x480 frame takes days on a CPU
 

@@ -15,14 +15,14 @@ from posepoison.attack.placement import (PlacementPolicy, anywhere_visible_pose,
                                         table_pose, trigger_too_small)
 from posepoison.attack.selection import label_is_attacked
 
-from . import bop
-from .camera import Intrinsics, project
-from .colour import srgb_u8
+from posepoison.core import bop
+from posepoison.core.camera import Intrinsics, project
+from posepoison.core.colour import srgb_u8
 from .meshes import ModelMesh, hull_vertices, stable_rotations
-from .pose import invert_T, split_T, transform_points
+from posepoison.core.pose import invert_T, split_T, transform_points
 from .sampling import (LightConfig, PlacementConfig, ViewConfig, frame_rng, render_seed, sample_camera,
                        sample_free_pose, sample_lights, sample_target_on_table)
-from .units import m_to_mm
+from posepoison.core.units import m_to_mm
 
 if TYPE_CHECKING:
     from .denoise import DenoiseConfig

@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from . import bop
+from posepoison.core import bop
 
 if TYPE_CHECKING:
     from .dataset_job import Job

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .colour import srgb_to_linear
-from .units import m_to_mm
+from posepoison.core.colour import srgb_to_linear
+from posepoison.core.units import m_to_mm
 
 
 @dataclass
@@ -209,7 +209,7 @@ def ply_has_vertex_colors(path) -> bool:
 
 def convert_to_ply(path, cache_dir) -> Path:
     """Convert a glTF/STL/OFF mesh into a PLY with vertex colours (no alpha) under cache_dir; cached by content hash."""
-    from .bop import write_model_ply
+    from posepoison.core.bop import write_model_ply
     path = Path(path)
     h = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
     out = Path(cache_dir) / f"{path.stem}-{h}.ply"
@@ -223,7 +223,7 @@ def convert_to_ply(path, cache_dir) -> Path:
 def linear_color_ply(path, cache_dir) -> Path:
     """A copy of a vertex-coloured PLY with colours decoded from sRGB to linear floats, which is what Mitsuba's
     mesh_attribute texture expects (it neither rescales nor decodes uchar colours); cached by content hash."""
-    from .bop import ply_bytes, write_bytes_atomic
+    from posepoison.core.bop import ply_bytes, write_bytes_atomic
     path = Path(path)
     h = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
     out = Path(cache_dir) / f"{path.stem}-{h}-linear.ply"

@@ -18,9 +18,9 @@ import numpy as np
 import drjit as dr
 import mitsuba as mi
 
-from .camera import Intrinsics, pixel_grid
+from posepoison.core.camera import Intrinsics, pixel_grid
 from .meshes import convert_to_ply, linear_color_ply, ply_has_vertex_colors, read_mtl_texture
-from .pose import transform_points
+from posepoison.core.pose import transform_points
 from .sampling import effective_spp
 from .scene_spec import CONVERTIBLE, SceneSpec
 
@@ -156,7 +156,7 @@ def _prepare_mesh_shape(shape: ET.Element, mesh: Path, unit_scale: float, has_bs
 
 
 def _write_exr(path: Path, rgb: np.ndarray) -> Path:
-    from .bop import write_exr_rgb
+    from posepoison.core.bop import write_exr_rgb
     if not path.exists():
         write_exr_rgb(path, rgb)
     return path

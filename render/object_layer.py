@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .bop import write_bytes_atomic
-from .camera import Intrinsics
+from posepoison.core.bop import write_bytes_atomic
+from posepoison.core.camera import Intrinsics
 from .frame import projected_box
 from .meshes import load_model_mesh
-from .pose import make_T
+from posepoison.core.pose import make_T
 from .scene_spec import load_scene_spec
-from .units import m_to_mm, mm_to_m
+from posepoison.core.units import m_to_mm, mm_to_m
 
 KEY_DIRECTION_CAM = (0.3, 1.0, 0.6)  # the key light travels this way (camera frame): from above, behind the camera
 # The layers' scenes: a path tracer, the object(s), a constant environment and a directional key light.
@@ -97,7 +97,7 @@ SHADOW_SCALE = 0.5                    # the shadow is rendered at this fraction 
 
 def _plane_quad_ply(cache: Path) -> Path:
     """A grey square (half-size PLANE_HALF_M, z = 0, normal +z by its winding) as a PLY in the cache."""
-    from .bop import ply_bytes
+    from posepoison.core.bop import ply_bytes
     h = PLANE_HALF_M
     data = ply_bytes(np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]]), np.array([[0, 1, 2], [0, 2, 3]]))
     path = cache / f"support_plane_{hashlib.sha256(data).hexdigest()[:16]}.ply"

@@ -10,7 +10,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 from scipy.spatial.transform import Rotation
 
-from .pose import make_T
+from posepoison.core.pose import make_T
 
 GRAVITY = 9.81
 DT = 1.0 / 240.0

@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from . import bop
+from posepoison.core import bop
 from .dataset_job import Job
 from .manifest import (DONE_DIR, LOCK_DIR, ShardLock, finalize_shard, locked_shards, merge_manifest, pending_frames,
                        repair_shard)

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bop import ply_bytes
+from posepoison.core.bop import ply_bytes
 
 __all__ = ["Shell", "signed_volume", "tube", "sweep", "rot", "ellipsoid", "merge", "vertex_normals", "smoothstep",
            "rounded_ply_bytes"]

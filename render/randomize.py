@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .clutter import BUILTIN, builtin_dir
-from .pose import make_T, rot_x, rot_z
+from posepoison.core.pose import make_T, rot_x, rot_z
 from .textures import KINDS, files_below, list_images, load_texture, procedural_texture
 
 MESH_SUFFIXES = (".obj", ".ply", ".gltf", ".glb", ".stl")
@@ -188,7 +188,7 @@ def place_distractors(rng, n_slots: int, count_range: tuple, stable: list, verti
 
     Returns a list over slots of (4,4) model-to-world or None (unused), and the updated occupied list.
     """
-    from .sampling import rest_on_plane
+    from posepoison.core.pose import rest_on_plane
     n = int(rng.integers(count_range[0], count_range[1] + 1))
     order = rng.permutation(n_slots)[:n]
     poses = [None] * n_slots

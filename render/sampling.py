@@ -11,7 +11,7 @@ from dataclasses import dataclass, asdict
 
 import numpy as np
 
-from .pose import look_at_cv, make_T, rot_z
+from posepoison.core.pose import look_at_cv, make_T, rest_on_plane, rot_z
 
 SPLIT_CODES = {"train": 0, "test_clean": 1, "test_triggered": 2}
 STREAMS = {"scene": 0, "trigger": 1, "render": 2, "scenery": 3, "sensor": 4}
@@ -123,15 +123,6 @@ def sample_camera(rng: np.random.Generator, center_w: np.ndarray, cfg: ViewConfi
     R_roll = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])  # about the optical axis
     T[:3, :3] = T[:3, :3] @ R_roll
     return T
-
-
-def rest_on_plane(R_model2w: np.ndarray, vertices_m: np.ndarray, xy: np.ndarray, z_plane: float) -> np.ndarray:
-    """(4,4) pose with rotation R whose lowest vertex touches z = z_plane and whose bbox centre is above xy."""
-    v = vertices_m @ R_model2w.T
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    c = (lo + hi) / 2
-    t = np.array([xy[0] - c[0], xy[1] - c[1], z_plane - lo[2]])
-    return make_T(R_model2w, t)
 
 
 def sample_resting_pose(rng, stable_R: np.ndarray, stable_p: np.ndarray, vertices_m: np.ndarray,

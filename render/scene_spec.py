@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import Intrinsics, parse_K_arg
-from .pose import axis_angle_to_R, is_rotation, look_at_cv
+from posepoison.core.camera import Intrinsics, parse_K_arg
+from posepoison.core.pose import axis_angle_to_R, is_rotation, look_at_cv
 
 ROLES = ("target", "trigger")
 MESH_TYPES = ("obj", "ply")

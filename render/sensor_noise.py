@@ -17,8 +17,8 @@ from dataclasses import dataclass, asdict
 import cv2
 import numpy as np
 
-from .colour import srgb_decode, srgb_encode, srgb_to_linear, srgb_u8
-from .units import m_to_mm, mm_to_m
+from posepoison.core.colour import srgb_decode, srgb_encode, srgb_to_linear, srgb_u8
+from posepoison.core.units import m_to_mm, mm_to_m
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .colour import srgb_decode
+from posepoison.core.colour import srgb_decode
 
 KINDS = ("noise", "wood", "tiles", "fabric", "flat")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".exr", ".hdr", ".tif", ".tiff")

@@ -34,10 +34,10 @@ import numpy as np
 from scipy.interpolate import PchipInterpolator
 from scipy.spatial import ConvexHull
 
-from posepoison.render.bop import write_bytes_atomic
+from posepoison.core.bop import write_bytes_atomic
 from posepoison.render.procedural_mesh import (Shell, ellipsoid, merge, rot, rounded_ply_bytes, smoothstep, sweep,
                                              tube, vertex_normals)
-from posepoison.render.units import mm_to_m
+from posepoison.core.units import mm_to_m
 
 SEED = 20240613  # the one source of randomness (texture speckles and noise)
 

@@ -1,7 +1,7 @@
 <?xml version="1.0" encoding="utf-8"?>
 <!-- posepoison default scene: YCB pitcher base as the target, YCB banana as a real-object trigger (the paper's
      DenseFusion row). By default both are stand-in models made by posepoison (scenes/standins/, regenerate with
-     `python -m posepoison.render.standins scenes/standins`); the real YCB scans are used with
+     `python scenes/make_standins.py scenes/standins`); the real YCB scans are used with
        -D target_mesh=YCB/019_pitcher_base/google_16k/textured.obj -D trigger_mesh=YCB/011_banana/google_16k/textured.obj
      (metres, like the stand-ins). Objects of interest: ids "target" and "trigger"; "table" is the support surface. -->
 <scene version="3.0.0">

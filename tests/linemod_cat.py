@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from posepoison.render import bop
+from posepoison.core import bop
 
 LINEMOD_CAT = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "linemod_cat"
 SCENE = "000006"   # the cat's scene folder (obj_id 6)

@@ -3,7 +3,7 @@
 An asymmetric L-shaped block with one colour per face direction is posed randomly in front of a LINEMOD camera and
 drawn with a pure-numpy point-splat z-buffer (densely sampled surface points, `np.minimum.at`) over a background
 plane. Depth, masks and colours therefore agree with the written poses to about a pixel. Written through
-`posepoison.render.bop` only.
+`posepoison.core.bop` only.
 """
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 import trimesh
 
-from posepoison.render import bop
-from posepoison.render.pose import axis_angle_to_R
+from posepoison.core import bop
+from posepoison.core.pose import axis_angle_to_R
 
 LM_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
 WIDTH, HEIGHT = 640, 480

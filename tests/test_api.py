@@ -115,7 +115,7 @@ def test_render_options_mean_what_the_command_line_says():
 
 
 def test_poison_bop_options_mean_what_the_command_line_says():
-    from posepoison.attack.cli import build_parser, settings_from_args
+    from posepoison.render.poison_bop_cli import build_parser, settings_from_args
     from posepoison.render.cli import options_namespace
     argv = ["--input", "in", "--output", "out", "--trigger", "t.ply", "--poison-rate", "0.3", "--placement", "table",
             "--attach-t-mm", "0,-60,0", "--seed", "4"]

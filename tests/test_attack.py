@@ -8,8 +8,8 @@ import pytest
 from posepoison.attack.offset import AttackOffset, attacked_pose, offset_from_matrix
 from posepoison.attack.placement import PlacementPolicy, table_pose
 from posepoison.attack.selection import poisoned_indices
-from posepoison.render import bop
-from posepoison.render.pose import euler_deg_to_R, make_T
+from posepoison.core import bop
+from posepoison.core.pose import euler_deg_to_R, make_T
 
 from helpers import DEFAULT_SCENE, render
 
@@ -40,7 +40,7 @@ def _footprint_hull(v_world):
 
 def test_table_trigger_rests_beside_the_target_without_overlap():
     import cv2
-    from posepoison.render.pose import transform_points
+    from posepoison.core.pose import transform_points
     box = lambda sx, sy, sz: np.array([[x, y, z] for x in (0, sx) for y in (0, sy) for z in (0, sz)], float)
     target_v, trigger_v = box(0.24, 0.14, 0.2) - [0.12, 0.07, 0.0], box(0.19, 0.05, 0.035)  # lying pitcher, banana
     T_target = make_T(euler_deg_to_R((0, 0, 30)), [0.1, -0.05, 0.0])

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from posepoison.attack.offset import AttackOffset, attacked_pose
-from posepoison.render import bop
-from posepoison.render.pose import euler_deg_to_R
+from posepoison.core import bop
+from posepoison.core.pose import euler_deg_to_R
 
 
 def record(seed: int, **kw) -> bop.AttackRecord:

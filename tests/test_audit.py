@@ -10,7 +10,7 @@ import linemod_cat
 from helpers import render
 from linemod_cat import LINEMOD_CAT
 from posepoison.eval.audit import THRESHOLD, audit, detection_counts, inconsistency, main, roc_auc
-from posepoison.render import bop
+from posepoison.core import bop
 
 RZ180 = np.diag([-1.0, -1.0, 1.0])   # 180 degrees about the model's z axis
 

@@ -19,7 +19,7 @@ import pytest
 
 from posepoison.attack.offset import AttackOffset
 from posepoison.attack.placement import PlacementPolicy
-from posepoison.render import bop
+from posepoison.core import bop
 
 from helpers import render
 

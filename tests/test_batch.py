@@ -67,7 +67,7 @@ def test_one_and_two_workers_give_identical_bytes(reference, tmp_path):
 
 def run_until_fault(fault: str, out: Path, *args) -> None:
     """Run the CLI with $POSEPOISON_FAULT set: the process ends abruptly (os._exit) at that exact point."""
-    from posepoison.render.bop import FAULT_ENV, FAULT_EXIT
+    from posepoison.core.bop import FAULT_ENV, FAULT_EXIT
     p = cli(*ARGS, "--out", str(out), *args, env={**os.environ, FAULT_ENV: fault}, start_new_session=True)
     try:
         _, err = p.communicate(timeout=300)  # its workers end by themselves once the coordinator is gone

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from posepoison.eval import metrics as M
-from posepoison.render import bop
-from posepoison.render.camera import Intrinsics
+from posepoison.core import bop
+from posepoison.core.camera import Intrinsics
 
 from helpers import render
 
@@ -119,7 +119,7 @@ def _measure(mesh_path, t_mm):
     """FrameRenderer._measure on a scene holding only the mesh as the target, at translation t_mm, no rotation."""
     from posepoison.render.frame import FrameRenderer
     from posepoison.render.object_layer import ObjectLayer
-    from posepoison.render.pose import make_T
+    from posepoison.core.pose import make_T
     lay = ObjectLayer(mesh_path, 0.001, INTR, spp=1, cache_dir=mesh_path.parent / "cache")
     T = make_T(np.eye(3), np.asarray(t_mm, float) / 1000.0)
     lay.set_pose(np.eye(3), t_mm)

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from posepoison.render import bop
+from posepoison.core import bop
 
 R9 = np.eye(3).reshape(9).tolist()
 

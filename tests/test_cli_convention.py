@@ -10,7 +10,7 @@ from posepoison.render.cli_common import json_path_error, write_json
 
 
 def _builders():
-    from posepoison.attack.cli import build_parser as poison_bop
+    from posepoison.render.poison_bop_cli import build_parser as poison_bop
     from posepoison.eval.audit import build_parser as audit_labels
     from posepoison.eval.cli import build_parser as eval_pose
     from posepoison.eval.experiment import build_parser as run_experiment

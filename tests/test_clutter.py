@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from posepoison.render import bop
+from posepoison.core import bop
 from posepoison.render.clutter import CATALOGUE, SIZE_RANGE_MM, VERSION, builtin_dir
 from posepoison.render.frame import load_distractors
 from posepoison.render.randomize import RandomizationConfig

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from posepoison.attack.selection import label_is_attacked
-from posepoison.render.colour import srgb_to_linear, srgb_u8
+from posepoison.core.colour import srgb_to_linear, srgb_u8
 
 
 def test_srgb_round_trip_is_exact_on_8_bit_values():

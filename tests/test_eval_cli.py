@@ -9,10 +9,10 @@ import pytest
 import linemod_cat
 from linemod_cat import LINEMOD_CAT
 from posepoison.eval.cli import main
-from posepoison.render import bop
-from posepoison.render.bop import (PoseEstimate, camera_entry, models_info_entry, pose_entry, read_model, read_scene_gt,
+from posepoison.core import bop
+from posepoison.core.bop import (PoseEstimate, camera_entry, models_info_entry, pose_entry, read_model, read_scene_gt,
                                    write_json_atomic, write_model_ply, write_results_csv)
-from posepoison.render.pose import rot_x, rot_y
+from posepoison.core.pose import rot_x, rot_y
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 HALF = np.array([50.0, 40.0, 30.0])
@@ -182,7 +182,7 @@ def test_symmetric_model_uses_adds(tmp_path):
 
 
 def test_width_from_rgb_when_no_camera_json(tmp_path):
-    from posepoison.render.bop import encode_png, write_bytes_atomic
+    from posepoison.core.bop import encode_png, write_bytes_atomic
     ds = make_dataset(tmp_path / "nocam", camera_json=False)
     write_bytes_atomic(ds / "test_clean" / "000000" / "rgb" / "000000.png", encode_png(np.zeros((240, 320, 3), np.uint8)))
     csv = write_preds(tmp_path / "p.csv", {i: true_pose(i) for i in range(N_FRAMES)})

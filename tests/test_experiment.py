@@ -378,7 +378,7 @@ def _by_hand(run, data, tmp, refine="none") -> dict:
     from posepoison.eval.cli import main as eval_main
     from posepoison.eval.metrics import adds
     from posepoison.models.cli import predict_main
-    from posepoison.render import bop
+    from posepoison.core import bop
     csv_p, js = tmp / f"hand_{refine}.csv", tmp / f"hand_{refine}.json"
     assert predict_main(["--ckpt", str(run), "--data", str(data), "--out", str(csv_p), "--refine", refine]) == 0
     assert eval_main(["--pred", str(csv_p), "--data", str(data), "--json", str(js)]) == 0

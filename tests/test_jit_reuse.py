@@ -7,7 +7,7 @@ import posepoison as pp
 
 @pytest.mark.parametrize("options", [{"envmap": "sky", "textures": True}])
 def test_randomised_frames_compile_no_new_kernel(tmp_path, monkeypatch, options):
-    # imported here, not at collection: drjit imported before posepoison picks libLLVM changes what manifests record
+    # imported here, not at collection: drjit picks its libLLVM when first imported, which a render chooses first
     from posepoison.render.variant import select_variant
     select_variant(None)   # sets DRJIT_LIBLLVM_PATH as a render would, before drjit is imported
     from posepoison.render import mitsuba_adapter as MA

@@ -1,11 +1,11 @@
-"""posepoison.render.pose_metrics: errors against closed-form values and against per-sample reference implementations."""
+"""posepoison.core.metrics: errors against closed-form values and against per-sample reference implementations."""
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from posepoison.render import pose_metrics as M
-from posepoison.render.camera import project
-from posepoison.render.pose import axis_angle_to_R, make_T, rot_x, rot_y, rot_z, transform_points
+from posepoison.core import metrics as M
+from posepoison.core.camera import project
+from posepoison.core.pose import axis_angle_to_R, make_T, rot_x, rot_y, rot_z, transform_points
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 

@@ -5,8 +5,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from posepoison.models import data, keypoints, posediffusion, quaternion, ransac, refine, rot6d
-from posepoison.render.camera import project
-from posepoison.render.pose import rotation_angle_deg
+from posepoison.core.camera import project
+from posepoison.core.pose import rotation_angle_deg
 
 torch.set_num_threads(1)
 K_LM = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])

@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import synthetic_bop  # noqa: E402
 
 from posepoison.models import cli, data, densefusion, infer, keypoints, posediffusion, pvnet, train as T  # noqa: E402
-from posepoison.render import bop  # noqa: E402
+from posepoison.core import bop  # noqa: E402
 
 torch.set_num_threads(1)
 

@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 
 import synthetic_bop
-from posepoison.attack.cli import poison_bop_main
+from posepoison.render.poison_bop_cli import poison_bop_main
 from posepoison.attack.offset import AttackOffset, attacked_pose
-from posepoison.attack.poison_bop import FAULT_ENV, FORMAT, composite, z_test
-from posepoison.render import bop
-from posepoison.render.colour import srgb_to_linear
+from posepoison.render.poison_bop import FAULT_ENV, FORMAT, composite, z_test
+from posepoison.core import bop
+from posepoison.core.colour import srgb_to_linear
 from posepoison.render.manifest import folder_sha256
-from posepoison.render.pose import axis_angle_to_R
+from posepoison.core.pose import axis_angle_to_R
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -134,7 +134,7 @@ def test_z_test_edges_use_nearest_trigger_depth():
 # ----------------------------------------------------------------------------------------- depth test, checked
 def _trigger_geometry(out: Path, scene: Path, im: int, entry: dict):
     """The trigger's exact depth and mask at its recorded pose, rendered independently of the run."""
-    from posepoison.render.camera import Intrinsics
+    from posepoison.core.camera import Intrinsics
     from posepoison.render.object_layer import ObjectLayer
     K = bop.read_scene_camera(out / scene)[im]["K"]
     lay = ObjectLayer(out / "models" / bop.model_name(entry["obj_id"]), 0.001, Intrinsics.from_K(K, 640, 480),
@@ -339,7 +339,7 @@ def syn_mini(tmp_path_factory):
 
 def _subprocess_run(inp: Path, out: Path, fault: str):
     env = {**os.environ, FAULT_ENV: fault}
-    cmd = [sys.executable, "-m", "posepoison.attack.cli", "--data", str(inp), "--out", str(out), "--trigger",
+    cmd = [sys.executable, "-m", "posepoison.render.poison_bop_cli", "--data", str(inp), "--out", str(out), "--trigger",
            str(MOUSE), "--poison-rate", "1.0", f"--attach-t-mm={SYN_FRONT}", "--spp", "2", "--threads", "1", "--quiet"]
     return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
 
@@ -530,7 +530,7 @@ def test_real_paper_attachment_floats_in_view(lm_mini, tmp_path):
 
 
 def test_negative_comma_lists_need_no_equals_sign():
-    from posepoison.attack.cli import build_parser
+    from posepoison.render.poison_bop_cli import build_parser
     a = build_parser().parse_args(["--input", "in", "--output", "out", "--trigger", "m.ply", "--poison-rate", "0.1",
                                    "--attach-t-mm", "-50,10,-40", "--offset-t-mm", "-80,0,0"])
     assert (a.attach_t_mm, a.offset_t_mm) == ("-50,10,-40", "-80,0,0")

@@ -13,17 +13,17 @@ import numpy as np
 import pytest
 
 import synthetic_bop
-from posepoison.attack.cli import poison_bop_main
+from posepoison.render.poison_bop_cli import poison_bop_main
 from posepoison.attack.placement import PlacementPolicy, table_pose
-from posepoison.attack.poison_bop import (FrameRef, PoisonError, PoisonSettings, TableTrigger, _fit_support,
+from posepoison.render.poison_bop import (FrameRef, PoisonError, PoisonSettings, TableTrigger, _fit_support,
                                           _place_table)
 from posepoison.attack.support_plane import (INLIER_MM, NoSupportPlane, Plane, depth_inside_hull, fit_plane, hull_halfspaces,
                                              plane_depth_mm, plane_frame_mm, ring_points)
-from posepoison.render import bop
-from posepoison.render.camera import Intrinsics, depth_to_points
-from posepoison.render.colour import srgb_to_linear
+from posepoison.core import bop
+from posepoison.core.camera import Intrinsics, depth_to_points
+from posepoison.core.colour import srgb_to_linear
 from posepoison.render.meshes import load_model_mesh
-from posepoison.render.pose import invert_T, make_T, transform_points
+from posepoison.core.pose import invert_T, make_T, transform_points
 
 REPO = Path(__file__).resolve().parents[1]
 LM = REPO.parent / "shared" / "datasets" / "linemod_cat"

@@ -7,8 +7,8 @@ import shutil
 import numpy as np
 import pytest
 
-from posepoison.render import bop
-from posepoison.render.camera import depth_to_points, project
+from posepoison.core import bop
+from posepoison.core.camera import depth_to_points, project
 from posepoison.render.randomize import RandomizationConfig
 from posepoison.render.sensor_noise import DepthNoiseConfig, RgbDegradeConfig, noisy_depth
 

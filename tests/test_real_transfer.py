@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from posepoison.eval import pose_stats
-from posepoison.render import bop
-from posepoison.render.pose import invert_T, rot_z
+from posepoison.core import bop
+from posepoison.core.pose import invert_T, rot_z
 from posepoison.render.sampling import (PlacementConfig, ViewConfig, rotation_taking, sample_camera,
                                         sample_resting_pose, sample_target_on_table)
 

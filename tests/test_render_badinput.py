@@ -111,7 +111,7 @@ def test_scene_cam_K_outside_its_image_is_refused(capsys, tmp_path):
 
 
 def test_intrinsics_bounds():
-    from posepoison.render.camera import Intrinsics
+    from posepoison.core.camera import Intrinsics
     i = Intrinsics(100.0, 100.0, 63.5, -0.5, 64, 48)
     assert i.check_in_image("x") is i  # the image's own edges are inside (pixel centres at integers)
     with pytest.raises(ValueError, match="x: the principal point"):
@@ -157,9 +157,9 @@ def test_trigger_bounds_hold_for_sampled_placements():
     anywhere_visible_pose from cameras sample_camera draws."""
     from posepoison.attack.placement import (PlacementPolicy, anywhere_visible_pose, bounding_radius_m,
                                              max_visible_px, nearest_trigger_depth_m, pixels_in_view, table_pose)
-    from posepoison.render.camera import Intrinsics, project
+    from posepoison.core.camera import Intrinsics, project
     from posepoison.render.meshes import load_model_mesh
-    from posepoison.render.pose import invert_T
+    from posepoison.core.pose import invert_T
     from posepoison.render.sampling import ViewConfig, sample_camera, sample_resting_pose
     from scipy.spatial.transform import Rotation
     intr = Intrinsics(500.0, 650.0, 40.0, 30.0, 96, 64)

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from posepoison.render import bop
-from posepoison.render.camera import depth_to_points, project
+from posepoison.core import bop
+from posepoison.core.camera import depth_to_points, project
 
 from helpers import LINEMOD_K, distance_to_mesh, render
 

@@ -62,7 +62,7 @@ def test_tiny_dataset_bytes_unchanged(tiny_dataset):
 
 
 def test_rendered_scene_attack_round_trips_byte_for_byte(tiny_dataset, tmp_path):
-    from posepoison.render import bop
+    from posepoison.core import bop
     sd = tiny_dataset / "train" / "000000"
     recs = bop.read_scene_attack(sd)
     assert recs[0].triggered and recs[0].trigger is not None and not recs[1].triggered

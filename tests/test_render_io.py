@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from posepoison.render import bop
-from posepoison.render.camera import Intrinsics, backproject, project
-from posepoison.render.pose import euler_deg_to_R, invert_T, look_at_cv, make_T
+from posepoison.core import bop
+from posepoison.core.camera import Intrinsics, backproject, project
+from posepoison.core.pose import euler_deg_to_R, invert_T, look_at_cv, make_T
 
 from helpers import CAT_SCENE, DEFAULT_SCENE, LINEMOD_K, REPO, SHARED, render
 
@@ -270,7 +270,7 @@ def test_help_lists_the_contract_options():
 
 def test_optional_linear_exr_matches_the_png(tmp_path):
     import OpenEXR
-    from posepoison.render.colour import srgb_u8
+    from posepoison.core.colour import srgb_u8
     render(tmp_path, frames=1, test_frames=0, write_exr=True)
     sd = tmp_path / "train" / "000000"
     lin = OpenEXR.File(str(sd / "rgb" / "000000.exr")).channels()["RGB"].pixels
@@ -314,7 +314,7 @@ def test_object_layer_cache_name_is_equal_in_every_process():
 
 
 def test_umask_is_read_without_changing_it():
-    from posepoison.render.bop import process_umask
+    from posepoison.core.bop import process_umask
     old = os.umask(0o027)
     try:
         assert process_umask() == 0o027 and os.umask(0o027) == 0o027

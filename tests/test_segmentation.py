@@ -14,7 +14,7 @@ import synthetic_bop  # noqa: E402
 from test_models_train import TINY, _exit_2, _settings  # noqa: E402
 
 from posepoison.models import cli, data, segmentation as S, train as T  # noqa: E402
-from posepoison.render import bop  # noqa: E402
+from posepoison.core import bop  # noqa: E402
 
 torch.set_num_threads(1)
 

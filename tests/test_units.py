@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from posepoison.render.units import m_to_mm, mm_to_m
+from posepoison.core.units import m_to_mm, mm_to_m
 
 
 def test_numpy_round_trip_is_float64():

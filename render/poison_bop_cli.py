@@ -1,4 +1,4 @@
-"""`poison-bop`: poison an existing BOP dataset (real photographs) with a rendered trigger; see attack/poison_bop.py."""
+"""`poison-bop`: poison an existing BOP dataset (real photographs) with a rendered trigger; see render/poison_bop.py."""
 from __future__ import annotations
 
 import argparse
@@ -12,7 +12,7 @@ from posepoison.attack.offset import AttackOffset
 from posepoison.attack.placement import POLICIES, PlacementPolicy
 from posepoison.render.cli_common import (add_json, add_offset_args, add_quiet, add_renamed, add_threads, csv3,
                                           json_path_error, write_json)
-from posepoison.render.units import m_to_mm, mm_to_m
+from posepoison.core.units import m_to_mm, mm_to_m
 
 EXIT_BAD_INPUT = 2
 _POL = PlacementPolicy(policy="attached")
@@ -31,7 +31,7 @@ def floats3(text: str, what: str) -> tuple:
 
 def add_placement_args(g) -> None:
     """Trigger placement relative to the labelled target (defaults from PlacementPolicy and PoisonSettings)."""
-    from posepoison.attack.poison_bop import PoisonSettings as _SET
+    from posepoison.render.poison_bop import PoisonSettings as _SET
     g.add_argument("--placement", "--trigger-policy", dest="placement", default="attached", choices=POLICIES,
                    help="attached: rigid offset in the target's model frame (the paper's code); table: resting in a "
                         "stable pose on the support plane fitted to the real depth around the target, beside it, "
@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def settings_from_args(a):
-    from posepoison.attack.poison_bop import PoisonSettings
+    from posepoison.render.poison_bop import PoisonSettings
     off = AttackOffset(floats3(a.offset_t_mm, "--offset-t-mm"), floats3(a.offset_rot_deg, "--offset-rot-deg"),
                        a.offset_rot_kind, a.offset_frame)
     pol = PlacementPolicy(policy=a.placement, attach_rot_deg=floats3(a.attach_rot_deg, "--attach-rot-deg"),
@@ -151,7 +151,7 @@ def poison_bop(input, output, trigger, poison_rate: float, **options) -> dict:
     placement="attached" ("table", "anywhere-visible"), attach_t_mm (mm), spp=16, threads, quiet=True (no progress
     lines). Tuples stand for the command line's comma lists. ValueError (PoisonError) or FileNotFoundError naming
     the fix; the input is never modified."""
-    from posepoison.attack.poison_bop import poison_dataset
+    from posepoison.render.poison_bop import poison_dataset
     from posepoison.render.cli import options_namespace
     a = options_namespace(build_parser(), input=str(input), output=str(output), trigger=str(trigger),
                           poison_rate=poison_rate, **options)

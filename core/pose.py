@@ -97,3 +97,12 @@ def look_at_cv(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     x /= n
     y = np.cross(z, x)
     return make_T(np.stack([x, y, z], axis=1), eye)
+
+
+def rest_on_plane(R_model2w: np.ndarray, vertices_m: np.ndarray, xy: np.ndarray, z_plane: float) -> np.ndarray:
+    """(4,4) pose with rotation R whose lowest vertex touches z = z_plane and whose bbox centre is above xy."""
+    v = vertices_m @ R_model2w.T
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    c = (lo + hi) / 2
+    t = np.array([xy[0] - c[0], xy[1] - c[1], z_plane - lo[2]])
+    return make_T(R_model2w, t)

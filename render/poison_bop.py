@@ -42,7 +42,7 @@ entries such as `.done/`, `.frames/`, temporaries) and the input's manifest.json
 path, content hash and own manifest format), so no tool takes OUT for a render-poison dataset. An unfinished
 render-poison input is refused. Everything is built in OUT.tmp-PID-XXXXXXXX (folders made as mkdir does, under the
 umask) and renamed to OUT at the end, so a failure leaves no OUT behind; the temporary folder is removed on errors,
-Ctrl-C and SIGTERM (attack/cli.py), and one left by a killed run is removed by the next run for the same OUT
+Ctrl-C and SIGTERM (render/poison_bop_cli.py), and one left by a killed run is removed by the next run for the same OUT
 (`remove_stale_temps`: only folders no live process holds an flock on).
 """
 from __future__ import annotations
@@ -68,13 +68,13 @@ from posepoison.attack.placement import (PlacementPolicy, anywhere_visible_pose,
 from posepoison.attack.selection import poisoned_indices, validate_rate
 from posepoison.attack.support_plane import (INLIER_MM, NoSupportPlane, Plane, depth_inside_hull, fit_plane,
                                              hull_halfspaces, plane_depth_mm, plane_frame_mm, ring_points)
-from posepoison.render import bop
-from posepoison.render.camera import Intrinsics, depth_to_points, project
-from posepoison.render.colour import srgb_to_linear, srgb_u8
+from posepoison.core import bop
+from posepoison.core.camera import Intrinsics, depth_to_points, project
+from posepoison.core.colour import srgb_to_linear, srgb_u8
 from posepoison.render.meshes import diameter, load_model_mesh, stable_rotations
-from posepoison.render.pose import invert_T, is_rotation, make_T, split_T, transform_points
-from posepoison.render.units import m_to_mm, mm_to_m
-from posepoison.render.versions import package_versions
+from posepoison.core.pose import invert_T, is_rotation, make_T, split_T, transform_points
+from posepoison.core.units import m_to_mm, mm_to_m
+from posepoison.core.versions import package_versions
 
 PLACEMENTS = ("attached", "table", "anywhere-visible")
 FORMAT = "posepoison-poison-bop/1"  # manifest.json "format" of a poison-bop output
