@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from posepoison.core.bop import process_umask
+from .cache import cache_root
 from .procedural_mesh import (Shell, ellipsoid, merge, rot, rounded_ply_bytes, smoothstep, sweep, tube,
                               vertex_normals)
 
@@ -316,10 +317,6 @@ def clutter_files() -> dict[str, bytes]:
     """file name -> PLY bytes of the set."""
     return {f"{name}.ply": rounded_ply_bytes(s.v, s.f, s.c, vertex_normals(s.v, s.f))
             for name, s in clutter_meshes().items()}
-
-
-def cache_root() -> Path:
-    return Path(os.environ.get("POSEPOISON_CACHE", Path.home() / ".cache" / "posepoison"))
 
 
 def builtin_dir(root=None) -> Path:

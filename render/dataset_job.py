@@ -21,6 +21,7 @@ from posepoison.attack.placement import PlacementPolicy
 from posepoison.attack.selection import poisoned_indices, validate_rate
 
 from posepoison.core.camera import Intrinsics
+from .cache import cache_root
 from .denoise import DenoiseConfig
 from .manifest import LOCK_DIR, SPLITS, changed_inputs, file_sha256
 from .randomize import DISTRACTOR_RADIUS_M, RandomizationConfig
@@ -228,7 +229,7 @@ class Job:
         """The process's FrameRenderer (built on first use: loads Mitsuba and the meshes)."""
         if self._frame_renderer is None:
             from .frame import FrameConfig, make_frame_renderer
-            cache = Path(os.environ.get("POSEPOISON_CACHE", Path.home() / ".cache" / "posepoison"))
+            cache = cache_root()
             cfg = FrameConfig(self.intr, self.s.seed, self.s.view, self.s.placement, self.s.lights, self.s.offset,
                               self.s.trigger_policy, self.s.randomization, self.s.depth_noise, self.s.rgb_degrade,
                               self.s.denoise)

@@ -7,13 +7,13 @@ Lighting: a constant environment plus a directional key light from above the cam
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
 
 from posepoison.core.bop import write_bytes_atomic
 from posepoison.core.camera import Intrinsics
+from .cache import cache_root
 from .frame import projected_box
 from .meshes import load_model_mesh
 from posepoison.core.pose import make_T
@@ -53,7 +53,7 @@ class ObjectLayer:
         from .variant import select_variant
         self.variant, _ = select_variant(variant)
         from .mitsuba_adapter import MitsubaScene
-        cache = Path(cache_dir or os.environ.get("POSEPOISON_CACHE", Path.home() / ".cache" / "posepoison"))
+        cache = Path(cache_dir or cache_root())
         mesh_path = Path(mesh_path).resolve()
         xml = cache / layer_xml_name(mesh_path, unit_scale, env_radiance, key_irradiance)
         kind = "obj" if mesh_path.suffix.lower() == ".obj" else "ply"
@@ -117,7 +117,7 @@ class ShadowLayer:
         from .variant import select_variant
         self.variant, _ = select_variant(variant)
         from .mitsuba_adapter import MitsubaScene
-        cache = Path(cache_dir or os.environ.get("POSEPOISON_CACHE", Path.home() / ".cache" / "posepoison"))
+        cache = Path(cache_dir or cache_root())
         cache.mkdir(parents=True, exist_ok=True)
         mesh_path = Path(mesh_path).resolve()
         text = _SHADOW_XML.format(plane=_plane_quad_ply(cache), kind="obj" if mesh_path.suffix.lower() == ".obj"
