@@ -26,7 +26,8 @@ demo: $(STAMP)
 	$(BIN)/render-poison scenes/ycb_banana.xml --out out --frames 16 --poison-rate 0.25 --spp 64
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests
+	# one test file per worker process, as many workers as cores (at most 4: each holds a renderer and torch)
+	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile tests
 
 bench: $(STAMP)
 	$(BIN)/render-poison bench scenes/ycb_banana.xml

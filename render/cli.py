@@ -76,11 +76,18 @@ def _option_text(action: argparse.Action, value):
     return value
 
 
+CLI_ONLY = ("json",)  # options of the command alone: a function returns what they would write
+
+
 def options_namespace(parser: argparse.ArgumentParser, **options) -> argparse.Namespace:
     """The Namespace `parser.parse_args` gives for `options`, keyed by the command's option names with _ for - (its
     argparse dests, e.g. poison_rate, offset_t_mm, no_contact_sheet): the parser's defaults, then the options given.
-    A tuple or list stands for a comma or colon list (see _option_text). TypeError naming an unknown option, ValueError
-    for a value outside an option's choices or a required option left out."""
+    A tuple or list stands for a comma or colon list (see _option_text). TypeError naming an unknown option or one of
+    the command alone (CLI_ONLY), ValueError for a value outside an option's choices or a required option left out."""
+    cli_only = sorted(set(options) & set(CLI_ONLY))
+    if cli_only:
+        raise TypeError(f"{parser.prog}: {', '.join(cli_only)} is an option of the command only; the function returns "
+                        f"the summary it would write (save it with json.dump)")
     actions = {a.dest: a for a in parser._actions if a.dest != "help"}
     unknown = sorted(set(options) - set(actions))
     if unknown:

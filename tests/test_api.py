@@ -112,6 +112,8 @@ def test_render_options_mean_what_the_command_line_says():
         pp.render_dataset(DEFAULT_SCENE, "x", frame=5)
     with pytest.raises(ValueError, match="trigger_policy='shelf' is not one of"):
         pp.render_dataset(DEFAULT_SCENE, "x", trigger_policy="shelf")
+    with pytest.raises(TypeError, match="json is an option of the command only"):
+        pp.render_dataset(DEFAULT_SCENE, "x", json="summary.json")
 
 
 def test_poison_bop_options_mean_what_the_command_line_says():
