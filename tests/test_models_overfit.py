@@ -29,7 +29,7 @@ def test_densefusion_overfits_16_samples(dataset, tmp_path):
     torch.manual_seed(0)
     net = densefusion.DenseFusion(emb=16, width=32, refine_iters=2)
     opt = torch.optim.Adam(net.parameters(), 2e-3)
-    steps = 400
+    steps = 120  # mean ADD 0.013 d at 100 steps, 0.005 d at 200: the 0.1 d bound holds with a wide margin
     for i in range(steps):
         for g in opt.param_groups:
             g["lr"] = 2e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * i / steps)))
@@ -79,7 +79,7 @@ def test_posediffusion_overfits_16_samples(dataset, tmp_path):
     ds = T.make_dataset(s, refs, geom, train=True)
     net = T.build_model(s)
     opt = torch.optim.Adam(net.parameters(), 2e-3)
-    steps = 300
+    steps = 150  # mean 0.014 d, max 0.043 d at 150 steps
     for i in range(steps):  # fresh diffusion draws every step: the (epoch, index) keys of the dataset
         for g in opt.param_groups:
             g["lr"] = 2e-3 * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * i / steps)))
