@@ -21,7 +21,6 @@ import mitsuba as mi
 from posepoison.core.camera import Intrinsics, pixel_grid
 from .meshes import convert_to_ply, linear_color_ply, ply_has_vertex_colors, read_mtl_texture
 from posepoison.core.pose import transform_points
-from .sampling import effective_spp
 from .scene_spec import CONVERTIBLE, SceneSpec
 
 # A hidden object collapses to this point: zero-area triangles are never hit. Not a far-away point: that changed the
@@ -232,7 +231,6 @@ class MitsubaScene:
         n_render = int(threads) if threads else dr.thread_count()
         dr.set_thread_count(max(2, n_render))
         self.variant, self.intr, self.spp = variant, intr, int(spp)
-        self.spp_effective = effective_spp(sampler, self.spp)  # what mi.render(spp=self.spp) takes: samplers round up
         self.vectorized = not variant.startswith("scalar")
         cache_dir = Path(cache_dir)
         cache_dir.mkdir(parents=True, exist_ok=True)
