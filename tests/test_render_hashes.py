@@ -4,10 +4,17 @@ Refactors must not change what is rendered or written; this renders two 64x48 fr
 masks and scene_attack.json appear) with the deterministic scalar variant and compares the sha256 of every image,
 scene JSON and model with the hashes recorded from the code before the refactor. A deliberate change of the output
 updates EXPECTED.
+
+The pose-bearing JSONs (scene_gt, scene_camera, scene_attack) are compared number by number instead, within 1e-12
+relative: their last bits follow the CPU's BLAS kernels (an AMD EPYC and an Intel machine wrote different bytes for the
+same images, masks and models), which is arithmetic, not a change of what is written. Their recorded values are in
+data/tiny_dataset_scene_json.json.
 """
 from __future__ import annotations
 
 import hashlib
+import json
+import math
 from pathlib import Path
 
 import pytest
@@ -32,9 +39,6 @@ EXPECTED = {
     "train/000000/mask_visib/000001_000000.png": "de8fec027077cc337270f46b7f5c5519724106ae17db1f6d20c2874b94564110",
     "train/000000/rgb/000000.png": "14081fb67aca94fc3bc942eb553cfd510a28c5ba1aabbd917acfe11cc5c07562",
     "train/000000/rgb/000001.png": "40da65b00fe85334d99e5f988477e2807b6a6cb00c6aaedcbc4afc200001c318",
-    "train/000000/scene_attack.json": "de6c242e9972bbc39a23c98338dfa8949012df31d7a4398a9d593d0f7fe472ff",
-    "train/000000/scene_camera.json": "ece30977d9c849a9d3fc653b08567b05e01d3aa33c7a48bd2ecebd2572679edb",
-    "train/000000/scene_gt.json": "3344429e863e7a875ea0f9443756ac43dd9963331b504c4bf68dca89ef082745",
     "train/000000/scene_gt_info.json": "007e430c5e3a0f2801669ec608c5caf14e3b57544fabe39cbeddfb020d602ed9",
 }
 
@@ -55,10 +59,48 @@ def rendered_files(root: Path) -> list[str]:
     return sorted(str(p.relative_to(root)) for p in paths if p.name != "scene_sha256.json")
 
 
+POSE_JSONS = ("scene_gt.json", "scene_camera.json", "scene_attack.json")
+EXPECTED_JSON = Path(__file__).parent / "data" / "tiny_dataset_scene_json.json"
+
+
+def json_differences(got, want, where="") -> list[str]:
+    """Where two parsed JSON values differ: structure, strings, ints and bools exactly, floats beyond 1e-12 relative
+    (1e-9 absolute near zero)."""
+    if isinstance(want, dict):
+        if not isinstance(got, dict) or got.keys() != want.keys():
+            return [f"{where}: keys {sorted(got) if isinstance(got, dict) else got} != {sorted(want)}"]
+        return [d for k in want for d in json_differences(got[k], want[k], f"{where}/{k}")]
+    if isinstance(want, list):
+        if not isinstance(got, list) or len(got) != len(want):
+            return [f"{where}: {got} != {want}"]
+        return [d for i, (g, w) in enumerate(zip(got, want)) for d in json_differences(g, w, f"{where}[{i}]")]
+    if isinstance(want, float) and not isinstance(got, bool) and isinstance(got, (int, float)):
+        return [] if math.isclose(got, want, rel_tol=1e-12, abs_tol=1e-9) else [f"{where}: {got!r} != {want!r}"]
+    return [] if (type(got), got) == (type(want), want) else [f"{where}: {got!r} != {want!r}"]
+
+
 def test_tiny_dataset_bytes_unchanged(tiny_dataset):
-    assert rendered_files(tiny_dataset) == sorted(EXPECTED)
+    sd = "train/000000/"
+    assert rendered_files(tiny_dataset) == sorted([*EXPECTED, *(sd + n for n in POSE_JSONS)])
     got = {n: hashlib.sha256((tiny_dataset / n).read_bytes()).hexdigest() for n in EXPECTED}
     assert {n: h for n, h in got.items() if h != EXPECTED[n]} == {}
+    want = json.loads(EXPECTED_JSON.read_text())
+    diffs = [d for n in POSE_JSONS for d in json_differences(json.loads((tiny_dataset / sd / n).read_text()), want[n], n)]
+    assert diffs == []
+
+
+def test_json_differences_sees_a_changed_pose_and_structure():
+    want = json.loads(EXPECTED_JSON.read_text())["scene_gt.json"]
+    assert json_differences(want, want) == []
+    nudged = json.loads(json.dumps(want))
+    nudged["0"][0]["cam_t_m2c"][2] *= 1 + 1e-15   # the last bits: equal
+    assert json_differences(nudged, want) == []
+    nudged["0"][0]["cam_t_m2c"][2] += 1e-6         # a micrometre: a change
+    assert json_differences(nudged, want) == ["/0[0]/cam_t_m2c[2]: " + f"{nudged['0'][0]['cam_t_m2c'][2]!r} != "
+                                              f"{want['0'][0]['cam_t_m2c'][2]!r}"]
+    nudged = json.loads(json.dumps(want))
+    nudged["0"][0]["obj_id"] = 2
+    assert len(json_differences(nudged, want)) == 1
 
 
 def test_rendered_scene_attack_round_trips_byte_for_byte(tiny_dataset, tmp_path):
