@@ -170,8 +170,8 @@ class FrameRenderer:
         boxes, uvs = {}, {}
         for r, T in poses_w.items():
             boxes[r], uvs[r] = projected_box(T_w2c @ T, self.meshes[r].vertices_m, self.cfg.intr)
-        depth_m, first, amodal = self.ms.geometry(boxes)
-        visib = {r: (first == r) for r in poses_w}
+        depth_m, visible, amodal = self.ms.geometry(boxes)
+        visib = {r: visible[r] for r in poses_w}
         # the whole silhouette, as bop_toolkit's calc_gt_info counts it on a canvas three times the image: the part
         # beyond the border is ray cast at pixel centres too, only inside the projected box (all of the canvas
         # when the object straddles the camera plane)

@@ -433,18 +433,24 @@ class MitsubaScene:
 
     # ---- exact geometry
     def cast(self, origins: np.ndarray, dirs: np.ndarray):
-        """First hits of rays (N,3) origins and unit directions: (t (N,) metres, hit key (N,) or -1)."""
+        """First hits of rays from origins ((N,3), or one (3,) for all) along unit directions (N,3):
+        (t (N,) metres, hit key (N,) or -1)."""
+        origins = np.asarray(origins, dtype=np.float64)
         if self.vectorized:
             col = lambda a, j: mi.Float(aligned_f32(a[:, j]))
-            o = mi.Point3f(*[col(origins, j) for j in range(3)])
+            o = (mi.Point3f(*[float(x) for x in origins]) if origins.ndim == 1 else
+                 mi.Point3f(*[col(origins, j) for j in range(3)]))
             d = mi.Vector3f(*[col(dirs, j) for j in range(3)])
             pi = self.scene.ray_intersect_preliminary(mi.Ray3f(o, d), coherent=True)
-            valid = np.array(pi.is_valid(), dtype=bool)
-            t = np.array(pi.t, dtype=np.float64)
-            key = np.array(dr.reinterpret_array(mi.UInt32, pi.shape), dtype=np.int64)
+            valid, shape, t = pi.is_valid(), dr.reinterpret_array(mi.UInt32, pi.shape), pi.t
+            dr.eval(valid, shape, t)  # one kernel: read one by one, each read traced all the rays again (3x the time)
+            valid = np.array(valid, dtype=bool)
+            t = np.array(t, dtype=np.float64)
+            key = np.array(shape, dtype=np.int64)
             key[~valid] = -1
             t[~valid] = np.inf
             return t, key
+        origins = np.broadcast_to(origins, np.shape(dirs))
         t = np.full(len(origins), np.inf)
         key = np.full(len(origins), -1, dtype=object)
         for n in range(len(origins)):
@@ -453,35 +459,47 @@ class MitsubaScene:
                 t[n], key[n] = pi.t, pi.shape.id()
         return t, key
 
+    def _camera_rays(self, u: np.ndarray, v: np.ndarray):
+        """Camera-frame directions K^-1 [u, v, 1] (N,3) through pixel centres (u, v) (N,) px and their norms (N,)."""
+        d_cam = np.stack([(u - self.intr.cx) / self.intr.fx, (v - self.intr.cy) / self.intr.fy, np.ones_like(u)], 1)
+        return d_cam, np.linalg.norm(d_cam, axis=1)
+
     def _pixel_rays_w(self, u: np.ndarray, v: np.ndarray):
         """Unit world directions (N,3) of the rays through pixel centres (u, v) (N,) px, also outside the image, and
         (N,) |K^-1 [u, v, 1]|, the ray length per unit of depth z."""
-        d_cam = np.stack([(u - self.intr.cx) / self.intr.fx, (v - self.intr.cy) / self.intr.fy, np.ones_like(u)], 1)
-        norm = np.linalg.norm(d_cam, axis=1)
+        d_cam, norm = self._camera_rays(u, v)
         return (d_cam / norm[:, None]) @ self.T_c2w[:3, :3].T, norm
+
+    def _image_rays_cam(self):
+        """Unit camera-frame directions (H*W,3) of the rays through every pixel centre and (H*W,) |K^-1 [u, v, 1]|,
+        computed once per sensor (they depend on the intrinsics only)."""
+        if getattr(self, "_rays_cam", None) is None:
+            W, H = self.intr.size
+            u, v = pixel_grid(W, H)
+            d_cam, norm = self._camera_rays(u, v)
+            self._rays_cam = (d_cam / norm[:, None], norm)
+        return self._rays_cam
 
     def geometry(self, roles_bbox: dict):
         """Exact per-pixel geometry at pixel centres for the current camera.
 
         roles_bbox: role -> BOP [x, y, w, h] pixel box where its amodal mask is searched (None: not in view).
-        Returns (depth_z_m (H,W), first-hit role map (H,W) of role names/'' , {role: amodal mask (H,W) bool}).
+        Returns (depth_z_m (H,W), {role: visible mask (H,W) bool} for every role of the scene,
+        {role: amodal mask (H,W) bool} for the roles of roles_bbox).
         """
         W, H = self.intr.size
-        u, v = pixel_grid(W, H)
-        d_w, norm = self._pixel_rays_w(u, v)
-        o_w = np.broadcast_to(self.T_c2w[:3, 3], d_w.shape)
-        t, key = self.cast(o_w, d_w)
+        d_cam, norm = self._image_rays_cam()
+        d_w = d_cam @ self.T_c2w[:3, :3].T
+        t, key = self.cast(self.T_c2w[:3, 3], d_w)
         depth = np.where(np.isfinite(t), t / norm, 0.0).reshape(H, W)
-        first = np.full(H * W, "", dtype=object)
-        for r in self.roles:
-            first[key == self.shape_key[r]] = r
+        visible = {r: (key == self.shape_key[r]).reshape(H, W) for r in self.roles}
         amodal = {}
         for r, box in roles_bbox.items():
             m = np.zeros(H * W, dtype=bool)
             if box is not None:
                 m = self._peel(r, box, d_w, t, key)
             amodal[r] = m.reshape(H, W)
-        return depth, first.reshape(H, W), amodal
+        return depth, visible, amodal
 
     def silhouette_outside(self, role: str, box) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (xs, ys) (N,) outside the image whose centre ray meets `role` at any depth: the part of its amodal
@@ -501,7 +519,7 @@ class MitsubaScene:
         if len(xs) == 0:
             return none
         d_w, _ = self._pixel_rays_w(xs.astype(np.float64), ys.astype(np.float64))
-        t, key = self.cast(np.broadcast_to(self.T_c2w[:3, 3], d_w.shape), d_w)
+        t, key = self.cast(self.T_c2w[:3, 3], d_w)
         hit = self._peel_hits(role, d_w, t, key)
         return xs[hit], ys[hit]
 

@@ -75,8 +75,8 @@ class ObjectLayer:
     def geometry(self) -> tuple[np.ndarray, np.ndarray]:
         """(depth z in mm (H,W), 0 off the object; mask (H,W) bool) at pixel centres for the current pose."""
         box, _ = projected_box(self.T_m2c, self.mesh.vertices_m, self.intr)
-        depth_m, first, _ = self.ms.geometry({})
-        mask = first == "target"
+        depth_m, visible, _ = self.ms.geometry({})
+        mask = visible["target"]
         if box is None:
             mask[:] = False
         return np.where(mask, m_to_mm(depth_m), 0.0), mask
@@ -141,8 +141,8 @@ class ShadowLayer:
             self.ms.set_object_pose("trigger", T)
             self.ms.update()
             if T is not None:
-                _, first, _ = self.ms.geometry({})
-                on_trigger = first == "trigger"
+                _, visible, _ = self.ms.geometry({})
+                on_trigger = visible["trigger"]
             lum.append(self.ms.render_rgb(seed).astype(np.float64) @ np.array([0.2126, 0.7152, 0.0722]))
         with_t, without = lum
         r = np.where(without > 1e-6, with_t / np.maximum(without, 1e-6), 1.0)
