@@ -67,8 +67,9 @@ def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def write_bytes_atomic(path, data: bytes) -> str:
-    """Write bytes to `path` via a temporary file in the same folder and a rename; returns their sha256."""
+def write_bytes_atomic(path, data: bytes, fault_hook: bool = True) -> str:
+    """Write bytes to `path` via a temporary file in the same folder and a rename; returns their sha256.
+    fault_hook=False for files outside a dataset (cache entries), which fault_point's counts leave out."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -76,7 +77,8 @@ def write_bytes_atomic(path, data: bytes) -> str:
         os.fchmod(fd, 0o666 & ~process_umask())  # mkstemp makes 0600 files; datasets are shared, as open()
         with os.fdopen(fd, "wb") as f:
             f.write(data)
-        fault_point("between_tmp_and_rename")
+        if fault_hook:
+            fault_point("between_tmp_and_rename")
         os.replace(tmp, path)
         return sha256_bytes(data)
     except BaseException:

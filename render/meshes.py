@@ -3,6 +3,7 @@ stable resting poses, and conversion of glTF/STL files into PLY for Mitsuba."""
 from __future__ import annotations
 
 import hashlib
+import io
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from posepoison.core.bop import write_bytes_atomic
 from posepoison.core.colour import srgb_to_linear
 from posepoison.core.units import m_to_mm
 
@@ -162,11 +164,35 @@ def diameter(vertices: np.ndarray) -> float:
     return float(np.sqrt(best))
 
 
-def stable_rotations(vertices_m: np.ndarray, faces: np.ndarray, min_prob: float = 0.02, max_poses: int = 8):
+def stable_rotations(vertices_m: np.ndarray, faces: np.ndarray, min_prob: float = 0.02, max_poses: int = 8,
+                     cache_dir=None):
     """Rotations (K,3,3) that rest the model on a horizontal plane (z up) and their probabilities (K,).
 
     Uses trimesh's quasi-static analysis on the convex hull; low-probability poses (balanced on an edge) are dropped.
-    """
+    The analysis takes 0.3 to 5 s a mesh (pure Python), so its result is cached under cache_dir (default
+    cache_root()/stable) keyed by the mesh's bytes, the arguments and the trimesh version: every process and worker
+    that meets the same mesh reads the same arrays back."""
+    from .cache import cache_root
+    v = np.ascontiguousarray(vertices_m, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    key = hashlib.sha256(b"|".join([v.tobytes(), f.tobytes(), repr((min_prob, max_poses)).encode(),
+                                    trimesh.__version__.encode()])).hexdigest()[:24]
+    path = Path(cache_dir) if cache_dir is not None else cache_root() / "stable"
+    path = path / f"{key}.npz"
+    if path.is_file():
+        try:
+            with np.load(path) as z:
+                return z["R"], z["p"]
+        except (OSError, ValueError, KeyError, EOFError):
+            pass  # damaged entry: computed again and replaced below
+    Rs, p = _stable_rotations(v, f, min_prob, max_poses)
+    buf = io.BytesIO()
+    np.savez(buf, R=Rs, p=p)
+    write_bytes_atomic(path, buf.getvalue(), fault_hook=False)
+    return Rs, p
+
+
+def _stable_rotations(vertices_m, faces, min_prob, max_poses):
     mesh = trimesh.Trimesh(vertices_m, faces, process=True)
     transforms, probs = trimesh.poses.compute_stable_poses(mesh, n_samples=1)
     keep = np.argsort(-probs)[:max_poses]
