@@ -1,0 +1,107 @@
+"""The fixed per-frame work, made cheaper without changing a byte: exact geometry traces its rays once, frames are
+written while the next one renders (failures still surface, frames still complete in order), and the stable
+resting poses of a mesh are computed once per content and read back bit for bit."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from helpers import DEFAULT_SCENE, render
+
+
+def test_stable_rotations_cached_bit_for_bit_and_damage_recomputed(tmp_path):
+    import trimesh
+    from posepoison.render.meshes import _stable_rotations, stable_rotations
+    box = trimesh.creation.box((0.04, 0.06, 0.10))
+    v, f = np.asarray(box.vertices, np.float64), np.asarray(box.faces, np.int64)
+    fresh = _stable_rotations(v, f, 0.02, 8)
+    first = stable_rotations(v, f, cache_dir=tmp_path)
+    entries = list(tmp_path.glob("*.npz"))
+    assert len(entries) == 1
+    again = stable_rotations(v, f, cache_dir=tmp_path)
+    for a, b, c in zip(fresh, first, again):
+        assert a.dtype == b.dtype == c.dtype and np.array_equal(a, b) and np.array_equal(a, c)
+    assert len(fresh[0]) == 6 and np.isclose(fresh[1].sum(), 1.0)  # a box rests on any of its six faces
+    # another mesh is another entry; a damaged entry is computed again and replaced
+    stable_rotations(v * 2.0, f, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    entries[0].write_bytes(b"not an npz")
+    R, p = stable_rotations(v, f, cache_dir=tmp_path)
+    assert np.array_equal(R, fresh[0]) and np.array_equal(p, fresh[1])
+    with np.load(entries[0]) as z:
+        assert np.array_equal(z["R"], fresh[0])
+
+
+def test_geometry_traces_each_ray_batch_once(tmp_path):
+    """Reading t, the shape and the validity of one intersection one by one traced every ray three times."""
+    from posepoison.render.variant import select_variant
+    variant = select_variant(None)[0]
+    if variant.startswith("scalar"):
+        pytest.skip("the kernel count is a property of the vectorised (llvm) variant")
+    import drjit as dr
+    from posepoison.render.dataset_job import Job, RenderSettings
+    from posepoison.render.bench import pose_frame
+    s = RenderSettings(scene=str(DEFAULT_SCENE), out=str(tmp_path / "ds"), spp=1, size=(64, 48))
+    fr = Job(s).renderer
+    pose_frame(fr, s, 0)
+    fr.ms.geometry({})  # warm-up: compile
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        dr.kernel_history()
+        depth, visible, _ = fr.ms.geometry({})
+        launched = [k for k in dr.kernel_history() if k.get("type") == dr.KernelType.JIT]
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    assert len(launched) == 1, [k.get("operation_count") for k in launched]
+    assert depth.shape == (48, 64) and visible["target"].any() and set(visible) >= {"target", "trigger"}
+
+
+def test_background_write_error_surfaces_and_finished_frames_stay(tmp_path, monkeypatch):
+    """A write that fails in the writer thread fails the run in the caller; the frames written before it stay
+    complete and a rerun renders only the rest."""
+    from posepoison.core import bop
+    real = bop.SceneWriter.write_frame
+    calls = []
+
+    def flaky(self, rec):
+        calls.append(rec.im_id)
+        if len(calls) == 3:
+            raise OSError("disk full (injected)")
+        return real(self, rec)
+
+    monkeypatch.setattr(bop.SceneWriter, "write_frame", flaky)
+    out = tmp_path / "ds"
+    with pytest.raises(OSError, match="injected"):
+        render(out, frames=5, test_frames=0, splits=("train",), spp=1, size=(160, 120), seed=3)
+    recs = sorted(p.name for p in (out / "train").glob("*/.frames/*.json"))
+    assert recs == ["000000.json", "000001.json"]
+    monkeypatch.setattr(bop.SceneWriter, "write_frame", real)
+    calls.clear()
+    man = render(out, frames=5, test_frames=0, splits=("train",), spp=1, size=(160, 120), seed=3)
+    assert man["complete"]
+    gt = json.loads(next((out / "train").glob("*/scene_gt.json")).read_text())
+    assert sorted(map(int, gt)) == [0, 1, 2, 3, 4]
+
+
+def test_frames_identical_with_and_without_background_writer(tmp_path, monkeypatch):
+    """The writer thread changes when bytes reach the disk, not which: same files as writing in the render loop."""
+    from posepoison.render import pipeline
+
+    def files(root):
+        return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+                if p.is_file() and p.suffix in (".png", ".json") and p.name != "manifest.json"}
+
+    kw = dict(frames=3, test_frames=0, splits=("train",), spp=2, size=(96, 72), seed=5)
+    render(tmp_path / "bg", **kw)
+
+    class Inline(pipeline.FrameWriter):
+        def write(self, writer, rec):
+            writer.write_frame(rec)
+
+    monkeypatch.setattr(pipeline, "FrameWriter", Inline)
+    render(tmp_path / "inline", **kw)
+    a, b = files(tmp_path / "bg"), files(tmp_path / "inline")
+    assert a.keys() == b.keys() and len(a) > 10
+    assert all(a[k] == b[k] for k in a)
