@@ -60,20 +60,26 @@ def main(argv=None) -> int:
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     compiled, jit_ms = [], []  # per frame: kernels compiled afresh (in no cache), JIT codegen + backend time
     stages = {k: [] for k in ("scene_update", "geometry", "render", "encode_write")}
+    cpu = {k: [] for k in stages}  # this process's CPU time (all its threads) per stage: robust to other jobs
     rss = []
     writer = bop.SceneWriter(s.out + "/bench")
     for i in range(a.frames + 1):
+        c = [time.process_time()]
         t = time.perf_counter()
         T_c2w, T_target = pose_frame(fr, s, i)
         t1 = time.perf_counter()
+        c.append(time.process_time())
         geo = fr._measure(T_c2w, {"target": T_target})
         t2 = time.perf_counter()
+        c.append(time.process_time())
         rgb = ms.render_rgb(render_seed(s.seed, "train", i))
         t3 = time.perf_counter()
+        c.append(time.process_time())
         rec = fr._record("train", False, T_c2w, T_target, None, geo, rgb)
         rec.im_id = i
         writer.write_frame(rec)
         t4 = time.perf_counter()
+        c.append(time.process_time())
         jit = [k for k in dr.kernel_history() if str(k.get("type")) == "KernelType.JIT"]
         compiled.append(sum(1 for k in jit if not k.get("cache_hit")))
         jit_ms.append(sum(k.get("codegen_time", 0.0) + k.get("backend_time", 0.0) for k in jit))
@@ -82,14 +88,20 @@ def main(argv=None) -> int:
             continue
         for k, v in zip(stages, (t1 - t, t2 - t1, t3 - t2, t4 - t3)):
             stages[k].append(v)
+        for k, c0, c1 in zip(cpu, c[:-1], c[1:]):
+            cpu[k].append(c1 - c0)
         rss.append(rss_mb())
     W, H = job.intr.size
     total = sum(np.mean(v) for v in stages.values())
     print(f"scene {a.scene}: variant {job.variant}, {W}x{H}, {a.spp} spp, sampler {s.sampler}, "
           f"{a.frames} frames after one warm-up")
     print(f"scene build {t_build:.2f} s; first frame (kernel compile) {first:.2f} s")
+    total_cpu = sum(np.mean(v) for v in cpu.values())
+    print(f"  {'stage':13s} {'wall ms':>8s} {'share':>7s} {'CPU ms':>8s} {'share':>7s}  (stages run one after the "
+          f"other here; render-poison writes a frame while the next renders)")
     for k, v in stages.items():
-        print(f"  {k:13s} {np.mean(v) * 1000:8.1f} ms/frame ({100 * np.mean(v) / total:5.1f} %)")
+        print(f"  {k:13s} {np.mean(v) * 1000:8.1f} {100 * np.mean(v) / total:6.1f}% {np.mean(cpu[k]) * 1000:8.1f} "
+              f"{100 * np.mean(cpu[k]) / total_cpu:6.1f}%")
     r = np.mean(stages["render"])
     print(f"  geometry / render = {np.mean(stages['geometry']) / r * 100:.1f} %")
     print(f"render {W * H * a.spp / r / 1e6:.2f} Msamples/s; total {60 / total:.1f} frames/min")

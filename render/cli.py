@@ -1,6 +1,6 @@
 """`render-poison`: render a BOP dataset (optionally poisoned) from a scene XML, on local worker processes or Ray;
 `render-poison verify OUT` checks a dataset rendered in pieces and completes its manifest; `render-poison bench`,
-`bench-batch` and `bench-denoise` measure speed."""
+`bench-batch`, `bench-denoise` and `bench-overhead` measure speed."""
 from __future__ import annotations
 
 import argparse
@@ -136,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="render-poison",
         description="Path-trace a Mitsuba scene with a target (and a trigger) into a BOP dataset with exact depth, "
                     "masks and poses; optionally poison a fraction of the training frames. "
-                    "`render-poison bench SCENE.xml`, `bench-batch SCENE.xml` and `bench-denoise SCENE.xml` print speed "
+                    "`render-poison bench SCENE.xml`, `bench-batch`, `bench-denoise` and `bench-overhead SCENE.xml` print speed "
                     "numbers instead; "
                     "`render-poison verify OUT` checks a dataset rendered in pieces (--shard-range/--shard) and "
                     "merges its manifest.",
@@ -422,6 +422,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "bench-batch":
         from posepoison.render.batch import bench_batch_main
         return bench_batch_main(argv[1:])
+    if argv and argv[0] == "bench-overhead":
+        from posepoison.render.bench_overhead import main as overhead_main
+        return overhead_main(argv[1:])
     if argv and argv[0] == "verify":
         from posepoison.render.batch import verify_main
         return verify_main(argv[1:])
