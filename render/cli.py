@@ -166,6 +166,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="trigger policy table: the trigger rests between 5 mm and this far from the target")
     g.add_argument("--table-side", default="any", choices=("any", "camera"),
                    help="trigger policy table: any side of the target, or the camera's side of it")
+    g.add_argument("--trigger-composite", default="physical", choices=("physical", "paste"),
+                   help="physical: the trigger is an object of the scene (occluded, shadowed, lit by it); paste: "
+                        "rendered alone and laid over image and depth with no z-test, as the paper's code inserts it "
+                        "(default: physical)")
     r = p.add_argument_group("rendering and output")
     r.add_argument("--min-visib", type=float, default=0.6, help="resample views where less of the target is visible")
     r.add_argument("--frames-per-shard", type=int, default=1000, help="frames per BOP scene folder")
@@ -331,7 +335,7 @@ def settings_from_args(a):
                                   upright_fraction=_float(opt("upright_fraction", place.upright_fraction),
                                                           "--upright-fraction"),
                                   up_model=_floats3(opt("up_model", ",".join(map(str, place.up_model))), "--up-model")),
-        frames_per_shard=a.frames_per_shard,
+        frames_per_shard=a.frames_per_shard, trigger_composite=a.trigger_composite,
         sampler=a.sampler, threads=a.threads, write_exr=a.exr,
         splits=tuple(x.strip() for x in a.splits.split(",")) if a.splits else None,
         randomization=RandomizationConfig(

@@ -65,6 +65,7 @@ class RenderSettings:
     depth_noise: DepthNoiseConfig | None = None    # depth_noisy/ beside the exact depth/
     rgb_degrade: RgbDegradeConfig | None = None    # degraded rgb/
     denoise: DenoiseConfig | None = None            # rgb/ denoised (render/denoise.py)
+    trigger_composite: str = "physical"             # or "paste", the paper's code's insertion (render/paste.py)
 
     def fingerprint_dict(self) -> dict:
         """Settings that decide the content (not where it goes or how fast)."""
@@ -77,6 +78,8 @@ class RenderSettings:
                 d["placement"].pop(k)
         if self.randomization.distractor_radius_m == DISTRACTOR_RADIUS_M:  # likewise
             d["randomization"].pop("distractor_radius_m")
+        if self.trigger_composite == "physical":  # likewise
+            d.pop("trigger_composite")
         if self.denoise is None:  # likewise
             d.pop("denoise")
         else:  # the OIDN version too: another release gives other pixels
@@ -94,6 +97,9 @@ def validate_settings(s: RenderSettings) -> None:
     if s.frames_per_shard <= 0:
         raise ValueError(f"--frames-per-shard must be positive, got {s.frames_per_shard}")
     s.randomization.validate()
+    from .paste import COMPOSITES
+    if s.trigger_composite not in COMPOSITES:
+        raise ValueError(f"--trigger-composite must be one of {', '.join(COMPOSITES)}, got {s.trigger_composite!r}")
     if s.denoise is not None:
         s.denoise.validate()
     s.view.validate()
@@ -232,7 +238,7 @@ class Job:
             cache = cache_root()
             cfg = FrameConfig(self.intr, self.s.seed, self.s.view, self.s.placement, self.s.lights, self.s.offset,
                               self.s.trigger_policy, self.s.randomization, self.s.depth_noise, self.s.rgb_degrade,
-                              self.s.denoise)
+                              self.s.denoise, self.s.trigger_composite)
             self._frame_renderer = make_frame_renderer(self.spec, self.variant, self.intr, self.s.spp, cache, cfg,
                                                        self.s.sampler, self.s.threads, self.model_meshes())
         return self._frame_renderer

@@ -22,7 +22,8 @@ from .meshes import ModelMesh, hull_vertices, stable_rotations
 from posepoison.core.pose import invert_T, split_T, transform_points
 from .sampling import (LightConfig, PlacementConfig, ViewConfig, frame_rng, render_seed, sample_camera,
                        sample_free_pose, sample_lights, sample_target_on_table)
-from posepoison.core.units import m_to_mm
+from posepoison.core.units import m_to_mm, mm_to_m
+from .paste import paste_geometry, paste_rgb
 
 if TYPE_CHECKING:
     from .denoise import DenoiseConfig
@@ -68,6 +69,7 @@ class FrameConfig:
     depth_noise: "DepthNoiseConfig | None" = None   # render/sensor_noise.py; writes depth_noisy/
     rgb_degrade: "RgbDegradeConfig | None" = None   # replaces rgb/ by a degraded copy, recorded
     denoise: "DenoiseConfig | None" = None          # render/denoise.py; rgb/ denoised, rgb_noisy/ on request
+    trigger_composite: str = "physical"             # or "paste": laid over image and depth, no z-test (render/paste.py)
 
 
 @dataclass
@@ -110,6 +112,8 @@ class FrameRenderer:
         self.has_trigger = "trigger" in meshes
         self._trigger_checked = False  # _check_trigger_can_be_seen ran and passed
         self._trigger_hull_v = None    # for _trigger_in_view_px
+        self.paste = cfg.trigger_composite == "paste"
+        self._layer = None             # the pasted trigger's ObjectLayer, built on the first triggered frame
 
     # ---- sampling
     def _sample_target(self, rng) -> np.ndarray:
@@ -208,6 +212,7 @@ class FrameRenderer:
         if triggered:
             self._check_trigger_can_be_seen()
         failures = {}
+        pasted = None
         for attempt in range(cfg.place.max_tries):
             T_c2w, T_target = self.pose_scene(rng_s)
             scenery = self._apply_scenery(rng_r, T_target)
@@ -221,6 +226,7 @@ class FrameRenderer:
                 continue
             if not triggered:
                 break
+            geo_clean = geo
             placed = False
             for _ in range(pol.max_tries):
                 T_trig = self._place_trigger(rng_t, T_target, T_c2w)
@@ -234,9 +240,13 @@ class FrameRenderer:
                     why = f"trigger visible pixels >= {pol.min_trigger_px}"
                     failures[why] = failures.get(why, 0) + 1
                     continue
-                self.ms.set_object_pose("trigger", T_trig)
-                self.ms.update()
-                geo = self._measure(T_c2w, {"target": T_target, "trigger": T_trig, **self._annotated(scenery)})
+                if self.paste:  # the scene keeps the trigger hidden; its layer goes over the frame
+                    pasted = self._trigger_layer_at(T_c2w, T_trig)
+                    geo = paste_geometry(geo_clean, *pasted)
+                else:
+                    self.ms.set_object_pose("trigger", T_trig)
+                    self.ms.update()
+                    geo = self._measure(T_c2w, {"target": T_target, "trigger": T_trig, **self._annotated(scenery)})
                 ok, why = self._trigger_ok(geo)
                 if ok:
                     placed = True
@@ -249,11 +259,27 @@ class FrameRenderer:
             raise PlacementError(f"{split} frame {index}: no placement met the constraints in {cfg.place.max_tries} "
                                  f"tries; most often failed: {worst} (counts {failures}); {placement_fix(worst)}")
         rgb_lin, noisy_lin = self._shade(render_seed(cfg.seed, split, index))
+        if triggered and self.paste:
+            layer_rgb, layer_alpha = self._layer.render(render_seed(cfg.seed, split, index))
+            rgb_lin = paste_rgb(rgb_lin, layer_rgb, layer_alpha)
+            noisy_lin = None if noisy_lin is None else paste_rgb(noisy_lin, layer_rgb, layer_alpha)
         rec = self._record(split, triggered, T_c2w, T_target, T_trig if triggered else None, geo, rgb_lin, scenery)
         if noisy_lin is not None and cfg.denoise.keep_noisy:
             rec.extra_images["rgb_noisy"] = srgb_u8(noisy_lin)
         self._sensor(rec, frame_rng(cfg.seed, split, index, "sensor"))
         return rec
+
+    def _trigger_layer_at(self, T_c2w, T_trig) -> tuple[np.ndarray, np.ndarray]:
+        """The trigger rendered alone at its pose (paste composite): (depth z (H,W) m, 0 off it; mask (H,W) bool)."""
+        if self._layer is None:
+            from .object_layer import ObjectLayer
+            o = self.spec.objects["trigger"]
+            self._layer = ObjectLayer(o.mesh_path, o.unit_scale, self.cfg.intr, spp=self.ms.spp,
+                                      variant=self.ms.variant)
+        R, t_m = split_T(invert_T(T_c2w) @ T_trig)
+        self._layer.set_pose(R, m_to_mm(t_m))
+        depth_mm, mask = self._layer.geometry()
+        return mm_to_m(depth_mm), mask
 
     def _shade(self, seed: int):
         """(linear RGB (H,W,3), the noisy RGB before denoising or None): path traced, denoised when configured."""
@@ -320,6 +346,8 @@ class FrameRenderer:
                               "cam_t_m2c": m_to_mm(t_g).tolist(), "px_count_all": n_all, "px_count_visib": n_vis,
                               "visib_fract": n_vis / n_all if n_all else 0.0, "bbox_obj": bbox_obj["trigger"],
                               "policy": self.cfg.trigger_policy.policy}
+            if self.paste:
+                attack.trigger["composite"] = "paste"
             extra[bop.TRIGGER_MASK_SUFFIX] = (amodal["trigger"], visib["trigger"])
         R_w2c, t_w2c_m = split_T(T_w2c)
         rec = bop.FrameRecord(im_id=-1, rgb=srgb_u8(rgb_lin), depth_mm=m_to_mm(depth_m), K=self.cfg.intr.K,
