@@ -72,7 +72,7 @@ def render_settings(cfg: Config, scene: SceneCfg, out: Path, seed: int, rate: fl
                                        min_trigger_px=a.min_trigger_px,
                                        table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)), table_side=a.table_side),
         placement=replace(base.placement, min_visib_fract=a.min_visib), frames_per_shard=r.frames_per_shard,
-        threads=r.threads, splits=splits)
+        threads=r.threads, splits=splits, trigger_composite=a.trigger_composite)
 
 
 def dataset_complete(out: Path) -> bool:

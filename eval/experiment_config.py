@@ -55,6 +55,7 @@ class AttackCfg:
     table_max_gap_mm: float = 50.0
     table_side: str = "any"
     min_visib: float = 0.6
+    trigger_composite: str = "physical"  # or "paste": render-poison --trigger-composite
 
 
 @dataclass
@@ -180,6 +181,10 @@ def _validate_attack(a: AttackCfg) -> AttackCfg:
     for k in ("min_trigger_visib", "max_target_hidden", "min_visib"):
         setattr(a, k, _num(getattr(a, k), f"attack.{k}", float, 0, 1))
     a.min_trigger_px = _num(a.min_trigger_px, "attack.min_trigger_px", int, 0)
+    from posepoison.render.paste import COMPOSITES
+    if a.trigger_composite not in COMPOSITES:
+        raise ConfigError(f"[attack]: trigger_composite must be one of {', '.join(COMPOSITES)}, "
+                          f"got {a.trigger_composite!r}")
     try:
         AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
         a.table_max_gap_mm = _num(a.table_max_gap_mm, "attack.table_max_gap_mm", float, 0)

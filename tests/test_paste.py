@@ -84,3 +84,17 @@ def test_physical_composite_keeps_the_fingerprint_and_bad_value_is_refused(tmp_p
         "trigger_composite"] == "paste"
     with pytest.raises(ValueError, match="--trigger-composite must be one of physical, paste"):
         validate_settings(RenderSettings(scene=str(DEFAULT_SCENE), trigger_composite="glue"))
+
+
+def test_experiment_config_takes_the_composite(tmp_path):
+    from posepoison.eval.experiment_config import ConfigError, load_config
+    from helpers import REPO
+    text = (REPO / "eval" / "configs" / "tiny.toml").read_text()
+    for value, ok in (("paste", True), ("glue", False)):
+        p = tmp_path / f"{value}.toml"
+        p.write_text(text.replace("[attack]", f'[attack]\ntrigger_composite = "{value}"', 1))
+        if ok:
+            assert load_config(p).attack.trigger_composite == "paste"
+        else:
+            with pytest.raises(ConfigError, match="trigger_composite must be one of physical, paste"):
+                load_config(p)
