@@ -152,7 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="intrinsics in pixels, OpenCV convention (default: the scene's sensor); fx != fy is exact")
     p.add_argument("--size", default=None, metavar="WxH", help="image size (default: the scene's film, else 640x480)")
     p.add_argument("--variant", default=None,
-                   help="Mitsuba variant (default: llvm_ad_rgb if a working libLLVM is found, else scalar_rgb)")
+                   help="Mitsuba variant (default: cuda_ad_rgb where a CUDA device works, else llvm_ad_rgb if a working "
+                        "libLLVM is found, else scalar_rgb)")
     p.add_argument("-D", dest="defines", action="append", default=[], metavar="name=value",
                    help="override a <default> parameter of the scene, e.g. -D target_mesh=/path/textured.obj")
     g = p.add_argument_group("attack")

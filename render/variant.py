@@ -1,5 +1,8 @@
 """Choosing the Mitsuba variant and the libLLVM behind it, before drjit is first imported.
 
+The default is cuda_ad_rgb where a CUDA device works (probed once in a child process, only where a CUDA driver library
+exists; POSEPOISON_NO_CUDA=1 opts out), else llvm_ad_rgb, else scalar_rgb.
+
 drjit's LLVM backend reads DRJIT_LIBLLVM_PATH once, at import. Debian's libLLVM 15 aborts the process inside drjit
 and 14 leaves the backend inactive; 19 works (../shared/notes/mitsuba-cpu.md). A crash cannot be caught, so a
 candidate is tried in a child process once, and the verdict passed to child processes through the environment.
@@ -14,8 +17,17 @@ import sys
 import warnings
 
 FAST_VARIANT = "llvm_ad_rgb"
+GPU_VARIANT = "cuda_ad_rgb"
 FALLBACK_VARIANT = "scalar_rgb"
-KNOWN_VARIANTS = ("llvm_ad_rgb", "llvm_rgb", "scalar_rgb", "scalar_spectral", "llvm_ad_spectral", "scalar_mono", "llvm_mono")
+KNOWN_VARIANTS = ("llvm_ad_rgb", "llvm_rgb", "scalar_rgb", "scalar_spectral", "llvm_ad_spectral", "scalar_mono", "llvm_mono",
+                  "cuda_ad_rgb")
+_CUDA_ENV = "POSEPOISON_CUDA_VERIFIED"  # "1"/"0": the probe's verdict, inherited by child processes
+NO_CUDA_ENV = "POSEPOISON_NO_CUDA"      # "1": never choose the CUDA variant by default
+_CUDA_LIBS = ("/usr/lib/x86_64-linux-gnu/libcuda.so*", "/usr/lib/aarch64-linux-gnu/libcuda.so*", "/usr/lib64/libcuda.so*",
+              "/usr/local/cuda/lib64/stubs/libcuda.so*", "/usr/lib/wsl/lib/libcuda.so*")
+_CUDA_PROBE = ("import drjit as dr, mitsuba as mi; mi.set_variant('cuda_ad_rgb');"
+               "x = dr.cuda.Float([1.0, 2.0]); y = dr.minimum(x, 1.5) + dr.maximum(x, 1.2);"
+               "assert abs(float(dr.sum(y)[0]) - 5.7) < 1e-5")
 BAD_LLVM_MAJORS = {14, 15}  # measured to crash or stay inactive with drjit 1.5
 _VERIFIED_ENV = "POSEPOISON_LLVM_VERIFIED"
 _SEARCH_GLOBS = ("/usr/lib/x86_64-linux-gnu/libLLVM*.so*", "/usr/lib/aarch64-linux-gnu/libLLVM*.so*",
@@ -49,25 +61,56 @@ _PROBE = ("import drjit as dr, mitsuba as mi; mi.set_variant('llvm_ad_rgb');"
           "assert abs(float(dr.sum(y)[0]) - 5.7) < 1e-5")
 
 
-def probe_libllvm(path: str, timeout_s: float = 120.0) -> bool:
-    """True if drjit's LLVM backend runs a small kernel with this library (tested in a child process)."""
-    env = dict(os.environ, DRJIT_LIBLLVM_PATH=path)
+def _probe(code: str, env: dict, timeout_s: float) -> bool:
+    """True if `code` runs to its end in a child Python (a crashing backend cannot take this process down)."""
     try:
-        r = subprocess.run([sys.executable, "-c", _PROBE], env=env, capture_output=True, timeout=timeout_s)
+        r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, timeout=timeout_s)
     except subprocess.TimeoutExpired:
         return False
     return r.returncode == 0
+
+
+def probe_libllvm(path: str, timeout_s: float = 120.0) -> bool:
+    """True if drjit's LLVM backend runs a small kernel with this library (tested in a child process)."""
+    return _probe(_PROBE, dict(os.environ, DRJIT_LIBLLVM_PATH=path), timeout_s)
+
+
+def cuda_driver_present() -> bool:
+    """Whether a CUDA driver library (libcuda) is installed: cheap, and without one no CUDA probe is run."""
+    return any(glob.glob(p) for p in _CUDA_LIBS)
+
+
+def cuda_works(timeout_s: float = 180.0) -> bool:
+    """True if drjit's CUDA backend runs a small kernel here (probed once per process tree, in a child process)."""
+    if "drjit" in sys.modules:
+        dr = sys.modules["drjit"]
+        return bool(dr.has_backend(dr.JitBackend.CUDA))
+    verdict = os.environ.get(_CUDA_ENV)
+    if verdict in ("0", "1"):
+        return verdict == "1"
+    ok = cuda_driver_present() and _probe(_CUDA_PROBE, dict(os.environ), timeout_s)
+    os.environ[_CUDA_ENV] = "1" if ok else "0"
+    return ok
 
 
 def select_variant(requested: str | None = None) -> tuple[str, str | None]:
     """Set DRJIT_LIBLLVM_PATH and return (variant, real path of the libLLVM drjit loads, or None). Call before
     importing drjit/mitsuba: imported earlier, drjit keeps the libLLVM it found itself (and that one is returned).
 
-    `requested` None means: llvm_ad_rgb when a working libLLVM exists, else scalar_rgb with a one-line warning.
-    Raises ValueError for an unknown variant or an llvm variant without a working libLLVM.
+    `requested` None means: cuda_ad_rgb where a CUDA device works (unless $POSEPOISON_NO_CUDA=1), else llvm_ad_rgb
+    when a working libLLVM exists, else scalar_rgb with a one-line warning.
+    Raises ValueError for an unknown variant, a CUDA variant without a working device or an llvm variant without a
+    working libLLVM.
     """
     if requested is not None and requested not in KNOWN_VARIANTS:
         raise ValueError(f"unknown variant {requested!r}; choose one of {', '.join(KNOWN_VARIANTS)}")
+    if requested is not None and requested.startswith("cuda"):
+        if not cuda_works():
+            raise ValueError(f"variant {requested} needs a CUDA device and driver, and none works on this machine; "
+                             f"use --variant {FAST_VARIANT} (the default chooses it here)")
+        return requested, None
+    if requested is None and os.environ.get(NO_CUDA_ENV) != "1" and cuda_works():
+        return GPU_VARIANT, None
     wants_llvm = requested is None or requested.startswith("llvm")
     if not wants_llvm:
         return requested, None
