@@ -419,6 +419,9 @@ def main(argv=None) -> int:
     if argv and argv[0] == "bench-denoise":
         from posepoison.render.bench import denoise_main
         return denoise_main(argv[1:])
+    if argv and argv[0] == "bench-peer":
+        from posepoison.render.bench_peer import main as bench_peer_main
+        return bench_peer_main(argv[1:])
     if argv and argv[0] == "bench-batch":
         from posepoison.render.batch import bench_batch_main
         return bench_batch_main(argv[1:])
