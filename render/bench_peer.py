@@ -259,6 +259,11 @@ def _bl_material(bpy, name: str, m: dict, radiance):
     return mat, emission
 
 
+def cycles_bounces(max_depth: int) -> int:
+    """Cycles' max bounces for Mitsuba's path max_depth (2 = direct light only = 0 bounces; -1 = unbounded)."""
+    return UNBOUNDED_DEPTH if max_depth < 0 else max(max_depth - 2, 0)
+
+
 class CyclesScene:
     """The Blender scene of a scene_desc, set per frame; renders linear RGB with Cycles (optionally OIDN)."""
 
@@ -287,7 +292,7 @@ class CyclesScene:
         cy = sc.cycles
         cy.device = "CPU"
         cy.use_adaptive_sampling = False
-        bounces = UNBOUNDED_DEPTH if desc["max_depth"] < 0 else max(desc["max_depth"] - 2, 0)  # depth 2 = direct
+        bounces = cycles_bounces(desc["max_depth"])
         cy.max_bounces = cy.diffuse_bounces = cy.glossy_bounces = cy.transmission_bounces = bounces
         cy.transparent_max_bounces = bounces
         cy.volume_bounces = 0
@@ -417,8 +422,8 @@ def run_cycles(job_dir: Path, scene: dict, arrays: dict, intr: dict, frames: lis
     with open(job_dir / "stderr.txt", "w+") as err:
         p = subprocess.Popen([sys.executable, "-m", "posepoison.render.bench_peer", "cycles", str(job_dir)],
                              stdout=subprocess.PIPE, stderr=err, text=True)
-        for line in p.stdout:
-            if progress:
+        for line in p.stdout:  # Cycles' own status lines too; only ours are relayed
+            if progress and line.startswith("cycles "):
                 print(line.rstrip(), file=sys.stderr, flush=True)
         if p.wait() != 0:
             err.seek(0)
@@ -618,17 +623,19 @@ def main(argv=None) -> int:
           f"(variant {job.variant}), Blender/bpy {blender['version']} ({blender['build_hash']}), OIDN {oidn_v} "
           f"(pyoidn) / Cycles' built-in OIDN")
     print(f"scene {a.scene}: {W}x{H}, {a.frames} train views, threads {a.threads}, references {a.ref_spp} spp each "
-          f"(independent seeds), Cycles light tree {a.light_tree}, OIDN prefilter {a.cycles_prefilter}, max bounces {desc['max_depth'] - 2}; ratios by "
+          f"(independent seeds), Cycles light tree {a.light_tree}, OIDN prefilter {a.cycles_prefilter}, max bounces {cycles_bounces(desc['max_depth'])}; ratios by "
           f"{a.clock} time")
     rel = [rmse(refs_cy[i], refs_mi[i]) / float(np.mean(refs_mi[i])) for i in range(a.frames)]
     means = [float(np.mean(refs_cy[i]) / np.mean(refs_mi[i])) for i in range(a.frames)]
     floor = [rows_mi["plain"][-1][2] * np.sqrt(spps[-1] / a.ref_spp), rows_cy["plain"][-1][2] * np.sqrt(spps[-1] / a.ref_spp)]
+    # what the references' own noise does not explain: the renderers' systematic difference
+    systematic = float(np.sqrt(max(np.mean(np.square(rel)) - floor[0] ** 2 - floor[1] ** 2, 0.0)))
     print(f"reference match: RMSE(Cycles ref, Mitsuba ref) / mean = {', '.join(f'{x:.4f}' for x in rel)} per frame; "
           f"mean brightness Cycles / Mitsuba = {', '.join(f'{x:.4f}' for x in means)}; each reference's own noise "
-          f"about {floor[0]:.4f} (Mitsuba) and {floor[1]:.4f} (Cycles)")
-    verdict = ("the scenes match to the references' noise" if max(rel) < 3 * max(floor) + 0.02 else
-               "WARNING: the two references differ by more than noise: the renderers do not see the same scene, "
-               "so treat the ratios below with care")
+          f"about {floor[0]:.4f} (Mitsuba) and {floor[1]:.4f} (Cycles), so {systematic:.4f} is systematic")
+    verdict = ("the scenes match to the references' noise" if systematic < 0.01 else
+               f"WARNING: the references differ by {100 * systematic:.1f} % beyond their noise: the renderers do not "
+               f"see quite the same scene (materials), so read the ratios below with that in mind")
     print(f"  {verdict}; side by side (Mitsuba | Cycles | |diff| x 4): {out / 'references.png'}")
     side_by_side(out / "references.png", np.concatenate(refs_mi, 0), np.concatenate(refs_cy, 0))
     print(f"\n{'renderer':28s} {'spp':>5s} {'wall ms':>9s} {'CPU ms':>9s} {'RMSE/mean':>10s}")
@@ -666,7 +673,7 @@ def main(argv=None) -> int:
     bop.write_json_atomic(out / "bench_peer.json", {
         "machine": machine_line(), "blender": blender, "oidn": oidn_v, "clock": a.clock,
         "rows": {n: [[r[0], list(map(float, r[1])), r[2]] for r in rows] for n, rows in table.items()},
-        "reference_rmse_rel": rel, "ratios_in_range": ratios})
+        "reference_rmse_rel": rel, "reference_systematic_rel": systematic, "ratios_in_range": ratios})
     return 0
 
 
