@@ -1,13 +1,17 @@
 """Procedural stand-ins for the scanned object models the default scenes use.
 
-The real meshes (YCB banana, YCB pitcher base, the LINEMOD cat, a computer mouse as the trigger) may not be copied
-into the repository, so this script builds look-alikes from swept tubes, surfaces of revolution and ellipsoids
-(the building blocks of posepoison.render.procedural_mesh):
+The real meshes (YCB banana, pitcher base, cracker box, Rubik's cube and apple, the LINEMOD cat and can, a computer
+mouse as the trigger) may not be copied into the repository, so this script builds look-alikes from swept tubes,
+surfaces of revolution, ellipsoids (the building blocks of posepoison.render.procedural_mesh) and gridded boxes:
 
     banana   banana.obj/.mtl/.png   metres       curved five-ridged tube, stem and blunt tip, UV texture
     pitcher  pitcher.obj/.mtl/.png  metres       thick-walled surface of revolution with pouring lip and handle
     cat      cat.ply                millimetres  sitting cat figurine, per-vertex RGB, centred on its bounding box
     mouse    mouse.ply              millimetres  computer mouse 80 x 83 x 30 mm, per-vertex RGB, origin bottom centre
+    can      can.ply                millimetres  LINEMOD's watering can: body, arched handle, back grip, spout; RGB
+    cracker_box  cracker_box.obj/.mtl/.png  metres  printed box 60 x 158 x 210 mm, a different print on every face
+    rubiks_cube  rubiks_cube.obj/.mtl/.png  metres  57 mm cube, 3 x 3 coloured stickers a face on black plastic
+    apple    apple.obj/.mtl/.png    metres       75 mm apple, lobed and lopsided, red streaked with yellow, a stem
 
 Every shell is closed (watertight) and wound outward; a model may consist of several shells that interpenetrate
 (handle into the pitcher wall, ears into the cat's head, wheel into the mouse), which renders correctly.
@@ -35,8 +39,8 @@ from scipy.interpolate import PchipInterpolator
 from scipy.spatial import ConvexHull
 
 from posepoison.core.bop import write_bytes_atomic
-from posepoison.render.procedural_mesh import (Shell, ellipsoid, merge, rot, rounded_ply_bytes, smoothstep, sweep,
-                                             tube, vertex_normals)
+from posepoison.render.procedural_mesh import (Shell, ellipsoid, merge, rot, rounded_ply_bytes, signed_volume,
+                                             smoothstep, sweep, tube, vertex_normals)
 from posepoison.core.units import mm_to_m
 
 SEED = 20240613  # the one source of randomness (texture speckles and noise)
@@ -64,7 +68,25 @@ STANDINS: dict[str, StandIn] = {
     "mouse": StandIn("mouse", "mouse.ply", 0.001,
                      "computer mouse trigger: 80 x 83 x 30 mm, dark shell with light split buttons and a scroll wheel, "
                      "per-vertex RGB, origin at the bottom centre, z up, buttons towards +y"),
+    "can": StandIn("can", "can.ply", 0.001,
+                   "LINEMOD can stand-in: light grey watering can, diameter 201.4 mm, arched handle across the top, "
+                   "loop grip at the back (-y), spout to +y; per-vertex RGB, centred on its bounding box, z up"),
+    "cracker_box": StandIn("cracker_box", "cracker_box.obj", 1.0,
+                           "YCB cracker box stand-in: red printed box 60 x 158 x 210 mm (x, y, z), brand band and "
+                           "crackers on the +x face, another print on each face; origin at the bottom centre, z up; "
+                           "OBJ with UV texture", ("cracker_box.mtl", "cracker_box.png")),
+    "rubiks_cube": StandIn("rubiks_cube", "rubiks_cube.obj", 1.0,
+                           "Rubik's cube trigger: 57 mm, 3 x 3 stickers a face in the standard colours (white top), "
+                           "origin at the bottom centre; OBJ with UV texture", ("rubiks_cube.mtl", "rubiks_cube.png")),
+    "apple": StandIn("apple", "apple.obj", 1.0,
+                     "YCB apple stand-in (for the paper's CO3D apple): 75 mm wide, lobed and lopsided, red streaked "
+                     "with yellow, a stem; origin at the bottom centre, z up; OBJ with UV texture",
+                     ("apple.mtl", "apple.png")),
 }
+
+# stand-ins written as OBJ with a UV texture (metres) and as PLY with vertex colours (millimetres), in this order
+OBJ_STANDINS = ("banana", "pitcher", "cracker_box", "rubiks_cube", "apple")
+PLY_STANDINS = ("cat", "mouse", "can")
 
 
 # ----------------------------------------------------------------------------------------- curve frames
@@ -483,6 +505,313 @@ def _mouse():
     return m
 
 
+# ----------------------------------------------------------------------------------------- boxes (cracker box, cube)
+# The six faces of an axis-aligned box standing on z = 0, centred in x and y: (name, corner, u axis, v axis) in units
+# of the half extents (a, b) and the height h. u x v is the outward normal, and u runs left to right for a viewer
+# outside the face with z (or, on the top and bottom, +y / -y) up, so printed text reads unmirrored.
+_BOX_FACES = (("front", (1, -1, 0), (0, 2, 0), (0, 0, 1)),     # +x
+              ("back", (-1, 1, 0), (0, -2, 0), (0, 0, 1)),     # -x
+              ("right", (1, 1, 0), (-2, 0, 0), (0, 0, 1)),     # +y
+              ("left", (-1, -1, 0), (2, 0, 0), (0, 0, 1)),     # -y
+              ("top", (-1, -1, 1), (2, 0, 0), (0, 2, 0)),      # +z
+              ("bottom", (-1, 1, 0), (2, 0, 0), (0, -2, 0)))   # -z
+
+
+def _box_face_size_mm(dims, face) -> tuple[float, float]:
+    """(width along u, height along v) of a face of a box of `dims` (x, y, z) mm."""
+    _, _, u, v = face
+    scale = np.array([dims[0] / 2, dims[1] / 2, dims[2]])
+    return float(np.linalg.norm(np.multiply(u, scale))), float(np.linalg.norm(np.multiply(v, scale)))
+
+
+def _box_atlas(dims, px_per_mm: float, pad_px: int = 4):
+    """Texture atlas layout of a box: faces side by side in one row -> ({face: (x0, y0, w, h) px}, (H, W) px)."""
+    rects, x = {}, pad_px
+    sizes = {f[0]: _box_face_size_mm(dims, f) for f in _BOX_FACES}
+    H = int(round(max(h for _, h in sizes.values()) * px_per_mm)) + 2 * pad_px
+    for name, (wu, hv) in sizes.items():
+        w, h = int(round(wu * px_per_mm)), int(round(hv * px_per_mm))
+        rects[name] = (x, pad_px, w, h)
+        x += w + 2 * pad_px
+    return rects, (H, x - pad_px)
+
+
+def _box(dims, cell_mm: float, atlas) -> Shell:
+    """Closed box of `dims` (x, y, z) mm on z = 0, each face a grid of about cell_mm squares with its own vertices
+    (sharp edges: vertex normals stay face normals), texture coordinates into `atlas` (_box_atlas)."""
+    rects, (H, W) = atlas
+    scale = np.array([dims[0] / 2, dims[1] / 2, dims[2]])
+    vs, fs, uvs = [], [], []
+    n0 = 0
+    for face in _BOX_FACES:
+        name, corner, u, v = face
+        wu, hv = _box_face_size_mm(dims, face)
+        nu, nv = max(1, int(round(wu / cell_mm))), max(1, int(round(hv / cell_mm)))
+        s, t = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1), indexing="xy")
+        p = (np.multiply(corner, scale)[None] + s.reshape(-1, 1) * np.multiply(u, scale)[None]
+             + t.reshape(-1, 1) * np.multiply(v, scale)[None])
+        x0, y0, w, h = rects[name]
+        uv = np.stack([(x0 + s.ravel() * w) / W, 1.0 - (y0 + (1 - t.ravel()) * h) / H], -1)
+        i, j = np.meshgrid(np.arange(nv), np.arange(nu), indexing="ij")
+        a = n0 + i * (nu + 1) + j
+        b, c, d = a + 1, a + nu + 1, a + nu + 2
+        fs += [np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)]
+        vs.append(p)
+        uvs.append(uv)
+        n0 += len(p)
+    v, f = np.concatenate(vs), np.concatenate(fs).astype(np.int64)
+    if signed_volume(v, f) <= 0:
+        raise AssertionError("box faces are wound inward")
+    return Shell(v, f, np.concatenate(uvs), f.copy())
+
+
+def _paint_faces(atlas, paint) -> np.ndarray:
+    """The atlas image (H, W, 3) uint8: paint(name, (h, w)) -> float RGB (h, w, 3) for each face, the padding filled
+    with the nearest face's edge colours so texture filtering at the edges shows no seam."""
+    rects, (H, W) = atlas
+    img = np.zeros((H, W, 3))
+    for name, (x0, y0, w, h) in rects.items():
+        face = np.clip(paint(name, (h, w)), 0, 255)
+        img[y0:y0 + h, x0:x0 + w] = face
+        img[:y0, x0:x0 + w] = face[:1]
+        img[y0 + h:, x0:x0 + w] = face[-1:]
+    for name, (x0, y0, w, h) in rects.items():  # columns of padding: the face's first / last column
+        img[:, max(0, x0 - 4):x0] = img[:, x0:x0 + 1]
+        img[:, x0 + w:x0 + w + 4] = img[:, x0 + w - 1:x0 + w]
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def _text(img, text, org, height_px, colour, thickness):
+    """Draw `text` with its baseline's left end at org (x, y) px, about height_px tall (Hershey font: no font file)."""
+    scale = height_px / 22.0  # FONT_HERSHEY_DUPLEX capitals are about 22 px tall at scale 1
+    cv2.putText(img, text, (int(org[0]), int(org[1])), cv2.FONT_HERSHEY_DUPLEX, scale, colour, thickness,
+                cv2.LINE_AA)
+
+
+# ----------------------------------------------------------------------------------------- cracker box
+_CRACKER_DIMS = (60.0, 158.0, 210.0)  # mm: depth (x), width (y), height (z); the large printed faces face +-x
+_CRACKER_PX_PER_MM = 2.0
+
+
+def _cracker_atlas():
+    return _box_atlas(_CRACKER_DIMS, _CRACKER_PX_PER_MM)
+
+
+def _cracker_paint(rng):
+    red, dark_red = np.array([196, 32, 30.0]), np.array([120, 16, 18.0])
+    yellow, orange, white = np.array([250, 204, 40.0]), np.array([226, 128, 38.0]), np.array([246, 242, 230.0])
+
+    def cracker(img, cx, cy, s):
+        """One square cracker with its docking holes, s px wide."""
+        pts = cv2.boxPoints(((cx, cy), (s, s), 12.0)).astype(np.int32)
+        cv2.fillConvexPoly(img, pts, tuple(orange.tolist()), cv2.LINE_AA)
+        cv2.polylines(img, [pts], True, (170, 84, 26), 2, cv2.LINE_AA)
+        for dx in (-0.25, 0, 0.25):
+            for dy in (-0.25, 0, 0.25):
+                cv2.circle(img, (int(cx + dx * s), int(cy + dy * s)), max(1, int(s / 22)), (140, 66, 20), -1, cv2.LINE_AA)
+
+    def paint(name, hw):
+        h, w = hw
+        img = np.ascontiguousarray(np.broadcast_to(red.astype(np.uint8), (h, w, 3)).copy())  # putText: 8 bit
+        if name == "front":          # brand band high on the left, crackers low on the right, a white badge
+            cv2.rectangle(img, (0, int(0.08 * h)), (w, int(0.30 * h)), tuple(yellow.tolist()), -1)
+            _text(img, "CRACKERS", (0.05 * w, 0.205 * h), 0.075 * h, (150, 20, 20), 4)
+            _text(img, "BAKED SNACK", (0.07 * w, 0.275 * h), 0.035 * h, (150, 20, 20), 2)
+            cv2.circle(img, (int(0.80 * w), int(0.38 * h)), int(0.10 * w), tuple(white.tolist()), -1, cv2.LINE_AA)
+            _text(img, "NEW", (0.72 * w, 0.395 * h), 0.03 * h, (196, 32, 30), 2)
+            for k, (cx, cy, s) in enumerate(((0.62, 0.72, 0.30), (0.33, 0.80, 0.26), (0.78, 0.88, 0.24))):
+                cracker(img, cx * w, cy * h, s * w)
+            cv2.rectangle(img, (0, int(0.95 * h)), (w, h), tuple(dark_red.tolist()), -1)
+        elif name == "back":         # nutrition panel on the left, text lines on the right
+            cv2.rectangle(img, (int(0.06 * w), int(0.35 * h)), (int(0.46 * w), int(0.90 * h)), tuple(white.tolist()), -1)
+            for k in range(14):
+                y = int((0.39 + 0.036 * k) * h)
+                cv2.line(img, (int(0.09 * w), y), (int((0.43 if k % 3 else 0.30) * w), y), (30, 30, 30), 1, cv2.LINE_AA)
+            for k in range(9):
+                y = int((0.40 + 0.05 * k) * h)
+                cv2.line(img, (int(0.52 * w), y), (int((0.93 - 0.1 * (k % 2)) * w), y), (250, 230, 200), 2, cv2.LINE_AA)
+            cv2.rectangle(img, (0, int(0.05 * h)), (w, int(0.22 * h)), tuple(yellow.tolist()), -1)
+            cracker(img, 0.80 * w, 0.14 * h, 0.14 * w)
+        elif name in ("left", "right"):  # a yellow stripe at different heights, a bar code on the right side
+            y0 = 0.12 if name == "left" else 0.55
+            cv2.rectangle(img, (0, int(y0 * h)), (w, int((y0 + 0.12) * h)), tuple(yellow.tolist()), -1)
+            if name == "right":
+                cv2.rectangle(img, (int(0.15 * w), int(0.78 * h)), (int(0.85 * w), int(0.92 * h)),
+                              tuple(white.tolist()), -1)
+                xs = rng.integers(int(0.18 * w), int(0.82 * w), 26)
+                for x in np.sort(xs):
+                    cv2.line(img, (int(x), int(0.80 * h)), (int(x), int(0.90 * h)), (20, 20, 20), 1)
+        else:                        # top and bottom: a flap line
+            cv2.line(img, (0, h // 2), (w, h // 2), tuple(dark_red.tolist()), 2, cv2.LINE_AA)
+        # smooth print variation (a per-pixel noise would triple the PNG's size)
+        small = rng.normal(size=(max(2, h // 24), max(2, w // 24))).astype(np.float32)
+        return img.astype(np.float64) + cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)[..., None] * 3.0
+
+    return paint
+
+
+def _cracker_box():
+    return _box(_CRACKER_DIMS, 6.0, _cracker_atlas())
+
+
+def _cracker_texture():
+    return _paint_faces(_cracker_atlas(), _cracker_paint(np.random.default_rng(SEED + 2)))
+
+
+# ----------------------------------------------------------------------------------------- Rubik's cube
+_CUBE_MM = 57.0
+_CUBE_PX_PER_MM = 4.0
+# the standard colour scheme: white opposite yellow, red opposite orange, green opposite blue
+_CUBE_COLOURS = {"top": (244, 244, 240), "bottom": (250, 214, 20), "front": (200, 24, 32), "back": (250, 120, 20),
+                 "right": (20, 150, 70), "left": (24, 70, 190)}
+
+
+def _cube_atlas():
+    return _box_atlas((_CUBE_MM,) * 3, _CUBE_PX_PER_MM)
+
+
+def _cube_paint(name, hw):
+    """Black plastic with 3 x 3 rounded stickers of the face's colour."""
+    h, w = hw
+    img = np.full((h, w, 3), 18.0)
+    pitch = w / 3
+    gap, r = 0.09 * pitch, 0.14 * pitch
+    for i in range(3):
+        for j in range(3):
+            x0, y0 = j * pitch + gap, i * pitch + gap
+            x1, y1 = (j + 1) * pitch - gap, (i + 1) * pitch - gap
+            col = _CUBE_COLOURS[name]
+            for (cx, cy) in ((x0 + r, y0 + r), (x1 - r, y0 + r), (x0 + r, y1 - r), (x1 - r, y1 - r)):
+                cv2.circle(img, (int(cx), int(cy)), int(r), col, -1, cv2.LINE_AA)
+            cv2.rectangle(img, (int(x0 + r), int(y0)), (int(x1 - r), int(y1)), col, -1)
+            cv2.rectangle(img, (int(x0), int(y0 + r)), (int(x1), int(y1 - r)), col, -1)
+    return img
+
+
+def _rubiks_cube():
+    return _box((_CUBE_MM,) * 3, 3.0, _cube_atlas())
+
+
+def _rubiks_cube_texture():
+    return _paint_faces(_cube_atlas(), _cube_paint)
+
+
+# ----------------------------------------------------------------------------------------- apple
+_APPLE_R, _APPLE_H = 37.5, 72.0   # mm: equator radius, height without the stem
+
+
+def _apple_profile(n=60):
+    """(r, z) of the apple's surface line from the bottom pole to the top pole (dimpled at both), z from 0."""
+    t = np.linspace(0, np.pi, n + 2)[1:-1]
+    r = _APPLE_R * np.sin(t) * (1 + 0.10 * np.cos(t)) / 1.0   # the shoulders wider than the base
+    z = (_APPLE_H / 2) * (1 - np.cos(t))
+    z += 7.0 * np.exp(-(t / 0.45) ** 2) - 8.0 * np.exp(-((np.pi - t) / 0.5) ** 2)   # calyx and stem cavities
+    z -= z.min()
+    return r, z
+
+
+def _apple():
+    NA = 64
+    r, z = _apple_profile()
+    phi = 2 * np.pi * np.arange(NA) / NA
+    # five faint lobes and a lopsided belly: not a surface of revolution, so its yaw is observable
+    k = (1 + 0.025 * np.cos(5 * phi + 0.4)[None, :] * np.sin(np.pi * z / z.max())[:, None]
+         + 0.04 * np.cos(phi - 0.7)[None, :] * np.sin(np.pi * z / z.max())[:, None] ** 2)
+    rings = np.stack([r[:, None] * k * np.cos(phi), r[:, None] * k * np.sin(phi), np.broadcast_to(z[:, None], k.shape)],
+                     -1)
+    pole0, pole1 = np.array([0, 0, z[0] - 0.8]), np.array([0, 0, z[-1] - 0.8])
+    vco = 0.1 + 0.9 * (np.arange(len(z)) + 1) / (len(z) + 1)      # v in [0.1, 1]; v < 0.08: the stem's rows
+    body = tube(rings, pole0, pole1, vco, (0.1, 1.0))
+    # stem: a thin curved twig rising from inside the stem cavity
+    s = np.linspace(0, 1, 16)
+    P = np.stack([5.0 * s ** 2, np.zeros_like(s), z[-1] - 4.0 + 17.0 * s], -1)
+    T, Nn, Bv = _frames_planar(P, np.array([0, 1.0, 0]))
+    rad = 2.1 - 0.6 * s
+    stem = sweep(P, Nn, Bv, rad, rad, 12, pole0=P[0] - T[0], pole1=P[-1] + T[-1] * 0.8,
+                 vcoord=np.linspace(0.005, 0.075, len(s)), v_pole=(0.0, 0.08))
+    return merge([body, stem])
+
+
+def _apple_texture(size=512):
+    rng = np.random.default_rng(SEED + 3)
+    h = w = size
+    v = 1.0 - (np.arange(h) + 0.5) / h
+    u = (np.arange(w) + 0.5) / w
+    red, dark, yellow = np.array([178, 28, 30.0]), np.array([112, 16, 26.0]), np.array([214, 170, 60.0])
+    # the sunny side deep red, the other side streaked towards yellow, the cavities yellow-green
+    side = 0.5 + 0.5 * np.cos(2 * np.pi * (u - 0.15))[None, :]
+    streak = np.clip(_periodic_noise(rng, (h, w), (6, 40), 1.0) + 0.2, 0, 1) * (1 - side)
+    img = red + (dark - red) * side[..., None] * 0.6
+    img = img * (1 - 0.4 * streak[..., None]) + yellow * 0.4 * streak[..., None]
+    cav = (smoothstep(0.88, 0.97, v) + (1 - smoothstep(0.11, 0.18, v)))[:, None, None] * (v[:, None, None] >= 0.09)
+    img = img * (1 - 0.7 * cav) + np.array([170, 160, 60.0]) * 0.7 * cav
+    img += _periodic_noise(rng, (h, w), (64, 32), 6.0)[..., None] * np.array([1.0, 0.5, 0.4])
+    img = _stamp_spots(img, rng, 220, (60, h - 60), (1, 2), [230, 200, 120], 0.6)   # lenticels
+    img[v < 0.09] = np.array([96, 70, 38.0])                                          # the stem's rows
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+# ----------------------------------------------------------------------------------------- LINEMOD can
+def _can_body_radius():
+    z = [3, 10, 60, 100, 112, 118, 121]
+    r = [48.0, 50.0, 50.0, 49.0, 44.0, 34.0, 20.0]
+    return PchipInterpolator(z, r)
+
+
+def _can():
+    """A watering can like LINEMOD's 'can': a body on the floor, an arched handle across the top (in the x-z plane),
+    a loop grip at the back (-y) and a spout to the front (+y) with a rose at its end."""
+    NA = 64
+    R = _can_body_radius()
+    zs = np.concatenate([[0.0, 0.0], np.linspace(3, 121, 40)])
+    rs = np.concatenate([[30.0, 45.0], R(np.linspace(3, 121, 40))])
+    phi = 2 * np.pi * np.arange(NA) / NA
+    rings = np.stack([rs[:, None] * np.cos(phi), rs[:, None] * np.sin(phi), np.broadcast_to(zs[:, None], (len(zs), NA))],
+                     -1)
+    body = tube(rings, np.array([0, 0, 0.0]), np.array([0, 0, 123.0]))
+    body.c = _can_colours(body.v, "body")
+    parts = [body]
+    # top handle: a flat band arching over the lid in the x-z plane
+    t = np.linspace(np.pi, 2 * np.pi, 40)   # both ends 40 mm out at z = 105, inside the body's shoulder
+    P = np.stack([40 * np.cos(t), np.full_like(t, 8.0), 105 - 85 * np.sin(t)], -1)
+    T, Nn, Bv = _frames_planar(P, np.array([0, 1.0, 0]))
+    hw = np.full(len(t), 6.0)
+    parts.append(sweep(P, Nn, Bv, hw, hw * 1.7, 20))
+    # back grip: a loop from the body's upper back out to -y and down again
+    t = np.linspace(-np.pi / 2, np.pi / 2, 36)
+    P = np.stack([np.zeros_like(t), -44 - 38 * np.cos(t), 78 + 30 * np.sin(t)], -1)
+    T, Nn, Bv = _frames_planar(P, np.array([1.0, 0, 0]))
+    rg = np.full(len(t), 6.5)
+    parts.append(sweep(P, Nn, Bv, rg, rg, 20))
+    # spout: a tapered tube from low on the front of the body up and out along +y, ending in a flared rose
+    s = np.linspace(0, 1, 30)
+    P = np.stack([np.zeros_like(s), 30 + 62 * s, 22 + 58 * s + 6 * s ** 2], -1)
+    T, Nn, Bv = _frames_planar(P, np.array([1.0, 0, 0]))
+    rad = 11.0 - 5.0 * s + 7.0 * smoothstep(0.88, 1.0, s)
+    parts.append(sweep(P, Nn, Bv, rad, rad, 24, pole0=P[0] - T[0], pole1=P[-1] + T[-1] * 1.5))
+    for p, name in zip(parts[1:], ("handle", "grip", "spout")):
+        p.c = _can_colours(p.v, name)
+    m = merge(parts)
+    # uniform scale to the LINEMOD can's diameter, then centre on the bounding box (the LINEMOD models' frame)
+    m.v = m.v * (201.4 / _max_dist(m.v[ConvexHull(m.v).vertices]))
+    m.v -= (m.v.min(0) + m.v.max(0)) / 2
+    return m
+
+
+def _can_colours(v, part: str) -> np.ndarray:
+    """Light grey plastic (LINEMOD's can is about sRGB (196, 188, 185)), shading by a little seeded noise, a darker
+    rose and a blue band round the body so the yaw is visible in colour as well as shape."""
+    rng = np.random.default_rng(SEED + 4 + len(part))
+    col = np.tile(np.array([198, 190, 186.0]), (len(v), 1)) + rng.normal(0, 3.0, (len(v), 1))
+    if part == "body":
+        band = smoothstep(52, 55, v[:, 2]) * (1 - smoothstep(70, 73, v[:, 2])) * (v[:, 1] > -20)
+        col = col * (1 - band[:, None]) + np.array([60, 96, 170.0]) * band[:, None]
+    if part == "spout":
+        rose = smoothstep(86, 90, v[:, 1])
+        col = col * (1 - rose[:, None]) + np.array([120, 118, 116.0]) * rose[:, None]
+    return np.clip(np.rint(col), 0, 255).astype(np.uint8)
+
+
 # ----------------------------------------------------------------------------------------- public API
 def _max_dist(p) -> float:
     return float(np.sqrt(((p[:, None, :] - p[None, :, :]) ** 2).sum(-1).max()))
@@ -493,24 +822,28 @@ def _centre_bbox(v):
 
 
 def build_meshes() -> dict:
-    """The four stand-ins in memory, all in millimetres (banana and pitcher are written in metres), plus the
-    banana's centreline-to-texture-v map under '_banana_v_of_s'."""
+    """The stand-ins in memory, all in millimetres (the OBJ_STANDINS are written in metres), plus the banana's
+    centreline-to-texture-v map under '_banana_v_of_s'."""
     banana, v_of_s = _banana()
     hv = banana.v[ConvexHull(banana.v).vertices]
     banana.v = _centre_bbox(banana.v) * (190.0 / _max_dist(hv))   # YCB banana: 190 mm stem to tip
     pitcher = _pitcher()
-    return {"banana": banana, "pitcher": pitcher, "cat": _cat(), "mouse": _mouse(), "_banana_v_of_s": v_of_s}
+    return {"banana": banana, "pitcher": pitcher, "cat": _cat(), "mouse": _mouse(), "can": _can(),
+            "cracker_box": _cracker_box(), "rubiks_cube": _rubiks_cube(), "apple": _apple(),
+            "_banana_v_of_s": v_of_s}
 
 
 def _encode_all() -> dict[str, bytes]:
     m = build_meshes()
     files: dict[str, bytes] = {}
-    for name, tex in (("banana", _banana_texture(m["_banana_v_of_s"])), ("pitcher", _pitcher_texture())):
-        s = m[name]
+    textures = {"banana": lambda: _banana_texture(m["_banana_v_of_s"]), "pitcher": _pitcher_texture,
+                "cracker_box": _cracker_texture, "rubiks_cube": _rubiks_cube_texture, "apple": _apple_texture}
+    for name in OBJ_STANDINS:
+        s, tex = m[name], textures[name]()
         files[f"{name}.obj"] = _obj_bytes(name, mm_to_m(s.v), vertex_normals(s.v, s.f), s.uv, s.f, s.ft)
         files[f"{name}.mtl"] = _mtl_bytes(name)
         files[f"{name}.png"] = _png_bytes(tex)
-    for name in ("cat", "mouse"):
+    for name in PLY_STANDINS:
         s = m[name]
         files[f"{name}.ply"] = rounded_ply_bytes(s.v, s.f, s.c, vertex_normals(s.v, s.f))
     return files

@@ -24,6 +24,7 @@ def _load_generator():
 
 _gen = _load_generator()
 STANDINS, generate_standins = _gen.STANDINS, _gen.generate_standins
+OBJ_STANDINS, PLY_STANDINS = _gen.OBJ_STANDINS, _gen.PLY_STANDINS
 
 
 def _files(st):
@@ -66,12 +67,12 @@ def test_generation_is_deterministic(generated, tmp_path):
 
 def test_returns_mesh_paths(generated):
     out, paths = generated
-    assert set(paths) == {"banana", "pitcher", "cat", "mouse"}
+    assert set(paths) == set(STANDINS) == set(OBJ_STANDINS) | set(PLY_STANDINS)
     for name, p in paths.items():
         assert p == out / STANDINS[name].file and p.exists()
 
 
-@pytest.mark.parametrize("name", ["banana", "pitcher", "cat", "mouse"])
+@pytest.mark.parametrize("name", sorted(STANDINS))
 def test_meshes_are_closed_outward_and_sized(generated, name):
     out, _ = generated
     st = STANDINS[name]
@@ -104,9 +105,21 @@ def test_meshes_are_closed_outward_and_sized(generated, name):
         assert ext == pytest.approx([80.0, 83.0, 30.0], rel=0.03)
         assert m.bounds[0, 2] == pytest.approx(0.0, abs=1e-3)
         assert np.allclose(m.bounds[:, :2].mean(0), 0.0, atol=0.01)
+    elif name == "can":  # LINEMOD's can (lm_can/waterer.ply): diameter 201.4 mm, 101 x 182 x 194 mm, bbox-centred
+        assert _diameter(m.vertices) == pytest.approx(201.4, rel=0.01)
+        assert ext == pytest.approx([101.0, 182.0, 194.0], rel=0.05)
+        assert np.allclose(m.bounds.mean(0), 0.0, atol=0.01)
+    elif name == "cracker_box":
+        assert ext == pytest.approx([60.0, 158.0, 210.0], abs=0.01)
+        assert m.bounds[0, 2] == pytest.approx(0.0, abs=1e-3)
+    elif name == "rubiks_cube":
+        assert ext == pytest.approx([57.0] * 3, abs=0.01)
+    elif name == "apple":  # YCB 013 apple: 75 x 75 x 72 mm
+        assert ext == pytest.approx([75.0, 75.0, 72.0], rel=0.05)
+        assert m.bounds[0, 2] == pytest.approx(0.0, abs=1e-3)
 
 
-@pytest.mark.parametrize("name", ["cat", "mouse"])
+@pytest.mark.parametrize("name", PLY_STANDINS)
 def test_ply_layout_has_rgb_without_alpha(generated, name):
     out, _ = generated
     data = (out / STANDINS[name].file).read_bytes()
@@ -119,7 +132,7 @@ def test_ply_layout_has_rgb_without_alpha(generated, name):
                                                                          ["x", "y", "z", "nx", "ny", "nz"]]
 
 
-@pytest.mark.parametrize("name", ["banana", "pitcher"])
+@pytest.mark.parametrize("name", OBJ_STANDINS)
 def test_obj_references_texture(generated, name):
     out, _ = generated
     obj = (out / f"{name}.obj").read_text()
@@ -128,3 +141,42 @@ def test_obj_references_texture(generated, name):
     assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / f"{name}.png").stat().st_size < 300_000
     assert (out / f"{name}.obj").stat().st_size < 1_500_000
+
+
+def _face_images(out, atlas, name):
+    """{face: (h, w, 3) RGB} of a box stand-in's texture, cut along the generator's atlas layout."""
+    import cv2
+    img = cv2.cvtColor(cv2.imread(str(out / f"{name}.png")), cv2.COLOR_BGR2RGB).astype(float)
+    rects, shape = atlas
+    assert img.shape[:2] == shape
+    return {f: img[y:y + h, x:x + w] for f, (x, y, w, h) in rects.items()}
+
+
+def test_cracker_box_print_shows_its_pose(generated):
+    """No face of the print looks the same turned 180 degrees, and opposite faces differ: a pose is observable."""
+    out, _ = generated
+    faces = _face_images(out, _gen._cracker_atlas(), "cracker_box")
+    for f in ("front", "back", "left", "right"):
+        assert np.abs(faces[f] - faces[f][::-1, ::-1]).mean() > 10.0, f
+    assert np.abs(faces["front"] - faces["back"]).mean() > 20.0
+    assert np.abs(faces["left"] - faces["right"]).mean() > 10.0
+
+
+def test_rubiks_cube_has_six_sticker_colours(generated):
+    out, _ = generated
+    faces = _face_images(out, _gen._cube_atlas(), "rubiks_cube")
+    centres = {f: tuple(img[img.shape[0] // 2, img.shape[1] // 2].astype(int)) for f, img in faces.items()}
+    assert len(set(centres.values())) == 6
+    for f, img in faces.items():  # 3 x 3 stickers on black: the gaps between them are dark
+        assert img[img.shape[0] // 3, :].mean() < img[img.shape[0] // 2, :].mean()
+
+
+def test_apple_is_red_and_can_light_grey(generated):
+    import cv2
+    out, _ = generated
+    tex = cv2.cvtColor(cv2.imread(str(out / "apple.png")), cv2.COLOR_BGR2RGB).astype(float)
+    body = tex[int(0.1 * len(tex)):int(0.85 * len(tex))]   # rows between the cavities and the stem's rows
+    assert body[..., 0].mean() > 1.5 * body[..., 1].mean() and body[..., 0].mean() > 1.5 * body[..., 2].mean()
+    can = trimesh.load(out / "can.ply", process=False)
+    rgb = np.asarray(can.visual.vertex_colors)[:, :3].astype(float)
+    assert np.median(rgb, 0) == pytest.approx([198, 190, 186], abs=8)
