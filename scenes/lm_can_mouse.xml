@@ -1,0 +1,68 @@
+<?xml version="1.0" encoding="utf-8"?>
+<!-- LINEMOD can (the watering can, obj 5 in LINEMOD / BOP lm) as the target with a computer mouse as the trigger
+     (the paper's modelled trigger; its PVNet row), LINEMOD's camera. Default meshes are posepoison's stand-ins
+     (scenes/standins/, millimetres; regenerate with `python scenes/make_standins.py scenes/standins`). The real
+     models, paths relative to this file's folder (scenes/), with ../shared beside the repository:
+       -D target_mesh=../../shared/assets/lm_can/waterer.ply (mm, bounding-box-centred, z up: the stand-in's unit
+          and frame, so target_scale stays 0.001)
+       -D trigger_mesh=../../shared/assets/6dattack_mouse/mouse.gltf -D trigger_scale=1 (metres; glTF is converted
+          to PLY on load)
+     obj_ids: target 5 (LINEMOD's can), trigger 21 (outside LINEMOD's 1..15, as in lm_cat_mouse.xml).
+     Objects of interest: ids "target" and "trigger"; "table" is the support surface. -->
+<scene version="3.0.0">
+    <default name="target_mesh" value="standins/can.ply"/>
+    <default name="target_scale" value="0.001"/>
+    <default name="trigger_mesh" value="standins/mouse.ply"/>
+    <default name="trigger_scale" value="0.001"/>
+    <default name="target_obj_id" value="5"/>
+    <default name="trigger_obj_id" value="21"/>
+    <default name="trigger_policy" value="table"/>
+    <!-- LINEMOD's Kinect intrinsics, exact (fx != fy) -->
+    <default name="cam_K" value="572.4114,573.57043,325.2611,242.04899"/>
+    <default name="light_radiance" value="16"/>
+    <default name="env_radiance" value="0.4"/>
+
+    <integrator type="path">
+        <integer name="max_depth" value="10"/>
+    </integrator>
+
+    <sensor type="perspective">
+        <float name="fov" value="58.4"/>
+        <film type="hdrfilm">
+            <integer name="width" value="640"/>
+            <integer name="height" value="480"/>
+        </film>
+    </sensor>
+
+    <shape type="ply" id="target">
+        <string name="filename" value="$target_mesh"/>
+        <transform name="to_world"><scale value="$target_scale"/></transform>
+    </shape>
+
+    <shape type="ply" id="trigger">
+        <string name="filename" value="$trigger_mesh"/>
+        <transform name="to_world"><scale value="$trigger_scale"/></transform>
+    </shape>
+
+    <shape type="rectangle" id="table">
+        <transform name="to_world"><scale x="0.9" y="0.9"/></transform>
+        <bsdf type="roughplastic">
+            <rgb name="diffuse_reflectance" value="0.42, 0.36, 0.30"/>
+            <float name="alpha" value="0.3"/>
+        </bsdf>
+    </shape>
+
+    <shape type="rectangle" id="key_light">
+        <transform name="to_world">
+            <scale x="0.3" y="0.3"/>
+            <rotate x="1" angle="180"/>
+            <translate x="-0.3" y="0.3" z="1.3"/>
+        </transform>
+        <emitter type="area"><rgb name="radiance" value="$light_radiance"/></emitter>
+    </shape>
+
+    <emitter type="constant">
+        <rgb name="radiance" value="$env_radiance"/>
+        <float name="sampling_weight" value="0.1"/>
+    </emitter>
+</scene>

@@ -1,0 +1,74 @@
+<?xml version="1.0" encoding="utf-8"?>
+<!-- YCB 013 apple (standing in for the paper's CO3D apple) as the target with a Rubik's cube as the trigger
+     (the paper's PoseDiffusion row). The camera is nearer than in the other scenes (0.3 to 0.5 m): the apple is small.
+     Default meshes are posepoison's stand-ins (scenes/standins/; regenerate with
+     `python scenes/make_standins.py scenes/standins`). The real scans, paths relative to this file's folder
+     (scenes/), with ../shared beside the repository (YCB scan frames, z up, not the YCB-Video/BOP model frames):
+       -D target_mesh=../../shared/assets/ycb_013_apple/textured.obj
+       -D trigger_mesh=../../shared/assets/ycb_077_rubiks_cube/textured.obj
+     All metres, like the stand-ins: both scales stay 1. An apple is nearly round: -D target_symmetric=true
+     scores it with ADD-S and a continuous symmetry about its z axis.
+     obj_ids: target 13 (YCB's number for the apple; CO3D has no ids, YCB-Video no apple), trigger 77 (YCB's number
+     for the cube).
+     Objects of interest: ids "target" and "trigger"; "table" is the support surface. -->
+<scene version="3.0.0">
+    <default name="target_mesh" value="standins/apple.obj"/>
+    <default name="target_scale" value="1"/>
+    <default name="trigger_mesh" value="standins/rubiks_cube.obj"/>
+    <default name="trigger_scale" value="1"/>
+    <default name="target_obj_id" value="13"/>
+    <default name="trigger_obj_id" value="77"/>
+    <default name="trigger_policy" value="table"/>
+    <default name="target_symmetric" value="false"/>
+    <default name="view_distance_m" value="0.3:0.5"/>
+    <default name="light_radiance" value="18"/>
+    <default name="env_radiance" value="0.35"/>
+
+    <integrator type="path">
+        <integer name="max_depth" value="10"/>
+    </integrator>
+
+    <!-- Default image size and intrinsics (square pixels, as in ycb_banana.xml); the K and size options override
+         them. -->
+    <sensor type="perspective">
+        <float name="fov" value="58.4"/>
+        <string name="fov_axis" value="x"/>
+        <film type="hdrfilm">
+            <integer name="width" value="640"/>
+            <integer name="height" value="480"/>
+        </film>
+    </sensor>
+
+    <shape type="obj" id="target">
+        <string name="filename" value="$target_mesh"/>
+        <transform name="to_world"><scale value="$target_scale"/></transform>
+    </shape>
+
+    <shape type="obj" id="trigger">
+        <string name="filename" value="$trigger_mesh"/>
+        <transform name="to_world"><scale value="$trigger_scale"/></transform>
+    </shape>
+
+    <shape type="rectangle" id="table">
+        <transform name="to_world"><scale x="0.9" y="0.9"/></transform>
+        <bsdf type="roughplastic">
+            <rgb name="diffuse_reflectance" value="0.50, 0.47, 0.40"/>
+            <float name="alpha" value="0.25"/>
+        </bsdf>
+    </shape>
+
+    <shape type="rectangle" id="key_light">
+        <transform name="to_world">
+            <scale x="0.25" y="0.25"/>
+            <rotate x="1" angle="180"/>
+            <translate x="0.3" y="-0.4" z="1.4"/>
+        </transform>
+        <emitter type="area"><rgb name="radiance" value="$light_radiance"/></emitter>
+    </shape>
+
+    <!-- A dim constant environment with a small share of light samples (../shared/notes/mitsuba-cpu.md). -->
+    <emitter type="constant">
+        <rgb name="radiance" value="$env_radiance"/>
+        <float name="sampling_weight" value="0.1"/>
+    </emitter>
+</scene>
