@@ -482,7 +482,7 @@ def run_steps(cfg: Config, log: Log) -> None:
                 if r > 0:
                     make_dataset(render_settings(cfg, sc, P["rate"](r), seed, r, cfg.render.train_frames, ("train",)),
                                  donor, log, f"{tag} {rate_name(r)} train")
-            for m in cfg.models:
+            for m in sc.models:
                 t = cfg.train[m]
                 for r in cfg.rates:
                     run = P["run"](m, r)
@@ -493,8 +493,9 @@ def run_steps(cfg: Config, log: Log) -> None:
 
 
 def run_defence(cfg: Config, sc: SceneCfg, seed: int, P: dict, log: Log, real: tuple = ()) -> None:
-    """Fine-tune each backdoored model on clean frames it never saw, at each ratio of the training set size."""
-    rates = cfg.defence_rates()
+    """Fine-tune each backdoored model of the scene on clean frames it never saw, at each ratio of the training set
+    size."""
+    rates = cfg.scene_defence_rates(sc)
     if not rates:
         return
     tag = f"{sc.name} seed{seed}"
@@ -507,7 +508,7 @@ def run_defence(cfg: Config, sc: SceneCfg, seed: int, P: dict, log: Log, real: t
     for n in sizes[:-1]:  # prefixes of the biggest set: frames depend on (seed, split, index) only
         make_dataset(render_settings(cfg, sc, P["clean"](n), cseed, 0.0, n, ("train",)), biggest, log,
                      f"{tag} defence clean n{n}")
-    for m in cfg.models:
+    for m in sc.models:
         t = cfg.train[m]
         for r in rates:
             src = P["run"](m, r)
@@ -540,9 +541,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def plan_text(cfg: Config) -> str:
     """One line saying what the experiment of `cfg` does: scenes, seeds, models, rates, frames, runs, real sets."""
-    n_runs = len(cfg.scenes) * len(cfg.seeds) * len(cfg.models) * (len(cfg.rates) + len(cfg.defence_rates())
-                                                                   * len({ratio_frames(cfg, x) for x in cfg.defence.ratios}))
-    return (f"{len(cfg.scenes)} scene(s) x {len(cfg.seeds)} seed(s), models {', '.join(cfg.models)}, rates "
+    n_sizes = len({ratio_frames(cfg, x) for x in cfg.defence.ratios})
+    n_runs = len(cfg.seeds) * sum(len(sc.models) * (len(cfg.rates) + len(cfg.scene_defence_rates(sc)) * n_sizes)
+                                  for sc in cfg.scenes)
+    same = all(sc.models == cfg.scenes[0].models for sc in cfg.scenes)
+    models = (f"models {', '.join(cfg.models)}" if same else
+              "models " + "; ".join(f"{sc.name}: {', '.join(sc.models)}" for sc in cfg.scenes))
+    return (f"{len(cfg.scenes)} scene(s) x {len(cfg.seeds)} seed(s), {models}, rates "
             f"{list(cfg.rates)}, {cfg.render.train_frames}+{cfg.render.test_frames}+{cfg.render.test_frames} frames "
             f"at {cfg.render.spp} spp, {n_runs} training runs (defence included)"
             + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"

@@ -1,7 +1,9 @@
 """run-experiment's config: the TOML (or YAML) file parsed and validated into a Config, with the defaults.
 
 Every key is checked before anything is written: ConfigError names the key and what is allowed. Scene and [real]
-paths are read from the current folder; [randomize] holds render-poison's options with _ for -.
+paths are read from the current folder; [randomize] holds render-poison's options with _ for -. A [[scenes]] table
+may hold its own `models` (overriding the top-level list for that scene: one config trains each of the paper's
+setups with its own network) and `defence = false` (that scene's models are not fine-tuned).
 """
 from __future__ import annotations
 
@@ -29,6 +31,8 @@ class SceneCfg:
     name: str
     xml: Path
     defines: dict = field(default_factory=dict)
+    models: tuple = ()                 # the models trained on this scene: its own `models`, else the top-level list
+    defence: bool = True               # fine-tune this scene's backdoored models (when [defence] is enabled)
 
 
 @dataclass
@@ -105,7 +109,7 @@ class RealCfg:
 class Config:
     output: Path
     scenes: list
-    models: tuple
+    models: tuple                      # every model some scene trains, in first-use order
     rates: tuple
     seeds: tuple
     render: RenderCfg
@@ -124,6 +128,10 @@ class Config:
             return self.defence.rates
         pos = [r for r in self.rates if r > 0]
         return (max(pos),) if pos else ()
+
+    def scene_defence_rates(self, scene: SceneCfg) -> tuple:
+        """defence_rates() for a scene whose models are fine-tuned, () for one with defence = false."""
+        return self.defence_rates() if scene.defence else ()
 
 
 def _check_keys(d: dict, allowed, where: str):
@@ -152,6 +160,15 @@ def _list(v, where: str, n=None) -> list:
     if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n) or (n is None and not v):
         raise ConfigError(f"{where} must be a {'list of ' + str(n) if n else 'non-empty list'}, got {v!r}")
     return list(v)
+
+
+def _models(v, where: str) -> tuple:
+    """A non-empty list of known, distinct model names as a tuple; ConfigError naming `where` otherwise."""
+    models = tuple(_list(v, where))
+    bad = [m for m in models if m not in MODELS]
+    if bad or len(set(models)) != len(models):
+        raise ConfigError(f"unknown or repeated model(s) {bad or models} in {where}; choose from {', '.join(MODELS)}")
+    return models
 
 
 def _section(raw: dict, name: str, cls, where: str, base=None):
@@ -380,10 +397,7 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
     output = out_override if out_override is not None else raw.get("output")
     if not output or not isinstance(output, (str, os.PathLike)):
         raise ConfigError("output (the experiment folder) is required: output = \"out/experiments/NAME\" or --out DIR")
-    models = tuple(_list(raw.get("models", ["densefusion"]), "models"))
-    bad = [m for m in models if m not in MODELS]
-    if bad or len(set(models)) != len(models):
-        raise ConfigError(f"unknown or repeated model(s) {bad or models} in models; choose from {', '.join(MODELS)}")
+    top_models = _models(raw.get("models", ["densefusion"]), "models")
     rates = tuple(_num(r, "rates", float) for r in _list(raw.get("rates", list(DEFAULT_RATES)), "rates"))
     for r in rates:
         if not 0 <= r <= 1:
@@ -401,7 +415,7 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
         where = f"scenes[{k}]"
         if not isinstance(sc, dict):
             raise ConfigError(f"{where} must be a table with xml (and optionally name, defines)")
-        _check_keys(sc, ("name", "xml", "defines"), where)
+        _check_keys(sc, ("name", "xml", "defines", "models", "defence"), where)
         if "xml" not in sc:
             raise ConfigError(f"{where}.xml (the scene XML path) is required")
         xml = Path(sc["xml"])
@@ -426,7 +440,11 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
         name = str(sc.get("name", xml.stem))
         if not name or any(c in name for c in "/\\ ") or name in [s.name for s in scenes]:
             raise ConfigError(f"{where}.name {name!r} must be unique and hold no spaces or slashes")
-        scenes.append(SceneCfg(name, xml, defines))
+        sc_models = _models(sc["models"], f"{where}.models") if "models" in sc else top_models
+        if not isinstance(sc.get("defence", True), bool):
+            raise ConfigError(f"{where}.defence must be true or false, got {sc['defence']!r}")
+        scenes.append(SceneCfg(name, xml, defines, sc_models, sc.get("defence", True)))
+    models = tuple(dict.fromkeys(m for sc in scenes for m in sc.models))
 
     render, _ = _section(raw, "render", RenderCfg, "render")
     render = _validate_render(render)
