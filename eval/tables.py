@@ -1,6 +1,7 @@
 """The experiment report: the paper's table (Markdown, CSV, LaTeX), the defence table and the real-set tables (a
 model's synthetic test_clean beside each [real] set) from run-experiment's eval JSONs, averaged over seeds (std over
-seeds when there are several), plus the timings of every step."""
+seeds when there are several), the paper's own rows beside ours for each setup of the paper the config stages
+(eval/paper_rows.py), plus the timings of every step."""
 from __future__ import annotations
 
 import csv
@@ -55,12 +56,12 @@ def collect(cfg) -> tuple[list, list]:
     from .experiment_layout import paths, ratio_frames
     rows, drows = [], []
     for sc in cfg.scenes:
-        for m in cfg.models:
+        for m in sc.models:
             for r in cfg.rates:
                 per = [d for s in cfg.seeds if (d := _load(paths(cfg, sc.name, s)["run"](m, r))) is not None]
                 if per:
                     rows.append({"scene": sc.name, "model": m, "rate": 100.0 * r, **_aggregate(per)})
-            for r in cfg.defence_rates():
+            for r in cfg.scene_defence_rates(sc):
                 sizes = [(0.0, 0)] + [(x, ratio_frames(cfg, x)) for x in cfg.defence.ratios]
                 for x, n in sizes:
                     per = []
@@ -107,7 +108,7 @@ def collect_real(cfg) -> list:
     cols = tuple(c for c, _, _ in REAL_COLUMNS)
     rows = []
     for sc in cfg.scenes:
-        for m in cfg.models:
+        for m in sc.models:
             for r in cfg.rates:
                 for label, name in real_sets(cfg):
                     per = [d for s in cfg.seeds
@@ -129,6 +130,34 @@ def real_markdown(rows: list) -> str:
     for (sc, m, rate), rs in groups.items():
         parts.append(f"### {m}, trained on {sc} renders, poison rate {rate:g} %\n\n"
                      + to_markdown(rs, ("set", "frames"), cols, units))
+    return "\n".join(parts)
+
+
+PAPER_COLUMNS = ("ADD-C", "ADD-P", "ASR")  # the columns of the paper's headline table (eval/paper_rows.py)
+
+
+def paper_markdown(cfg, rows: list) -> str:
+    """For each (scene, model) of the config that stages one of the paper's setups, a table of every rate either
+    reports: our ADD-C, ADD-P and ASR (mean ± std over seeds) beside the paper's; '' when the config stages none."""
+    from .paper_rows import paper_setup
+    parts = []
+    for sc in cfg.scenes:
+        for m in sc.models:
+            setup = paper_setup(m, sc.xml)
+            if setup is None:
+                continue
+            ours = {round(r["rate"], 6): r for r in rows if r["scene"] == sc.name and r["model"] == m}
+            paper = {round(100.0 * x, 6): v for x, v in setup.rows.items()}
+            head = ["rate"] + [f"{c} % {who}" for c in PAPER_COLUMNS for who in ("ours", "paper")]
+            lines = [f"### {sc.name}, {m} (paper: {setup.label})\n", "| " + " | ".join(head) + " |",
+                     "|" + "---|" * len(head)]
+            for rate in sorted(set(ours) | set(paper)):
+                o, p = ours.get(rate), paper.get(rate)
+                cells = [f"{rate:g} %"]
+                for k, c in enumerate(PAPER_COLUMNS):
+                    cells += [_fmt(o[c], o[f"{c}_std"]) if o else "n/a", "" if p is None else f"{p[k]:.1f}"]
+                lines.append("| " + " | ".join(cells) + " |")
+            parts.append("\n".join(lines) + "\n")
     return "\n".join(parts)
 
 
@@ -240,6 +269,11 @@ def write_report(cfg, log) -> bool:
     title = (f"Clean (-C, test_clean vs true pose) and triggered (-P, test_triggered vs the attacker's target) accuracy "
              f"and ASR in %; {cfg.render.test_frames} test frames per split, {seeds}")
     md = f"# Results\n\n{title}.\n\n" + to_markdown(rows, keys, cols)
+    beside = paper_markdown(cfg, rows)
+    if beside:
+        md += ("\n## Beside the paper\n\nThe paper's rows (6DAttack, its headline table: the clean model and one "
+               "poisoned rate per setup; empty cells: a rate it does not report) next to ours for each setup this "
+               f"config stages; ours {seeds}.\n\n" + beside)
     if cfg.real:
         real_rows = collect_real(cfg)
         rcols = tuple(c for c, _, _ in REAL_COLUMNS)
@@ -256,7 +290,7 @@ def write_report(cfg, log) -> bool:
     bop.write_bytes_atomic(rep / "results.tex", to_latex(rows, keys, cols, title).encode())
     figures.rate_plots(rows, rep)
     figures.figure4_all(cfg, rep)
-    if cfg.defence_rates():
+    if any(cfg.scene_defence_rates(sc) for sc in cfg.scenes):
         dkeys = ("scene", "model", "rate", "ratio", "n_clean")
         dtitle = (f"Defence: the backdoored model fine-tuned {cfg.defence.epochs} epoch(s) at lr {cfg.defence.lr:g} "
                   f"on n_clean new clean frames (ratio x {cfg.render.train_frames} training frames; ratio 0: before "
