@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench paper real clean
+.PHONY: setup demo test bench paper paper-full real clean
 
 $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ls /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1; then \
@@ -35,6 +35,11 @@ bench: $(STAMP)
 paper: $(STAMP)
 	$(BIN)/run-experiment eval/configs/paper_small.toml
 	@echo "report: out/experiments/paper_small/report/results.md"
+
+# the paper's five setups at 0-20 %, three seeds, the defence (about 13-14 h here; a rerun resumes)
+paper-full: $(STAMP)
+	$(BIN)/run-experiment eval/configs/paper_full.toml
+	@echo "report: out/experiments/paper_full/report/results.md"
 
 real: $(STAMP)
 	$(BIN)/run-experiment eval/configs/real_cat.toml
