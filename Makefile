@@ -36,7 +36,7 @@ paper: $(STAMP)
 	$(BIN)/run-experiment eval/configs/paper_small.toml
 	@echo "report: out/experiments/paper_small/report/results.md"
 
-# the paper's five setups at 0-20 %, three seeds, the defence (about 13-14 h here; a rerun resumes)
+# the paper's five setups at 0-20 %, three seeds, the defence (about 14 h here, estimated; a rerun resumes)
 paper-full: $(STAMP)
 	$(BIN)/run-experiment eval/configs/paper_full.toml
 	@echo "report: out/experiments/paper_full/report/results.md"
