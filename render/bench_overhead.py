@@ -34,14 +34,18 @@ def bare_main(argv=None) -> int:
     p.add_argument("--spp", type=int, required=True)
     p.add_argument("--size", required=True)
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--poses-from", required=True, metavar="DATASET",
+                   help="a render-poison dataset of the same scene and settings whose train frames to repeat")
     a = p.parse_args(argv)
     import cv2
     from posepoison.core.camera import parse_size_arg
     from posepoison.core.colour import srgb_u8
     from posepoison.render.dataset_job import Job, RenderSettings
     from posepoison.render.sampling import frame_rng, render_seed
+    from posepoison.core import bop
+    seed = int(bop.load_json(Path(a.poses_from) / "manifest.json")["seed"])  # the frames' random streams
     s = RenderSettings(scene=a.scene, out=a.out, spp=a.spp, size=parse_size_arg(a.size), threads=a.threads,
-                       poison_rate=0.0)
+                       poison_rate=0.0, seed=seed)
     job = Job(s)
     fr = job.renderer  # the pipeline's scene loader and frame sampler: the same scene, poses and lights
     import mitsuba as mi
@@ -54,8 +58,9 @@ def bare_main(argv=None) -> int:
     params = mi.traverse(sensor)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
+    cams = recorded_cameras(Path(a.poses_from))
     for i in range(a.frames):
-        T_c2w, _ = fr.pose_scene(frame_rng(s.seed, "train", i, "scene"))
+        T_c2w = replay_frame(fr, frame_rng(s.seed, "train", i, "scene"), cams[i], job.s.placement.max_tries)
         fr.ms.update()
         params["to_world"] = mi.ScalarTransform4f(cv_to_mitsuba_to_world(T_c2w).tolist())
         params.update()
@@ -63,6 +68,31 @@ def bare_main(argv=None) -> int:
         rgb = srgb_u8(np.array(img, dtype=np.float32)[..., :3])
         cv2.imwrite(str(out / f"{i:06d}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     return 0
+
+
+def recorded_cameras(dataset: Path) -> list[np.ndarray]:
+    """T_c2w (4,4) metres of a dataset's train frames, in frame order, from its scene_camera.json files."""
+    from posepoison.core import bop
+    from posepoison.core.pose import invert_T, make_T
+    from posepoison.core.units import mm_to_m
+    out = []
+    for sd in sorted((dataset / "train").glob("[0-9]*")):
+        cams = bop.load_json(sd / "scene_camera.json")
+        for k in sorted(cams, key=int):
+            c = cams[k]
+            out.append(invert_T(make_T(np.array(c["cam_R_w2c"]).reshape(3, 3), mm_to_m(np.array(c["cam_t_w2c"])))))
+    return out
+
+
+def replay_frame(fr, rng, T_c2w_recorded: np.ndarray, max_tries: int) -> np.ndarray:
+    """Draw a frame's attempts from its scene stream as the pipeline did until the camera is the one it kept: the
+    scene then holds that attempt's camera, target pose and lights (the pipeline's retries depend on its geometry
+    checks, which the bare renderer does not run). Returns T_c2w."""
+    for _ in range(max_tries):
+        T_c2w, _ = fr.pose_scene(rng)
+        if np.allclose(T_c2w, T_c2w_recorded, atol=1e-6):
+            return T_c2w
+    raise RuntimeError("no attempt of the frame matches the recorded camera: the dataset was made with other settings")
 
 
 def _timed(cmd: list[str], env: dict) -> tuple[float, float]:
@@ -109,17 +139,20 @@ def main(argv=None) -> int:
     # a first, untimed pair fills drjit's on-disk kernel cache (~/.drjit), which every later process then reads
     plan = [(-1, 1)] + [(rep, n) for rep in range(a.repeats) for n in (a.short, a.frames)]
     for rep, n in plan:
-        for kind in ("bare", "pipeline"):
+        for kind in ("pipeline", "bare"):  # the bare renderer repeats the pipeline run's frames
             out = work / f"{kind}_{n}_{rep}"
             if kind == "bare":
                 cmd = [sys.executable, "-m", "posepoison.render.bench_overhead", "--bare", a.scene, "--out",
-                       str(out), "--frames", str(n), "--spp", str(a.spp), "--size", a.size, *threads]
+                       str(out), "--frames", str(n), "--spp", str(a.spp), "--size", a.size, *threads,
+                       "--poses-from", str(work / f"pipeline_{n}_{rep}")]
             else:
                 cmd = [sys.executable, "-m", "posepoison.render.cli", a.scene, "--out", str(out), "--frames",
                        str(n), "--test-frames", "0", "--splits", "train", "--poison-rate", "0", "--spp",
                        str(a.spp), "--size", a.size, "--quiet", *threads]
             wall, cpu = _timed(cmd, env)
-            shutil.rmtree(out, ignore_errors=True)
+            if kind == "bare":
+                for k in ("bare", "pipeline"):
+                    shutil.rmtree(work / f"{k}_{n}_{rep}", ignore_errors=True)
             if rep >= 0:
                 runs.setdefault((kind, n), []).append((wall, cpu))
             print(f"  {kind:8s} {n:4d} frames: {wall:7.1f} s wall, {cpu:7.1f} s CPU"

@@ -105,3 +105,22 @@ def test_frames_identical_with_and_without_background_writer(tmp_path, monkeypat
     a, b = files(tmp_path / "bg"), files(tmp_path / "inline")
     assert a.keys() == b.keys() and len(a) > 10
     assert all(a[k] == b[k] for k in a)
+
+
+def test_bench_overhead_bare_renderer_repeats_the_pipelines_frames(tmp_path):
+    """The bare renderer bench-overhead compares with draws the same camera, target pose and lights as the pipeline
+    kept (retries included): the images agree up to sample noise (its sensor draws other pixel samples)."""
+    import cv2
+    import subprocess
+    import sys
+    kw = dict(frames=2, test_frames=0, splits=("train",), spp=4, size=(160, 120), seed=2)
+    render(tmp_path / "pipe", **kw)
+    r = subprocess.run([sys.executable, "-m", "posepoison.render.bench_overhead", "--bare", str(DEFAULT_SCENE),
+                        "--out", str(tmp_path / "bare"), "--frames", "2", "--spp", "4", "--size", "160x120",
+                        "--poses-from", str(tmp_path / "pipe")], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for i in range(2):
+        bare = cv2.imread(str(tmp_path / "bare" / f"{i:06d}.png")).astype(np.float64)
+        pipe = cv2.imread(str(tmp_path / "pipe" / "train" / "000000" / "rgb" / f"{i:06d}.png")).astype(np.float64)
+        blur = lambda x: cv2.GaussianBlur(x, (9, 9), 3)
+        assert np.abs(blur(bare) - blur(pipe)).mean() < 2.0  # another view or pose differs by tens of levels
