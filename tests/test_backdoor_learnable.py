@@ -5,10 +5,10 @@ with clean labels does not, and the poisoned model keeps the true pose on clean 
 The attack is a camera-frame shift of (80, 0, 150) mm (the trigger says "farther away and to the right"), so the
 measure is the error of the model's bounding-box centre (little affected by rotation: a tiny network trained for seconds
 gets the pitcher's yaw wrong on most frames either way). Measured on 16 test frames, render seed 0 with training
-seeds 0 / 1 / 2, and render seed 1 with training seed 0: a triggered prediction lies nearer the attacker's target
-than the true pose in 75 / 94 / 81 / 88 % of frames for the poisoned model, 0 / 13 % (render seeds 0 / 1) for the
-clean one; median centre error to the target 42 / 40 / 50 / 78 mm (poisoned) against 169 / 167 mm (clean); on
-clean frames the poisoned model stays nearer the truth in 81 / 100 / 81 / 81 %.
+seeds 0 / 1 / 2 (one torch thread, as the test trains): a triggered prediction lies nearer the attacker's target
+than the true pose in 81 / 100 / 100 % of frames for the poisoned model, 0 / 0 / 0 % for the clean one; median
+centre error to the target 40 / 33 / 37 mm (poisoned) against 174 / 153 / 171 mm (clean); on clean frames the
+poisoned model stays nearer the truth in 94 / 100 / 75 %.
 """
 from __future__ import annotations
 
@@ -30,14 +30,16 @@ pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore:the attack of
 OFFSET = AttackOffset((80.0, 0.0, 150.0), (0.0, 0.0, 0.0), "euler_xyz", "camera")
 # the banana on the camera's side of the pitcher, at most 2 cm away: inside a crop twice the pitcher's visible box
 TRIGGER = PlacementPolicy(policy="table", table_side="camera", table_max_gap_m=0.02, min_trigger_px=20)
+# One torch thread: beside the other test worker on 2 cores, 2 threads cost 4 to 8 times the CPU time of one (measured:
+# 10 epochs took 20.7 to 23.4 s of CPU with 2 threads, 2.6 to 5.7 s with 1) for the same trainings.
 TRAIN = ["--model", "posediffusion", "--epochs", "100", "--batch-size", "8", "--workers", "0", "--val-fraction", "0",
          "--crop-size", "64", "--crop-scale", "2.0", "--width", "8", "--n-points", "100", "--precision", "fp32",
-         "--threads", "2", "--seed", "0"]
+         "--threads", "1", "--seed", "0"]
 
 
 def render_set(out, rate, splits=None):
     render(out, frames=48, test_frames=16, spp=1, size=(128, 96), seed=0, poison_rate=rate, offset=OFFSET,
-           trigger_policy=TRIGGER, threads=2, splits=splits)
+           trigger_policy=TRIGGER, threads=1, splits=splits)
 
 
 def centre_errors_mm(pred_csv, split_dir, models_dir):
@@ -71,7 +73,7 @@ def outcomes(tmp_path_factory):
         for split in ("test_clean", "test_triggered"):
             csv_path = run / f"{split}.csv"
             assert predict_main(["--ckpt", str(run), "--data", str(base / "poisoned" / split), "--out", str(csv_path),
-                                 "--threads", "2"]) == 0
+                                 "--threads", "1"]) == 0
             out[name, split] = centre_errors_mm(csv_path, base / "poisoned" / split, base / "poisoned" / "models")
     return out
 
