@@ -57,6 +57,7 @@ def reference(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_one_and_two_workers_give_identical_bytes(reference, tmp_path):
     # 2 spawned workers, each replaced after 5 frames: frames of one shard come from several processes
     assert main("--out", str(tmp_path / "w2"), "--workers", "2", "--max-frames-per-worker", "5") == 0
@@ -90,6 +91,7 @@ def resume_and_compare(reference: Path, out: Path) -> dict:
     return manifest(out)["run"]
 
 
+@pytest.mark.slow
 def test_run_killed_after_three_frames_resumes_to_identical_bytes(reference, tmp_path):
     out = tmp_path / "killed"
     run_until_fault("after_frames:3", out, "--workers", "2")  # the coordinator dies on its 3rd finished frame
@@ -124,6 +126,7 @@ def test_changed_setting_is_refused_but_layout_options_are_not(reference, capsys
     assert files_bytes(reference) == before
 
 
+@pytest.mark.slow
 def test_ray_backend_equals_local(reference, tmp_path):
     pytest.importorskip("ray", reason="ray is not installed (pip install 'posepoison[ray]')")
     assert main("--out", str(tmp_path / "ray"), "--backend", "ray", "--workers", "2") == 0

@@ -80,6 +80,7 @@ def check_geometry(root) -> set:
     return kinds
 
 
+@pytest.mark.slow
 def test_geometry_exact_with_everything_randomised(randomised):
     assert check_geometry(randomised) == {"target", "trigger", "distractor"}
 
@@ -130,6 +131,7 @@ def test_distractors_never_intersect(randomised):
     assert n_frames == 5
 
 
+@pytest.mark.slow
 def test_randomised_frames_are_deterministic(randomised, pool, tmp_path):
     render(tmp_path, **dr_settings(pool))
     for p in sorted(randomised.rglob("*")):
@@ -248,6 +250,7 @@ def unsettled(pool, tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_physics_moves_the_objects_and_they_come_to_rest_on_the_table(settled, unsettled):
     """Dropped tilted and lifted, the objects end elsewhere than the quasi-static placement puts them; each one's lowest
     vertex then lies on the table (z = 0) within 1 mm, but for at most one leaning on another object; none sinks."""
@@ -284,6 +287,7 @@ def test_physics_settled_objects_do_not_interpenetrate(settled):
                         assert inside.mean() < 0.02, f"objects {a} and {b} interpenetrate"
 
 
+@pytest.mark.slow
 def test_physics_frames_are_deterministic_and_geometry_exact(settled, pool, tmp_path):
     render(tmp_path, **physics_settings(pool, physics=True))
     for p in sorted(settled.rglob("*.png")):

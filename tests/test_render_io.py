@@ -154,6 +154,7 @@ def test_world_to_camera_agrees_with_the_poses(small):
     assert n_table_px > 5 * 100000
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_differs(small, tmp_path):
     render(tmp_path / "again", frames=3, test_frames=1, poison_rate=1 / 3, seed=7)
     a, b = files_bytes(small), files_bytes(tmp_path / "again")
@@ -243,6 +244,7 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, make, args, message):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_trigger_that_cannot_be_placed_visibly_fails_naming_the_constraint(tmp_path):
     """Attached 5 m away from the target, the trigger is never in view: the run stops with the constraint named."""
     from posepoison.attack.placement import PlacementPolicy
