@@ -465,31 +465,108 @@ def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str,
 
 
 # ----------------------------------------------------------------------------------------- the loop
-def run_steps(cfg: Config, log: Log) -> None:
-    """Every step of the experiment in order (datasets, training, prediction, evaluation, defence), finished ones
-    skipped; the report is written by tables.write_report."""
+def run_steps(cfg: Config, log: Log, backend: str = "local", ray_address: str | None = None) -> None:
+    """Every step of the experiment (datasets, training, prediction, evaluation, defence), finished ones skipped; the
+    report is written by tables.write_report. Each (scene, seed) is a unit with its own folders that shares nothing
+    with the others: in order in this process (local), or one Ray task per unit (ray)."""
     real = tuple(prepare_real(cfg, r, log) for r in cfg.real)
-    for sc in cfg.scenes:
-        for seed in cfg.seeds:
-            P = paths(cfg, sc.name, seed)
-            tag = f"{sc.name} seed{seed}"
-            make_dataset(render_settings(cfg, sc, P["test"], seed, 0.0, cfg.render.train_frames, SPLITS_TEST),
-                         None, log, f"{tag} test")
-            donor = P["rate"](0.0)
-            make_dataset(render_settings(cfg, sc, donor, seed, 0.0, cfg.render.train_frames, ("train",)),
-                         None, log, f"{tag} {rate_name(0.0)} train")
-            for r in cfg.rates:
-                if r > 0:
-                    make_dataset(render_settings(cfg, sc, P["rate"](r), seed, r, cfg.render.train_frames, ("train",)),
-                                 donor, log, f"{tag} {rate_name(r)} train")
-            for m in sc.models:
-                t = cfg.train[m]
-                for r in cfg.rates:
-                    run = P["run"](m, r)
-                    key = f"{tag} {m} {rate_name(r)}"
-                    train_run(train_settings(m, t, [P["rate"](r) / "train"], run, seed), t.threads, log, key)
-                    predict_and_eval(run, P["test"], t.threads, log, key, real)
-            run_defence(cfg, sc, seed, P, log, real)
+    units = [(sc, seed) for sc in cfg.scenes for seed in cfg.seeds]
+    if backend == "ray":
+        return run_units_ray(cfg, units, log, real, ray_address)
+    for sc, seed in units:
+        run_unit(cfg, sc, seed, log, real)
+
+
+def run_unit(cfg: Config, sc: SceneCfg, seed: int, log: Log, real: tuple = ()) -> None:
+    """The steps of one scene and seed: its test splits, the rate-0 training set and the poisoned ones borrowing its
+    clean frames, each model at each rate trained, predicted and evaluated, then the defence."""
+    P = paths(cfg, sc.name, seed)
+    tag = f"{sc.name} seed{seed}"
+    make_dataset(render_settings(cfg, sc, P["test"], seed, 0.0, cfg.render.train_frames, SPLITS_TEST),
+                 None, log, f"{tag} test")
+    donor = P["rate"](0.0)
+    make_dataset(render_settings(cfg, sc, donor, seed, 0.0, cfg.render.train_frames, ("train",)),
+                 None, log, f"{tag} {rate_name(0.0)} train")
+    for r in cfg.rates:
+        if r > 0:
+            make_dataset(render_settings(cfg, sc, P["rate"](r), seed, r, cfg.render.train_frames, ("train",)),
+                         donor, log, f"{tag} {rate_name(r)} train")
+    for m in sc.models:
+        t = cfg.train[m]
+        for r in cfg.rates:
+            run = P["run"](m, r)
+            key = f"{tag} {m} {rate_name(r)}"
+            train_run(train_settings(m, t, [P["rate"](r) / "train"], run, seed), t.threads, log, key)
+            predict_and_eval(run, P["test"], t.threads, log, key, real)
+    run_defence(cfg, sc, seed, P, log, real)
+
+
+def absolute_config(cfg: Config) -> Config:
+    """The config with its output and scene files as absolute paths, for processes started elsewhere (Ray workers run
+    in their own folders; on a cluster every node must see the same paths, a shared filesystem)."""
+    return replace(cfg, output=Path(cfg.output).resolve(),
+                   scenes=[replace(sc, xml=Path(sc.xml).resolve()) for sc in cfg.scenes])
+
+
+def unit_cpus(cfg: Config, sc: SceneCfg) -> int:
+    """CPUs a unit's task asks Ray for: the most threads any of its steps uses."""
+    return max([cfg.render.threads or 1] + [cfg.train[m].threads or 1 for m in sc.models])
+
+
+def _ray_unit(cfg: Config, sc: SceneCfg, seed: int, real: tuple) -> dict:
+    """One unit in a Ray worker; its lines go to the experiment's log.txt and timings.jsonl (appends of whole
+    lines), the driver prints one line per finished unit. Returns the unit's step counts."""
+    log = Log(cfg.output, quiet=True)
+    run_unit(cfg, sc, seed, log, real)
+    return log.counts
+
+
+def run_units_ray(cfg: Config, units: list, log: Log, real: tuple, address: str | None) -> None:
+    """One Ray task per (scene, seed) on $RAY_ADDRESS / `address`, else a local Ray instance with this machine's
+    cores; a failed unit stops the run with its error after the others finished (their steps are kept)."""
+    from posepoison.render.batch import cpu_cores, import_ray
+    try:
+        ray = import_ray()
+    except ValueError as e:
+        raise RuntimeError(str(e)) from None
+    cfg = absolute_config(cfg)
+    real = tuple(replace(rs, data=Path(rs.data).resolve()) for rs in real)
+    started = False
+    if not ray.is_initialized():
+        address = address or os.environ.get("RAY_ADDRESS")
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=cpu_cores(), include_dashboard=False, log_to_driver=False)
+        started = True
+    task = ray.remote(_ray_unit)
+    refs, errors = {}, []
+    try:
+        for sc, seed in units:
+            refs[task.options(num_cpus=unit_cpus(cfg, sc), max_retries=0).remote(cfg, sc, seed, real)] = (sc, seed)
+        log(f"ray: {len(refs)} unit(s) submitted ({', '.join(f'{sc.name} seed{s}' for sc, s in refs.values())})")
+        while refs:
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for r in ready:
+                sc, seed = refs.pop(r)
+                try:
+                    counts = ray.get(r)
+                except Exception as e:  # RayTaskError wraps the step's own error
+                    cause = getattr(e, "cause", None) or e
+                    errors.append(f"{sc.name} seed{seed}: {cause}")
+                    log(f"ray: unit {sc.name} seed{seed} failed: {cause}")
+                    continue
+                for k in log.counts:
+                    log.counts[k] += counts[k]
+                log(f"ray: unit {sc.name} seed{seed} finished ({counts['done']} steps run, {counts['skipped']} "
+                    f"skipped)")
+    finally:
+        for r in refs:
+            ray.cancel(r, force=True)
+        if started:
+            ray.shutdown()
+    if errors:
+        raise RuntimeError("; ".join(errors))
 
 
 def run_defence(cfg: Config, sc: SceneCfg, seed: int, P: dict, log: Log, real: tuple = ()) -> None:
@@ -536,6 +613,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dry-run", action="store_true", help="validate the config, print the plan, write nothing")
     from posepoison.render.cli_common import add_quiet
     add_quiet(p, "log.txt still has the progress lines")
+    p.add_argument("--backend", default="local", choices=("local", "ray"),
+                   help="local: every step in this process, in order; ray: one Ray task per (scene, seed), as many "
+                        "at once as the cluster's CPUs allow (default: local)")
+    p.add_argument("--ray-address", default=None,
+                   help="Ray cluster to join (default: $RAY_ADDRESS, else a local Ray instance on this machine)")
     return p
 
 
@@ -555,12 +637,14 @@ def plan_text(cfg: Config) -> str:
             + f" into {cfg.output}")
 
 
-def run_experiment(config, out=None, *, quiet: bool = False) -> Path:
+def run_experiment(config, out=None, *, quiet: bool = False, backend: str = "local",
+                   ray_address: str | None = None) -> Path:
     """Run (or resume) the experiment of `config` (a TOML/YAML config path, or a Config from load_config) as
     run-experiment does: datasets, training, prediction, evaluation, defence, then the report; returns the
     experiment folder (`out`, else the config's output), whose report/ holds results.{md,csv,tex} and the figures.
     Scene paths in the config are read from the current folder. quiet: no progress lines on stderr (log.txt still
-    has them). ConfigError on an invalid config (nothing written then); RuntimeError when a step cannot go on
+    has them). backend "ray" runs each (scene, seed) as a Ray task (ray_address, else $RAY_ADDRESS, else a local
+    instance). ConfigError on an invalid config (nothing written then); RuntimeError when a step cannot go on
     (finished steps are kept, rerunning resumes)."""
     cfg = config if isinstance(config, Config) else load_config(config, out)
     if isinstance(config, Config) and out is not None:
@@ -573,7 +657,7 @@ def run_experiment(config, out=None, *, quiet: bool = False) -> Path:
     log(f"start: {plan_text(cfg)}")
     t0 = time.perf_counter()
     try:
-        run_steps(cfg, log)
+        run_steps(cfg, log, backend, ray_address)
     except RuntimeError as e:  # a step that cannot go on (stale run, inconsistent datasets): finished steps are kept
         log(f"stopped: {e}")
         raise
@@ -597,7 +681,7 @@ def main(argv=None) -> int:
         print(f"{PROG}: config ok: {plan_text(cfg)}")
         return 0
     try:
-        run_experiment(cfg, quiet=a.quiet)
+        run_experiment(cfg, quiet=a.quiet, backend=a.backend, ray_address=a.ray_address)
     except RuntimeError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 1
