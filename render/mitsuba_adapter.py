@@ -302,8 +302,13 @@ class MitsubaScene:
 
     # ---- objects
     def set_object_pose(self, role: str, T_m2w: np.ndarray | None) -> None:
-        """Place an object of interest (model frame to world, metres), or hide it with None."""
+        """Place an object of interest (model frame to world, metres), or hide it with None (a no-op when it is
+        hidden already: its buffers would be the same bytes, and a changed buffer makes update() rebuild the BVH)."""
         v0, n0 = self.base_v[role], self.base_n[role]
+        hidden = self.__dict__.setdefault("_hidden", set())
+        if T_m2w is None and role in hidden:
+            return
+        (hidden.add if T_m2w is None else hidden.discard)(role)
         if T_m2w is None:
             v = np.tile(np.array(HIDDEN_POINT_M), (len(v0), 1))
             n = None if n0 is None else np.tile([0.0, 0.0, 1.0], (len(n0), 1))
