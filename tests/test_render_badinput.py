@@ -37,7 +37,8 @@ def assert_refused(capsys, out: Path, *args, says=()):
 # ---------------------------------------------------------------- 1. the scene argument is a directory
 def test_scene_that_is_a_directory_is_refused_naming_a_scene_inside(capsys, tmp_path):
     err = assert_refused(capsys, tmp_path / "out", REPO / "scenes", *SMALL, says=["is a directory"])
-    assert "lm_cat_mouse.xml" in err  # the fix names a scene file in that folder
+    named = err.strip().rsplit("e.g. ", 1)[1]  # the fix names a scene file in that folder
+    assert named.endswith(".xml") and (REPO / "scenes" / Path(named).name).is_file()
 
 
 # ---------------------------------------------------------------- 2. damaged meshes
