@@ -1,6 +1,6 @@
 """`render-poison`: render a BOP dataset (optionally poisoned) from a scene XML, on local worker processes or Ray;
 `render-poison verify OUT` checks a dataset rendered in pieces and completes its manifest; `render-poison bench`,
-`bench-batch`, `bench-denoise` and `bench-overhead` measure speed."""
+`bench-batch`, `bench-denoise`, `bench-overhead` and `bench-peer` measure speed."""
 from __future__ import annotations
 
 import argparse
@@ -136,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="render-poison",
         description="Path-trace a Mitsuba scene with a target (and a trigger) into a BOP dataset with exact depth, "
                     "masks and poses; optionally poison a fraction of the training frames. "
-                    "`render-poison bench SCENE.xml`, `bench-batch`, `bench-denoise` and `bench-overhead SCENE.xml` print speed "
+                    "`render-poison bench SCENE.xml`, `bench-batch`, `bench-denoise`, `bench-overhead` and `bench-peer SCENE.xml` print speed "
                     "numbers instead; "
                     "`render-poison verify OUT` checks a dataset rendered in pieces (--shard-range/--shard) and "
                     "merges its manifest.",
