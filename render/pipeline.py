@@ -104,11 +104,8 @@ def write_models(job: Job) -> None:
     bop.write_models_info(root, info)
 
 
-def render_frame(job: Job, split: str, i: int, timings: dict | None = None, write=None) -> None:
-    """Render frame i of a split into its shard folder (images first, its record last: complete from then on).
-
-    write: how the record reaches the disk, write(writer, rec) (default: at once, in this thread); render_shard
-    passes a FrameWriter's, which encodes and writes while the next frame renders."""
+def render_frame(job: Job, split: str, i: int, timings: dict | None = None) -> None:
+    """Render frame i of a split into its shard folder (images first, its record last: complete from then on)."""
     shard, im_id = job.shard_of(i)
     writer = bop.SceneWriter(job.shard_dir(split, shard), write_exr=job.s.write_exr)
     t0 = time.perf_counter()
@@ -121,41 +118,11 @@ def render_frame(job: Job, split: str, i: int, timings: dict | None = None, writ
     rec = fr.render(split, i, i in job.triggered_set(split))
     t1 = time.perf_counter()
     rec.im_id = im_id
-    (write or bop.SceneWriter.write_frame)(writer, rec)
+    writer.write_frame(rec)
     job.changed = True
     if timings is not None:
         timings.setdefault("frame_s", []).append(t1 - t0)
         timings.setdefault("write_s", []).append(time.perf_counter() - t1)
-
-
-class FrameWriter:
-    """Encodes and writes one frame in a background thread while the caller renders the next: PNG encoding and
-    zlib release the GIL, and the path tracer leaves a core partly idle between its kernels. At most one frame is
-    in flight; `done(on_complete)` waits for it and then calls on_complete (the frame is complete on disk by then),
-    so a failed write is raised in the caller's thread, at the next frame or at close."""
-
-    def __init__(self):
-        from concurrent.futures import ThreadPoolExecutor
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="posepoison-write")
-        self._pending = None
-
-    def write(self, writer: bop.SceneWriter, rec: bop.FrameRecord) -> None:
-        self._pending = self._pool.submit(writer.write_frame, rec)
-
-    def done(self, on_complete=None) -> None:
-        if self._pending is not None:
-            pending, self._pending = self._pending, None
-            pending.result()
-            if on_complete is not None:
-                on_complete()
-
-    def close(self) -> None:
-        """Let the frame in flight finish (also on an interrupt: it is then complete, not lost) and stop the thread."""
-        try:
-            if self._pending is not None:
-                self._pending.result()
-        finally:
-            self._pool.shutdown(wait=True)
 
 
 def render_shard(job: Job, split: str, shard: int, progress: Progress | None = None, timings: dict | None = None) -> str:
@@ -167,24 +134,11 @@ def render_shard(job: Job, split: str, shard: int, progress: Progress | None = N
     todo = pending_frames(job, split, shard)
     if progress:
         progress.skip(len(job.shard_frames(split, shard)) - len(todo))
-
-    def completed():
+    for i in todo:
+        render_frame(job, split, i, timings)
         bop.fault_point("after_frames")
         if progress:
             progress.update()
-
-    out = FrameWriter()
-
-    def write(writer, rec):  # frame i-1 completes (its fault point, the bar) before frame i goes to the disk
-        out.done(completed)
-        out.write(writer, rec)
-
-    try:
-        for i in todo:
-            render_frame(job, split, i, timings, write=write)
-        out.done(completed)
-    finally:
-        out.close()
     return finalize_shard(job, split, shard)
 
 

@@ -1,6 +1,6 @@
-"""The fixed per-frame work, made cheaper without changing a byte: exact geometry traces its rays once, frames are
-written while the next one renders (failures still surface, frames still complete in order), and the stable
-resting poses of a mesh are computed once per content and read back bit for bit."""
+"""The fixed per-frame work, made cheaper without changing a byte: exact geometry traces its rays once and the stable
+resting poses of a mesh are computed once per content and read back bit for bit; a failed write still fails the
+run; the bare renderer bench-overhead compares with draws the pipeline's frames."""
 from __future__ import annotations
 
 import json
@@ -58,9 +58,9 @@ def test_geometry_traces_each_ray_batch_once(tmp_path):
     assert depth.shape == (48, 64) and visible["target"].any() and set(visible) >= {"target", "trigger"}
 
 
-def test_background_write_error_surfaces_and_finished_frames_stay(tmp_path, monkeypatch):
-    """A write that fails in the writer thread fails the run in the caller; the frames written before it stay
-    complete and a rerun renders only the rest."""
+def test_write_error_fails_the_run_and_finished_frames_stay(tmp_path, monkeypatch):
+    """A frame whose write fails fails the run; the frames written before it stay complete and a rerun renders only
+    the rest."""
     from posepoison.core import bop
     real = bop.SceneWriter.write_frame
     calls = []
@@ -83,28 +83,6 @@ def test_background_write_error_surfaces_and_finished_frames_stay(tmp_path, monk
     assert man["complete"]
     gt = json.loads(next((out / "train").glob("*/scene_gt.json")).read_text())
     assert sorted(map(int, gt)) == [0, 1, 2, 3, 4]
-
-
-def test_frames_identical_with_and_without_background_writer(tmp_path, monkeypatch):
-    """The writer thread changes when bytes reach the disk, not which: same files as writing in the render loop."""
-    from posepoison.render import pipeline
-
-    def files(root):
-        return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
-                if p.is_file() and p.suffix in (".png", ".json") and p.name != "manifest.json"}
-
-    kw = dict(frames=3, test_frames=0, splits=("train",), spp=2, size=(96, 72), seed=5)
-    render(tmp_path / "bg", **kw)
-
-    class Inline(pipeline.FrameWriter):
-        def write(self, writer, rec):
-            writer.write_frame(rec)
-
-    monkeypatch.setattr(pipeline, "FrameWriter", Inline)
-    render(tmp_path / "inline", **kw)
-    a, b = files(tmp_path / "bg"), files(tmp_path / "inline")
-    assert a.keys() == b.keys() and len(a) > 10
-    assert all(a[k] == b[k] for k in a)
 
 
 def test_bench_overhead_bare_renderer_repeats_the_pipelines_frames(tmp_path):
