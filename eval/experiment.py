@@ -524,21 +524,14 @@ def _ray_unit(cfg: Config, sc: SceneCfg, seed: int, real: tuple) -> dict:
 def run_units_ray(cfg: Config, units: list, log: Log, real: tuple, address: str | None) -> None:
     """One Ray task per (scene, seed) on $RAY_ADDRESS / `address`, else a local Ray instance with this machine's
     cores; a failed unit stops the run with its error after the others finished (their steps are kept)."""
-    from posepoison.render.batch import cpu_cores, import_ray
+    from posepoison.render.batch import import_ray, start_ray
     try:
         ray = import_ray()
     except ValueError as e:
         raise RuntimeError(str(e)) from None
     cfg = absolute_config(cfg)
     real = tuple(replace(rs, data=Path(rs.data).resolve()) for rs in real)
-    started = False
-    if not ray.is_initialized():
-        address = address or os.environ.get("RAY_ADDRESS")
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=cpu_cores(), include_dashboard=False, log_to_driver=False)
-        started = True
+    started = start_ray(ray, address)
     task = ray.remote(_ray_unit)
     refs, errors = {}, []
     try:

@@ -373,20 +373,26 @@ def import_ray():
     return ray
 
 
+def start_ray(ray, address: str | None) -> bool:
+    """Join the Ray cluster at `address`, else $RAY_ADDRESS, else start a local instance with this machine's cores,
+    unless Ray is up already; returns whether this call started it (and should shut it down)."""
+    if ray.is_initialized():
+        return False
+    address = address or os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=cpu_cores(), include_dashboard=False, log_to_driver=False)
+    return True
+
+
 def run_ray(job: Job, shards, opts: BatchOptions, bar: Progress) -> None:
     """Render whole shards as Ray tasks (num_cpus = threads each) on $RAY_ADDRESS / --ray-address or a local Ray."""
     ray = import_ray()
     job.model_meshes()
     prepare_output(job)
     threads = opts.threads_per_worker()
-    started = False
-    if not ray.is_initialized():
-        address = opts.ray_address or os.environ.get("RAY_ADDRESS")
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=cpu_cores(), include_dashboard=False, log_to_driver=False)
-        started = True
+    started = start_ray(ray, opts.ray_address)
     settings = replace(job.s, out=str(Path(job.s.out).resolve()))  # the folder every node sees (shared filesystem)
     task = ray.remote(_ray_render_shard).options(num_cpus=threads, max_retries=2)
     refs = {}
