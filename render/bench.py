@@ -24,6 +24,16 @@ def rss_mb() -> float:
     return float("nan")
 
 
+def cpu_model() -> str:
+    """The CPU's model name from /proc/cpuinfo (Linux), else platform's processor or machine type."""
+    import platform
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
 def pose_frame(fr, s, i: int):
     """Set the scene of FrameRenderer `fr` to train frame i's first-try target pose, camera and lights, as
     FrameRenderer.render draws them (no visibility checks, trigger hidden); returns (T_c2w, T_target) (4,4), metres."""

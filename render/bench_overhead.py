@@ -107,18 +107,6 @@ def _timed(cmd: list[str], env: dict) -> tuple[float, float]:
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (Linux), else the machine type."""
-    import platform
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.machine()
-
-
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="render-poison bench-overhead", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -157,6 +145,7 @@ def main(argv=None) -> int:
                 runs.setdefault((kind, n), []).append((wall, cpu))
             print(f"  {kind:8s} {n:4d} frames: {wall:7.1f} s wall, {cpu:7.1f} s CPU"
                   f"{' (warm-up, not counted)' if rep < 0 else ''}", flush=True)
+    from .bench import cpu_model
     med = {k: np.median(np.array(v), axis=0) for k, v in runs.items()}
     print(f"scene {a.scene}, {a.size}, {a.spp} spp, threads {a.threads or 'all'}, {os.cpu_count()} cores "
           f"({cpu_model()}), medians of {a.repeats} run(s); load average "

@@ -453,12 +453,8 @@ def peer_inputs(fr) -> tuple[dict, dict, dict]:
 # ----------------------------------------------------------------------------------------- the benchmark
 def machine_line() -> str:
     """CPU model, logical cores, OS."""
-    model = platform.processor() or "unknown CPU"
-    try:
-        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{model}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}"
+    from .bench import cpu_model
+    return f"{cpu_model()}, {os.cpu_count()} logical cores, {platform.system()} {platform.release()}"
 
 
 def curve_at(spp: np.ndarray, rmse_rel: np.ndarray, seconds: np.ndarray, target: float) -> tuple[float, float, bool]:
