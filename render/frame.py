@@ -212,7 +212,6 @@ class FrameRenderer:
         if triggered:
             self._check_trigger_can_be_seen()
         failures = {}
-        pasted = None
         for attempt in range(cfg.place.max_tries):
             T_c2w, T_target = self.pose_scene(rng_s)
             scenery = self._apply_scenery(rng_r, T_target)
@@ -241,8 +240,7 @@ class FrameRenderer:
                     failures[why] = failures.get(why, 0) + 1
                     continue
                 if self.paste:  # the scene keeps the trigger hidden; its layer goes over the frame
-                    pasted = self._trigger_layer_at(T_c2w, T_trig)
-                    geo = paste_geometry(geo_clean, *pasted)
+                    geo = paste_geometry(geo_clean, *self._trigger_layer_at(T_c2w, T_trig))
                 else:
                     self.ms.set_object_pose("trigger", T_trig)
                     self.ms.update()

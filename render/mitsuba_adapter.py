@@ -261,6 +261,8 @@ class MitsubaScene:
             if s.id() == "table":
                 bb = s.bbox()
                 self.table_bbox = (np.array(bb.min, dtype=np.float64), np.array(bb.max, dtype=np.float64))
+        self._hidden = set()   # roles whose vertices are collapsed (set_object_pose(role, None))
+        self._rays_cam = None  # _image_rays_cam's cache
         self._init_lights()
         self._make_sensor(sampler)
 
@@ -305,10 +307,9 @@ class MitsubaScene:
         """Place an object of interest (model frame to world, metres), or hide it with None (a no-op when it is
         hidden already: its buffers would be the same bytes, and a changed buffer makes update() rebuild the BVH)."""
         v0, n0 = self.base_v[role], self.base_n[role]
-        hidden = self.__dict__.setdefault("_hidden", set())
-        if T_m2w is None and role in hidden:
+        if T_m2w is None and role in self._hidden:
             return
-        (hidden.add if T_m2w is None else hidden.discard)(role)
+        (self._hidden.add if T_m2w is None else self._hidden.discard)(role)
         if T_m2w is None:
             v = np.tile(np.array(HIDDEN_POINT_M), (len(v0), 1))
             n = None if n0 is None else np.tile([0.0, 0.0, 1.0], (len(n0), 1))
@@ -478,7 +479,7 @@ class MitsubaScene:
     def _image_rays_cam(self):
         """Unit camera-frame directions (H*W,3) of the rays through every pixel centre and (H*W,) |K^-1 [u, v, 1]|,
         computed once per sensor (they depend on the intrinsics only)."""
-        if getattr(self, "_rays_cam", None) is None:
+        if self._rays_cam is None:
             W, H = self.intr.size
             u, v = pixel_grid(W, H)
             d_cam, norm = self._camera_rays(u, v)
