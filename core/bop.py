@@ -882,3 +882,44 @@ def read_dataset_camera(dataset_dir) -> dict | None:
                 "depth_scale": float(raw.get("depth_scale", 1.0))}
     except KeyError as e:
         raise ValueError(f"{p} lacks the key {e.args[0]!r} (BOP camera.json: cx, cy, fx, fy, width, height)") from None
+
+
+# ----------------------------------------------------------------------------------------- subsets of scenes
+def frame_files(scene_dir) -> dict[int, list[Path]]:
+    """im_id -> every file of that frame in a scene folder's image subfolders (SUB/IIIIII.ext and SUB/IIIIII_*.ext:
+    rgb/, depth/, depth_noisy/, mask/, mask_visib/, ...), sorted; hidden folders and other names are left out."""
+    out: dict[int, list[Path]] = {}
+    for sub in sorted(p for p in Path(scene_dir).iterdir() if p.is_dir() and not p.name.startswith(".")):
+        for f in sorted(sub.iterdir()):
+            stem = f.name.split(".")[0].split("_")[0]
+            if len(stem) == 6 and stem.isdigit() and f.is_file():
+                out.setdefault(int(stem), []).append(f)
+    return out
+
+
+def write_scene_subset(src_scene, dst_scene, im_ids, link: bool = False) -> None:
+    """A scene folder holding only the frames `im_ids` of `src_scene`: their image files (hard links where `link`
+    and the file system allows, else byte copies) and every scene_*.json keyed by image id filtered to them (entries
+    kept as they are). `dst_scene` must not exist; ValueError naming the ids `src_scene` lacks."""
+    src, dst = Path(src_scene), Path(dst_scene)
+    gt = load_json(src / "scene_gt.json")
+    keep = {int(i) for i in im_ids}
+    missing = sorted(keep - {int(k) for k in gt})
+    if missing:
+        raise ValueError(f"{src}/scene_gt.json has no frames {missing[:10]}{' ...' if len(missing) > 10 else ''}")
+    dst.mkdir(parents=True)
+    files = frame_files(src)
+    for im in sorted(keep):
+        for f in files.get(im, []):
+            to = dst / f.parent.name / f.name
+            to.parent.mkdir(exist_ok=True)
+            try:
+                if not link:
+                    raise OSError
+                os.link(f, to)
+            except OSError:
+                shutil.copyfile(f, to)
+    for js in sorted(src.glob("scene_*.json")):
+        raw = load_json(js)
+        if isinstance(raw, dict) and raw and all(k.isdigit() for k in raw):
+            write_json_atomic(dst / js.name, {k: v for k, v in raw.items() if int(k) in keep})

@@ -1,0 +1,136 @@
+"""Train/test splits of a BOP dataset of real frames, for the paper's protocol of training on poisoned real photographs.
+
+    split-bop --data BOP_DIR --out OUT [--split test] [--test-fraction 0.2] [--seed 0] [--by frames|blocks]
+              [--block-size 50] [--link]
+
+OUT gets train/<scene>/ and test/<scene>/ (the chosen frames' files and every scene_*.json filtered to them),
+models/ and camera.json copied, and split.json (source, settings, the image ids of each side per scene). `--by
+frames` draws round(f x N) frames at random from the seed (the paper's 8:2 split); consecutive LINEMOD frames are
+near-copies, so `--by blocks` cuts each scene's sorted frames into runs of `--block-size` and draws whole runs for
+the test side. OUT is built in OUT.tmp-* and renamed at the end: a failure leaves no OUT.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from posepoison.core import bop
+
+MODES = ("frames", "blocks")
+
+
+def test_ids_by_frames(im_ids: list[int], test_fraction: float, rng: np.random.Generator) -> list[int]:
+    """round(test_fraction x N) of `im_ids` drawn at random, sorted."""
+    n = int(round(test_fraction * len(im_ids)))
+    return sorted(int(i) for i in rng.choice(sorted(im_ids), size=n, replace=False))
+
+
+def test_ids_by_blocks(im_ids: list[int], test_fraction: float, block_size: int,
+                       rng: np.random.Generator) -> list[int]:
+    """Whole runs of `block_size` consecutive (sorted) ids, round(test_fraction x number of runs) of them, sorted."""
+    ids = sorted(int(i) for i in im_ids)
+    blocks = [ids[k:k + block_size] for k in range(0, len(ids), block_size)]
+    n = int(round(test_fraction * len(blocks)))
+    chosen = rng.choice(len(blocks), size=n, replace=False)
+    return sorted(i for b in chosen for i in blocks[int(b)])
+
+
+def split_plan(scenes: dict[str, list[int]], test_fraction: float, by: str, seed: int,
+               block_size: int = 50) -> dict[str, dict[str, list[int]]]:
+    """{scene: {'train': ids, 'test': ids}}. `by` frames: one draw over every frame of every scene (sorted by
+    scene, then id); blocks: runs of each scene drawn separately. One generator from `seed`."""
+    if not 0.0 < test_fraction < 1.0:
+        raise ValueError(f"--test-fraction {test_fraction} must lie strictly between 0 and 1 (0.2: the paper's 8:2)")
+    if by not in MODES:
+        raise ValueError(f"--by {by!r}: choose one of {', '.join(MODES)}")
+    if block_size < 1:
+        raise ValueError(f"--block-size {block_size} must be at least 1")
+    rng = np.random.default_rng(seed)
+    if by == "frames":
+        keyed = [(s, i) for s in sorted(scenes) for i in sorted(scenes[s])]
+        pick = set(test_ids_by_frames(list(range(len(keyed))), test_fraction, rng))
+        test = {s: [i for k, (s2, i) in enumerate(keyed) if s2 == s and k in pick] for s in scenes}
+    else:
+        test = {s: test_ids_by_blocks(scenes[s], test_fraction, block_size, rng) for s in sorted(scenes)}
+    plan = {s: {"train": sorted(set(scenes[s]) - set(test[s])), "test": test[s]} for s in sorted(scenes)}
+    if not any(p["test"] for p in plan.values()) or not any(p["train"] for p in plan.values()):
+        raise ValueError(f"{by} split with test fraction {test_fraction} leaves one side empty "
+                         f"({sum(len(v) for v in scenes.values())} frames); change --test-fraction or --block-size")
+    return plan
+
+
+def split_dataset(data, out, split: str | None = None, test_fraction: float = 0.2, by: str = "frames",
+                  seed: int = 0, block_size: int = 50, link: bool = False) -> dict:
+    """Write OUT (see the module header) from the split folder `split` of BOP dataset `data`; returns split.json."""
+    root, out = Path(data), Path(out)
+    splits = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != "models" and bop.find_scene_dirs(p)) \
+        if root.is_dir() else []
+    if split is None:
+        if len(splits) != 1:
+            raise ValueError(f"{root} holds the splits {splits or 'none'}; choose one with --split")
+        split = splits[0]
+    if split not in splits:
+        raise ValueError(f"{root}/{split} holds no scene folder with scene_gt.json; choose --split among "
+                         f"{splits or 'none'} (or check --data)")
+    if out.exists() and any(out.iterdir()):
+        raise ValueError(f"{out} exists and is not empty; choose a new --out or remove it")
+    if not (root / "models" / "models_info.json").exists():
+        raise ValueError(f"{root}/models/models_info.json does not exist: --data must be a BOP dataset folder")
+    scene_dirs = {str(sd.relative_to(root / split)): sd for sd in bop.find_scene_dirs(root / split)}
+    scenes = {name: sorted(bop.read_scene_gt(sd)) for name, sd in scene_dirs.items()}
+    plan = split_plan(scenes, test_fraction, by, seed, block_size)
+    info = {"format": "posepoison-split-bop/1", "source": str(root.resolve()), "split": split,
+            "settings": {"test_fraction": test_fraction, "by": by, "seed": seed, "block_size": block_size,
+                         "link": link},
+            "counts": {side: sum(len(p[side]) for p in plan.values()) for side in ("train", "test")},
+            "scenes": plan}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    try:
+        shutil.copytree(root / "models", tmp / "models")
+        if (root / "camera.json").exists():
+            shutil.copyfile(root / "camera.json", tmp / "camera.json")
+        for name, p in plan.items():
+            for side in ("train", "test"):
+                bop.write_scene_subset(scene_dirs[name], tmp / side / name, p[side], link=link)
+        bop.write_json_atomic(tmp / "split.json", info)
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return info
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="split-bop", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--data", required=True, help="BOP dataset folder (models/, a split folder of scenes)")
+    ap.add_argument("--out", required=True, help="new dataset folder with train/ and test/ (must not exist or be empty)")
+    ap.add_argument("--split", default=None, help="split folder to divide (default: the dataset's only split)")
+    ap.add_argument("--test-fraction", type=float, default=0.2, help="share of frames for test/ (0.2: the paper's 8:2)")
+    ap.add_argument("--by", choices=MODES, default="frames",
+                    help="frames: a random draw of frames; blocks: whole runs of consecutive frames")
+    ap.add_argument("--block-size", type=int, default=50, help="--by blocks: frames per run")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the draw")
+    ap.add_argument("--link", action="store_true", help="hard-link the image files instead of copying them")
+    a = ap.parse_args(argv)
+    try:
+        info = split_dataset(a.data, a.out, a.split, a.test_fraction, a.by, a.seed, a.block_size, a.link)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"split-bop: error: {e}", file=sys.stderr)
+        return 2
+    print(f"split-bop: {a.out}: train {info['counts']['train']} frames, test {info['counts']['test']} "
+          f"({a.by}, seed {a.seed})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
