@@ -227,9 +227,11 @@ def real_panel(scene_dir: Path, im_id: int, obj_id: int, model: tuple, pred, lab
     return img
 
 
-def real_figure(split_dir: Path, obj_id: int, runs: list, csv_name: str, title: str, path: Path) -> tuple:
+def real_figure(split_dir: Path, obj_id: int, runs: list, csv_name: str, title: str, path: Path,
+                truth: str = "true pose") -> tuple:
     """path (PNG): one row per (model name, run folder) in `runs`, one column per real_figure_frames frame, the
-    predictions read from RUN/csv_name; returns the image's (W, H) in px."""
+    predictions read from RUN/csv_name, the blue outline at the label of scene_gt.json named `truth` in the legend
+    (a poisoned split's label is the attacker's target); returns the image's (W, H) in px."""
     import cv2
     from posepoison.core import bop
     frames = real_figure_frames(split_dir, obj_id)
@@ -249,7 +251,7 @@ def real_figure(split_dir: Path, obj_id: int, runs: list, csv_name: str, title: 
     img = np.concatenate(rows, axis=0)
     legend = np.full((REAL_LEGEND_H, img.shape[1], 3), 255, np.uint8)
     x = 6
-    for text, color in (("true pose", BLUE), ("prediction", GREEN), (title, (0, 0, 0))):
+    for text, color in ((truth, BLUE), ("prediction", GREEN), (title, (0, 0, 0))):
         cv2.putText(legend, text, (x, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
         x += cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)[0][0] + 14
     img = np.concatenate([img, legend], axis=0)

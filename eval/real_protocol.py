@@ -15,6 +15,8 @@ placement (poison-bop --placement table|attached):
     OUT/SPLIT/train_PLACEMENT_rateR poison-bop of train/ at rate R > 0 (test/ copied along)
     OUT/SPLIT/runs/MODEL_rate0[_mix], MODEL_PLACEMENT_rateR[_mix]: train-pose runs (the rate-0 run serves every
                                     placement), pred_NAME.csv and eval_NAME.json for NAME clean and test_PLACEMENT
+    OUT/SPLIT/figure_clean.png, figure_test_PLACEMENT.png: real test frames with the outline at the label (blue:
+                                    true pose, or the attacker's target on triggered frames) and each run's (green)
     OUT/results.md, results.json    one row per (split, placement, rate, data) beside the paper's rows, kept
                                     across invocations (another --placements or --rates adds its rows); log.txt,
                                     timings.jsonl
@@ -126,7 +128,21 @@ def run_protocol(a, log: Log) -> list[dict]:
                                  "2DPE-C": clean["2DPE"], "ADD-P": trig["ADD"], "PEA-P": trig["PEA"],
                                  "2DPE-P": trig["2DPE"], "ASR": trig["ASR"], "n_clean": clean["n_frames"],
                                  "n_triggered": trig.get("n_triggered")})
+        figures(base, a, obj_id, [r for r in rows if r["split"] == by])
     return rows
+
+
+def figures(base: Path, a, obj_id: int, rows: list[dict]) -> None:
+    """BASE/figure_clean.png (every run on real test frames, outline at the true pose) and figure_test_P.png per
+    placement (its runs on the triggered frames, outline at the attacker's target, the label of those frames)."""
+    from posepoison.eval.figures import real_figure
+    runs = {Path(r["run"]).name: Path(r["run"]) for r in rows}
+    real_figure(base / "data" / "test", obj_id, list(runs.items()), "pred_clean.csv",
+                f"real test frames ({base.name} split)", base / "figure_clean.png")
+    for p in a.placements:
+        mine = {Path(r["run"]).name: Path(r["run"]) for r in rows if r["placement"] == p}
+        real_figure(base / f"test_{p}" / "test", obj_id, list(mine.items()), f"pred_test_{p}.csv",
+                    f"triggered ({p})", base / f"figure_test_{p}.png", truth="attacker's target")
 
 
 def _row_key(r: dict) -> tuple:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import cv2
 import pytest
 
 import synthetic_bop
@@ -52,6 +53,9 @@ def test_protocol_rows_match_eval_pose_and_a_rerun_resumes(tmp_path, capsys):
     new = (out / "log.txt").read_text().splitlines()[lines:]
     assert new and all(" skip " in ln for ln in new), new
     assert (out / "results.md").read_bytes() == md
+    for fig in ("figure_clean.png", "figure_test_attached.png"):
+        img = cv2.imread(str(base / fig))
+        assert img.shape[0] == 2 * 240 + 30 and img.shape[1] == 3 * 320     # a row per run, a column per frame
 
 
 @pytest.mark.parametrize("extra, msg", [(("--rates", "0,1.5"), "every rate"), (("--placements", "glued"), "choose"),
