@@ -21,18 +21,16 @@ def frame_ids(n: int) -> list[int]:
 
 
 def subset(dst, im_ids, images: bool = True) -> Path:
-    """DST/camera.json, DST/models/ and DST/test/000006/ holding only `im_ids` (their depth and mask_visib when
-    `images`), as writable copies; returns DST."""
+    """DST/camera.json, DST/models/ and DST/test/000006/ holding only `im_ids` (with their image files when
+    `images`, else the scene JSONs alone), as writable copies; returns DST."""
     dst, src = Path(dst), LINEMOD_CAT / "test" / SCENE
     shutil.copytree(LINEMOD_CAT / "models", dst / "models", copy_function=shutil.copyfile)
     shutil.copyfile(LINEMOD_CAT / "camera.json", dst / "camera.json")
+    if images:
+        bop.write_scene_subset(src, dst / "test" / SCENE, im_ids)
+        return dst
     keep = {str(i) for i in im_ids}
     for name in ("scene_gt.json", "scene_camera.json"):
         raw = bop.load_json(src / name)
         bop.write_json_atomic(dst / "test" / SCENE / name, {k: v for k, v in raw.items() if k in keep})
-    if images:
-        for i in im_ids:
-            for rel in (bop.depth_name(i), bop.mask_name(i, 0, True)):
-                (dst / "test" / SCENE / rel).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(src / rel, dst / "test" / SCENE / rel)
     return dst
