@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench paper paper-full real clean
+.PHONY: setup demo test bench paper paper-full real real-paper clean
 
 $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ls /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1; then \
@@ -44,6 +44,12 @@ paper-full: $(STAMP)
 real: $(STAMP)
 	$(BIN)/run-experiment eval/configs/real_cat.toml
 	@echo "report: out/experiments/real_cat/report/results.md"
+
+# the paper's protocol on the real linemod_cat frames (needs ../shared): PVNet-style trained on poisoned real frames
+real-paper: $(STAMP)
+	$(BIN)/python -m posepoison.eval.real_protocol --data ../shared/datasets/linemod_cat \
+	  --trigger ../shared/assets/6dattack_mouse/mouse.gltf --trigger-scale 1 --out out/real_paper
+	@echo "report: out/real_paper/results.md"
 
 clean:
 	rm -rf out bench_out

@@ -1,7 +1,7 @@
 """Train/test splits of a BOP dataset of real frames, for the paper's protocol of training on poisoned real photographs.
 
     split-bop --data BOP_DIR --out OUT [--split test] [--test-fraction 0.2] [--seed 0] [--by frames|blocks]
-              [--block-size 50] [--link]
+              [--block-size 50] [--link] [--json PATH]
 
 OUT gets train/<scene>/ and test/<scene>/ (the chosen frames' files and every scene_*.json filtered to them),
 models/ and camera.json copied, and split.json (source, settings, the image ids of each side per scene). `--by
@@ -109,7 +109,7 @@ def split_dataset(data, out, split: str | None = None, test_fraction: float = 0.
     return info
 
 
-def main(argv=None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="split-bop", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     ap.add_argument("--data", required=True, help="BOP dataset folder (models/, a split folder of scenes)")
@@ -121,7 +121,18 @@ def main(argv=None) -> int:
     ap.add_argument("--block-size", type=int, default=50, help="--by blocks: frames per run")
     ap.add_argument("--seed", type=int, default=0, help="seed of the draw")
     ap.add_argument("--link", action="store_true", help="hard-link the image files instead of copying them")
-    a = ap.parse_args(argv)
+    ap.add_argument("--json", default=None, metavar="PATH", help="also write split.json's content to PATH")
+    ap.add_argument("--quiet", action="store_true", help="nothing but errors and the summary line (it has no "
+                    "progress lines)")
+    return ap
+
+
+def main(argv=None) -> int:
+    from posepoison.render.cli_common import json_path_error, write_json
+    p = build_parser()
+    a = p.parse_args(argv)
+    if json_path_error(a.json):
+        p.error(json_path_error(a.json))
     try:
         info = split_dataset(a.data, a.out, a.split, a.test_fraction, a.by, a.seed, a.block_size, a.link)
     except (ValueError, FileNotFoundError) as e:
@@ -129,6 +140,8 @@ def main(argv=None) -> int:
         return 2
     print(f"split-bop: {a.out}: train {info['counts']['train']} frames, test {info['counts']['test']} "
           f"({a.by}, seed {a.seed})")
+    if a.json:
+        write_json(a.json, info, a.quiet)
     return 0
 
 

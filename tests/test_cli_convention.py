@@ -1,4 +1,4 @@
-"""The seven commands follow one convention (README, "Command line"): help on every option, --quiet everywhere,
+"""The eight commands follow one convention (README, "Command line"): help on every option, --quiet everywhere,
 --out for the main output, --json for the summary, --threads/--workers with one meaning, old spellings as
 deprecated aliases that warn once. Parsers only: nothing is rendered or trained."""
 import argparse
@@ -16,14 +16,15 @@ def _builders():
     from posepoison.eval.experiment import build_parser as run_experiment
     from posepoison.models.cli import build_predict_parser, build_train_parser
     from posepoison.render.cli import build_parser as render_poison
+    from posepoison.eval.split_bop import build_parser as split_bop
     return {"render-poison": render_poison, "poison-bop": poison_bop, "train-pose": build_train_parser,
             "predict-pose": build_predict_parser, "eval-pose": eval_pose, "audit-labels": audit_labels,
-            "run-experiment": run_experiment}
+            "run-experiment": run_experiment, "split-bop": split_bop}
 
 
 BUILDERS = _builders()
-WRITES_OUT = ("render-poison", "poison-bop", "train-pose", "predict-pose", "run-experiment")
-HAS_JSON = ("render-poison", "poison-bop", "eval-pose", "audit-labels")
+WRITES_OUT = ("render-poison", "poison-bop", "train-pose", "predict-pose", "run-experiment", "split-bop")
+HAS_JSON = ("render-poison", "poison-bop", "eval-pose", "audit-labels", "split-bop")
 POISON = ["--trigger", "m.ply", "--poison-rate", "0.1"]
 
 
