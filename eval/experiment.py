@@ -38,14 +38,14 @@ PROG = "run-experiment"
 class Log:
     """Lines to stderr and OUT/log.txt; one JSON line per step to OUT/timings.jsonl."""
 
-    def __init__(self, out: Path, quiet: bool = False):
-        self.out, self.quiet = out, quiet
+    def __init__(self, out: Path, quiet: bool = False, prog: str = PROG):
+        self.out, self.quiet, self.prog = out, quiet, prog
         self.counts = {"done": 0, "skipped": 0}
 
     def __call__(self, msg: str):
         line = f"{time.strftime('%H:%M:%S')} {msg}"
         if not self.quiet:
-            print(f"{PROG}: {msg}", file=sys.stderr, flush=True)
+            print(f"{self.prog}: {msg}", file=sys.stderr, flush=True)
         with open(self.out / "log.txt", "a") as f:
             f.write(line + "\n")
 

@@ -209,7 +209,7 @@ def main(argv=None) -> int:
         if not Path(a.trigger).exists():
             raise ValueError(f"--trigger {a.trigger} does not exist")
         Path(a.out).mkdir(parents=True, exist_ok=True)
-        log = Log(Path(a.out), a.quiet)
+        log = Log(Path(a.out), a.quiet, prog="real_protocol")
         rows = run_protocol(a, log)
     except (ValueError, FileNotFoundError, RuntimeError) as e:
         print(f"real_protocol: error: {e}", file=sys.stderr)
