@@ -774,6 +774,24 @@ def find_scene_dirs(root) -> list[Path]:
     return sorted(p.parent for p in root.rglob("scene_gt.json"))
 
 
+def resolve_split(root, split: str | None) -> tuple[str, list[Path]]:
+    """(split name, its scene folders) of BOP dataset `root`: `split` or, when None, the dataset's only split folder
+    holding scenes; ValueError naming the splits there and the fix (--split, --data)."""
+    root = Path(root)
+    splits = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != "models" and find_scene_dirs(p)) \
+        if root.is_dir() else []
+    if split is None:
+        if len(splits) != 1:
+            raise ValueError(f"{root} holds the splits {splits}; choose one with --split" if splits else
+                             f"{root} holds no split folder with scene_gt.json; check --data")
+        split = splits[0]
+    scenes = find_scene_dirs(root / split) if (root / split).is_dir() else []
+    if not scenes:
+        raise ValueError(f"split {root / split} holds no scene folder with scene_gt.json; "
+                         f"choose --split among {splits or 'none'}")
+    return split, scenes
+
+
 def find_models_dir(scene_dir) -> Path:
     """The dataset's models/ folder: the nearest ancestor of a scene folder that holds models/models_info.json."""
     for p in [Path(scene_dir).resolve(), *Path(scene_dir).resolve().parents]:

@@ -7,7 +7,8 @@ OUT gets train/<scene>/ and test/<scene>/ (the chosen frames' files and every sc
 models/ and camera.json copied, and split.json (source, settings, the image ids of each side per scene). `--by
 frames` draws round(f x N) frames at random from the seed (the paper's 8:2 split); consecutive LINEMOD frames are
 near-copies, so `--by blocks` cuts each scene's sorted frames into runs of `--block-size` and draws whole runs for
-the test side. OUT is built in OUT.tmp-* and renamed at the end: a failure leaves no OUT.
+the test side. OUT is built in OUT.tmp-PID-* (poison-bop's locked temporary folder; one a killed run left is removed by the next)
+and renamed at the end: a failure leaves no OUT.
 """
 from __future__ import annotations
 
@@ -15,7 +16,6 @@ import argparse
 import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -69,20 +69,12 @@ def split_dataset(data, out, split: str | None = None, test_fraction: float = 0.
                   seed: int = 0, block_size: int = 50, link: bool = False) -> dict:
     """Write OUT (see the module header) from the split folder `split` of BOP dataset `data`; returns split.json."""
     root, out = Path(data), Path(out)
-    splits = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != "models" and bop.find_scene_dirs(p)) \
-        if root.is_dir() else []
-    if split is None:
-        if len(splits) != 1:
-            raise ValueError(f"{root} holds the splits {splits or 'none'}; choose one with --split")
-        split = splits[0]
-    if split not in splits:
-        raise ValueError(f"{root}/{split} holds no scene folder with scene_gt.json; choose --split among "
-                         f"{splits or 'none'} (or check --data)")
+    split, scenes_found = bop.resolve_split(root, split)
     if out.exists() and any(out.iterdir()):
         raise ValueError(f"{out} exists and is not empty; choose a new --out or remove it")
     if not (root / "models" / "models_info.json").exists():
         raise ValueError(f"{root}/models/models_info.json does not exist: --data must be a BOP dataset folder")
-    scene_dirs = {str(sd.relative_to(root / split)): sd for sd in bop.find_scene_dirs(root / split)}
+    scene_dirs = {str(sd.relative_to(root / split)): sd for sd in scenes_found}
     scenes = {name: sorted(bop.read_scene_gt(sd)) for name, sd in scene_dirs.items()}
     plan = split_plan(scenes, test_fraction, by, seed, block_size)
     info = {"format": "posepoison-split-bop/1", "source": str(root.resolve()), "split": split,
@@ -90,8 +82,10 @@ def split_dataset(data, out, split: str | None = None, test_fraction: float = 0.
                          "link": link},
             "counts": {side: sum(len(p[side]) for p in plan.values()) for side in ("train", "test")},
             "scenes": plan}
+    from posepoison.render.poison_bop import make_tmp_dir, publish_tmp_dir, remove_stale_temps
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    remove_stale_temps(out)
+    tmp, lock_fd = make_tmp_dir(out)  # locked while in use: a later run removes it only once this one is gone
     try:
         shutil.copytree(root / "models", tmp / "models")
         if (root / "camera.json").exists():
@@ -100,12 +94,12 @@ def split_dataset(data, out, split: str | None = None, test_fraction: float = 0.
             for side in ("train", "test"):
                 bop.write_scene_subset(scene_dirs[name], tmp / side / name, p[side], link=link)
         bop.write_json_atomic(tmp / "split.json", info)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
+        publish_tmp_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        os.close(lock_fd)
     return info
 
 

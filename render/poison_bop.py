@@ -207,18 +207,11 @@ def validate(s: PoisonSettings) -> dict:
     except (FileNotFoundError, ValueError) as e:
         raise PoisonError(f"{e}; a BOP dataset needs models/models_info.json") from None
 
-    splits = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != "models" and bop.find_scene_dirs(p))
-    split = s.split
-    if split is None:
-        if len(splits) != 1:
-            raise PoisonError(f"{root} holds the splits {splits or 'none'}; choose one with --split" if splits else
-                              f"{root} holds no split folder with scene_gt.json; check --data")
-        split = splits[0]
+    try:
+        split, scenes = bop.resolve_split(root, s.split)
+    except ValueError as e:
+        raise PoisonError(str(e)) from None
     split_dir = root / split
-    scenes = bop.find_scene_dirs(split_dir) if split_dir.is_dir() else []
-    if not scenes:
-        raise PoisonError(f"split {split_dir} holds no scene folder with scene_gt.json; "
-                          f"choose --split among {splits or 'none'}")
 
     gts, cams, frames = {}, {}, []
     for sd in scenes:
@@ -746,7 +739,7 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
                            ("; the photo darkened by the trigger's rendered shadow on the fitted support plane"
                             if table is not None else "")}
         bop.write_json_atomic(tmp / "manifest.json", man)
-        _publish(tmp, out)
+        publish_tmp_dir(tmp, out)
         return man
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -755,8 +748,8 @@ def poison_dataset(s: PoisonSettings, progress=None, notice=None) -> dict:
         os.close(lock_fd)
 
 
-def _publish(tmp: Path, out: Path) -> None:
-    """Rename the finished folder to OUT (which validate() found absent or empty)."""
+def publish_tmp_dir(tmp: Path, out: Path) -> None:
+    """Rename the finished temporary folder to OUT (found absent or empty before the run)."""
     try:
         if out.exists():
             out.rmdir()
