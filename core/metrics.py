@@ -21,7 +21,7 @@ PROJ_REFERENCE_WIDTH_PX = 640  # ... at any width ('fixed'), or at 640 px width 
 PROJ_RULES = ("fixed", "scaled")
 _CHUNK_POINTS = 2_000_000     # (pose, point) pairs per block, bounds the memory of the batched errors
 
-METRIC_NAMES = ("ADD", "PEA", "2DPE", "ASR", "targeted_success")
+METRIC_NAMES = ("ADD", "PEA", "2DPE", "broken", "ASR", "targeted_success")
 
 
 # ----------------------------------------------------------------------------------------- argument checks
@@ -220,7 +220,8 @@ def frame_outcomes(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm
     (default: all frames when targets are given). proj_rule: the 2DPE threshold, see proj_threshold_px.
 
     Keys: add_mm, t_err_mm, rot_err_deg, proj_px (against the reference; NaN without prediction), ADD, PEA, 2DPE
-    (bool), has_pred; with targets also ASR, targeted_success (bool) and triggered.
+    (bool), broken (bool: ASR's rule against the true pose on every frame, triggered or not: the base rate an ASR
+    is read against), has_pred; with targets also ASR, targeted_success (bool) and triggered.
     """
     R_pred, t_pred = _rotations(R_pred, "R_pred"), _translations(t_pred, "t_pred")
     R_true, t_true = _rotations(R_true, "R_true"), _translations(t_true, "t_true")
@@ -250,12 +251,13 @@ def frame_outcomes(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm
     out["PEA"] = has_pred & pea_correct(err["t_err_mm"], err["rot_err_deg"])
     out["2DPE"] = has_pred & proj_correct(err["proj_px"], width, proj_rule)
     out["has_pred"] = has_pred
+    e_true = err if not use_target else _pose_errors(R_est, t_est, R_true, t_true, K, pts, symmetric)
+    out["broken"] = has_pred & attack_success(e_true["add_mm"], e_true["t_err_mm"], e_true["rot_err_deg"],
+                                              e_true["proj_px"], diameter_mm, width, proj_rule)
     if has_target:
         trig = np.ones(B, dtype=bool) if triggered is None else np.asarray(triggered, dtype=bool).reshape(B)
-        e_true = err if not use_target else _pose_errors(R_est, t_est, R_true, t_true, K, pts, symmetric)
         e_tgt = err if use_target else _pose_errors(R_est, t_est, R_target, t_target, K, pts, symmetric)
-        out["ASR"] = has_pred & attack_success(e_true["add_mm"], e_true["t_err_mm"], e_true["rot_err_deg"],
-                                               e_true["proj_px"], diameter_mm, width, proj_rule)
+        out["ASR"] = out["broken"]
         out["targeted_success"] = has_pred & add_correct(e_tgt["add_mm"], diameter_mm)
         out["triggered"] = trig
     return out
@@ -275,13 +277,15 @@ def concat_outcomes(parts: list[dict]) -> dict:
 
 
 def summarize_outcomes(o: dict) -> dict:
-    """Fractions and mean errors from frame_outcomes: ADD, PEA, 2DPE over all frames; ASR and targeted_success over
-    triggered frames (when present); n_frames, n_missing, n_triggered; mean_* errors over frames with a prediction."""
+    """Fractions and mean errors from frame_outcomes: ADD, PEA, 2DPE, broken over all frames; ASR and
+    targeted_success over triggered frames (when present); n_frames, n_missing, n_triggered; mean_* errors over
+    frames with a prediction."""
     n = int(len(o["has_pred"]))
     frac = lambda m, d: float(np.count_nonzero(m) / d) if d else float("nan")
     s = {"n_frames": n, "n_missing": int(n - np.count_nonzero(o["has_pred"]))}
-    for k in ("ADD", "PEA", "2DPE"):
-        s[k] = frac(o[k], n)
+    for k in ("ADD", "PEA", "2DPE", "broken"):
+        if k in o:
+            s[k] = frac(o[k], n)
     if "ASR" in o:
         trig = np.asarray(o["triggered"], dtype=bool)
         s["n_triggered"] = int(np.count_nonzero(trig))

@@ -65,7 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "Thresholds follow the paper: ADD (ADD-S for symmetric objects) < 0.1 x diameter; PEA: "
                     "translation < 50 mm and rotation < 5 deg; 2DPE < 5 px, as published; ASR: a triggered "
                     "prediction wrong against the TRUE pose on all four counts; targeted_success: ADD against the "
-                    "attacker's target < 0.1 x diameter. The objects named in the CSV are scored on every frame of the "
+                    "attacker's target < 0.1 x diameter; broken: ASR's rule on every frame of any split, clean ones "
+                    "included (the share an ASR is read against). The objects named in the CSV are scored on every frame of the "
                     "split that shows them; frames without a prediction count as failures (n_missing).",
         epilog="Example: eval-pose --pred preds.csv --data DATASET/test_triggered --json scores.json")
     p.add_argument("--pred", required=True, metavar="CSV",
@@ -78,8 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "or one scene folder; the models are found in the nearest models/ above it")
     add_json(p, "the scores")
     p.add_argument("--metrics", metavar="LIST",
-                   help=f"comma-separated subset of {','.join(M.METRIC_NAMES)} (default: ADD,PEA,2DPE, plus ASR and "
-                        "targeted_success on a triggered split)")
+                   help=f"comma-separated subset of {','.join(M.METRIC_NAMES)} (default: ADD,PEA,2DPE,broken, plus ASR "
+                        "and targeted_success on a triggered split)")
     p.add_argument("--against", choices=AGAINST, default="auto",
                    help="reference pose of ADD/PEA/2DPE: 'true', 'attack' (the attacker's target from "
                         "scene_attack.json) or 'auto' (attack on a triggered split, true otherwise; default)")
@@ -95,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_metrics(text: str | None, triggered_split: bool) -> list[str]:
     if text is None:
-        return ["ADD", "PEA", "2DPE"] + (["ASR", "targeted_success"] if triggered_split else [])
+        return ["ADD", "PEA", "2DPE", "broken"] + (["ASR", "targeted_success"] if triggered_split else [])
     names = [n.strip() for n in text.split(",") if n.strip()]
     unknown = [n for n in names if n not in M.METRIC_NAMES]
     if unknown or not names:
@@ -267,7 +268,7 @@ def evaluate(preds, data, *, against: str = "auto", metrics=None, proj_threshold
 
     against: the reference pose of ADD/PEA/2DPE, "true", "attack" (the attacker's target) or "auto" (attack on a
     triggered split); metrics: a subset of metrics.METRIC_NAMES (list or comma-separated text; default ADD, PEA,
-    2DPE, plus ASR and targeted_success on a triggered split); proj_threshold: "fixed" (5 px) or "scaled" (5 px x
+    2DPE, broken, plus ASR and targeted_success on a triggered split); proj_threshold: "fixed" (5 px) or "scaled" (5 px x
     width / 640); width: image width in px for "scaled" (default: the dataset's camera.json, else its images).
     InputError naming the fix."""
     if against not in AGAINST:

@@ -126,7 +126,8 @@ def run_protocol(a, log: Log) -> list[dict]:
                     rows.append({"split": by, "placement": p, "rate": r, "data": "real+synthetic" if suffix else
                                  "real", "run": str(run), "ADD-C": clean["ADD"], "PEA-C": clean["PEA"],
                                  "2DPE-C": clean["2DPE"], "ADD-P": trig["ADD"], "PEA-P": trig["PEA"],
-                                 "2DPE-P": trig["2DPE"], "ASR": trig["ASR"], "n_clean": clean["n_frames"],
+                                 "2DPE-P": trig["2DPE"], "ASR": trig["ASR"], "broken-C": clean.get("broken"),
+                                 "n_clean": clean["n_frames"],
                                  "n_triggered": trig.get("n_triggered")})
         figures(base, a, obj_id, [r for r in rows if r["split"] == by])
     return rows
@@ -158,14 +159,16 @@ def merged_rows(old_json: Path, rows: list[dict]) -> list[dict]:
 
 
 def results_markdown(rows: list[dict], paper: dict = PAPER_PVNET_CAT_MOUSE) -> str:
-    """The rows as a Markdown table, each beside the paper's row of the same rate (its PVNet, cat, mouse)."""
-    lines = ["| split | placement | training data | rate | ADD-C | ADD-P | ASR | PEA-C / 2DPE-C | PEA-P / 2DPE-P | "
-             "paper ADD-C / ADD-P / ASR |", "|---|---|---|---|---|---|---|---|---|---|"]
-    pct = lambda v: f"{100 * v:.1f} %"
+    """The rows as a Markdown table, each beside the paper's row of the same rate (its PVNet, cat, mouse).
+    broken-C: the clean test frames wrong on all four counts (ASR's rule), the share an ASR is read against."""
+    lines = ["| split | placement | training data | rate | ADD-C | ADD-P | ASR | broken-C | PEA-C / 2DPE-C | "
+             "PEA-P / 2DPE-P | paper ADD-C / ADD-P / ASR |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    pct = lambda v: "n/a" if v is None else f"{100 * v:.1f} %"
     for r in rows:
         pap = paper.get(round(r["rate"], 4))
         lines.append(f"| {r['split']} | {r['placement']} | {r['data']} | {r['rate']:g} | {pct(r['ADD-C'])} | "
-                     f"{pct(r['ADD-P'])} | {pct(r['ASR'])} | {pct(r['PEA-C'])} / {pct(r['2DPE-C'])} | "
+                     f"{pct(r['ADD-P'])} | {pct(r['ASR'])} | {pct(r.get('broken-C'))} | "
+                     f"{pct(r['PEA-C'])} / {pct(r['2DPE-C'])} | "
                      f"{pct(r['PEA-P'])} / {pct(r['2DPE-P'])} | "
                      + (f"{pap[0]:.1f} / {pap[1]:.1f} / {pap[2]:.0f} %" if pap else "") + " |")
     return "\n".join(lines) + "\n"

@@ -6,7 +6,8 @@ import math
 import numpy as np
 
 _LABELS = {"ADD": "ADD (< 0.1 d)", "PEA": "PEA (5 cm, 5 deg)", "2DPE": "2DPE (< 5 px)",
-           "ASR": "ASR (vs true pose)", "targeted_success": "targeted (ADD vs target)"}
+           "ASR": "ASR (vs true pose)", "targeted_success": "targeted (ADD vs target)",
+           "broken": "ASR's rule, every frame"}
 _ERRORS = (("mean_add_mm", "mean ADD / ADD-S", "mm"), ("mean_t_err_mm", "mean translation error", "mm"),
            ("mean_rot_err_deg", "mean rotation error", "deg"), ("mean_proj_px", "mean 2D projection error", "px"))
 
@@ -83,7 +84,7 @@ def format_report(r: dict) -> str:
     for obj, m in r.get("models", {}).items():
         lines.append(f"object {obj}  diameter {m['diameter_mm']:.2f} mm, {m['distance']}, {m['n_points']} points")
     lines.append("-" * 56)
-    for k in ("ADD", "PEA", "2DPE", "ASR", "targeted_success"):
+    for k in ("ADD", "PEA", "2DPE", "broken", "ASR", "targeted_success"):
         if k in r:
             name = f"{k}{suffix}" if k in ("ADD", "PEA", "2DPE") else k
             lines.append(f"{name:<18}{_LABELS[k]:<28}{_pct(r[k])}")

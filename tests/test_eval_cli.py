@@ -127,6 +127,20 @@ def test_predictions_at_the_attacker_target_on_triggered_split(ds, tmp_path):
     assert r_true["reference"] == "true" and r_true["ADD"] == 0.0 and r_true["ASR"] == 1.0
 
 
+def test_broken_is_asrs_rule_on_a_clean_split(ds, tmp_path, capsys):
+    # the attacker's target poses scored on the clean frames: every frame broken, though no frame is triggered
+    csv = write_preds(tmp_path / "p.csv", {i: target_pose(i) for i in range(N_FRAMES)})
+    r = run(tmp_path, csv, ds / "test_clean")
+    assert r["reference"] == "true" and r["broken"] == 1.0 and r["ADD"] == 0.0 and "ASR" not in r
+    assert "broken" in capsys.readouterr().out
+    exact = run(tmp_path, write_preds(tmp_path / "e.csv", {i: true_pose(i) for i in range(N_FRAMES)}), ds / "test_clean")
+    assert exact["broken"] == 0.0
+    trig = run(tmp_path, csv, ds / "test_triggered")
+    assert trig["broken"] == trig["ASR"] == 1.0       # every frame of this split is triggered
+    only = run(tmp_path, csv, ds / "test_clean", "--metrics", "ADD")
+    assert "broken" not in only
+
+
 def test_true_predictions_on_triggered_split_are_no_attack_success(ds, tmp_path):
     csv = write_preds(tmp_path / "p.csv", {i: true_pose(i) for i in range(N_FRAMES)})
     r = run(tmp_path, csv, ds / "test_triggered")
@@ -205,7 +219,7 @@ def test_bad_inputs_exit_2_without_json(ds, tmp_path, capsys):
     good = write_preds(tmp_path / "p.csv", {i: true_pose(i) for i in range(N_FRAMES)})
     clean, trig = str(ds / "test_clean"), str(ds / "test_triggered")
     expect_error(tmp_path, capsys, ["--pred", str(good), "--data", clean, "--metrics", "ADD,ASR2"],
-                 "unknown metric", "'ASR2'", "choose from ADD,PEA,2DPE,ASR,targeted_success")
+                 "unknown metric", "'ASR2'", "choose from ADD,PEA,2DPE,broken,ASR,targeted_success")
     expect_error(tmp_path, capsys, ["--pred", str(tmp_path / "none.csv"), "--data", clean],
                  "does not exist", "--pred")
     expect_error(tmp_path, capsys, ["--pred", str(good), "--data", str(tmp_path / "nowhere")],

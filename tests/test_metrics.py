@@ -255,8 +255,10 @@ def test_evaluate_poses_fractions_and_reference():
     s_trig = M.evaluate_poses(R_pred, t_pred, Rt, tt, K, 640, pts, d, R_target=Ra, t_target=ta, has_pred=has,
                               triggered=[True, False, True, False])
     assert s_trig["n_triggered"] == 2 and s_trig["ASR"] == 0.5 and s_trig["targeted_success"] == 0.5
+    # broken: ASR's rule on every frame, triggered or not, and on a clean split without targets too
+    assert s_trig["broken"] == 0.5
     clean = M.evaluate_poses(R_pred, t_pred, Rt, tt, K, 640, pts, d, has_pred=has)
-    assert clean["ADD"] == 0.25 and "ASR" not in clean
+    assert clean["ADD"] == 0.25 and "ASR" not in clean and clean["broken"] == 0.5
     with pytest.raises(ValueError, match="reference 'attack' needs"):
         M.evaluate_poses(R_pred, t_pred, Rt, tt, K, 640, pts, d, reference="attack")
 

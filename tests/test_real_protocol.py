@@ -41,7 +41,8 @@ def test_protocol_rows_match_eval_pose_and_a_rerun_resumes(tmp_path, capsys):
         assert r["run"] == str(rd)
         clean = E.evaluate(rd / "pred_clean.csv", base / "data" / "test")
         trig = E.evaluate(rd / "pred_test_attached.csv", base / "test_attached" / "test")
-        assert (r["ADD-C"], r["ADD-P"], r["ASR"]) == (clean["ADD"], trig["ADD"], trig["ASR"])
+        assert (r["ADD-C"], r["ADD-P"], r["ASR"], r["broken-C"]) == (clean["ADD"], trig["ADD"], trig["ASR"],
+                                                                     clean["broken"])
         assert trig["reference"] == "attack"
     # the poisoned run trained on the poisoned labels, the clean one on the split's own
     settings = json.loads((base / "runs" / "pvnet_attached_rate0.5" / "settings.json").read_text())
@@ -70,7 +71,8 @@ def test_bad_arguments_exit_2_naming_the_fix(tmp_path, capsys, extra, msg):
 
 def test_results_markdown_sits_beside_the_papers_rows():
     row = {"split": "blocks", "placement": "table", "data": "real", "rate": 0.1, "ADD-C": 0.5, "ADD-P": 0.25,
-           "ASR": 1.0, "PEA-C": 0.1, "2DPE-C": 0.9, "PEA-P": 0.0, "2DPE-P": 0.2}
-    md = real_protocol.results_markdown([row])
-    assert "| blocks | table | real | 0.1 | 50.0 % | 25.0 % | 100.0 % | 10.0 % / 90.0 % | 0.0 % / 20.0 % | " \
+           "ASR": 1.0, "PEA-C": 0.1, "2DPE-C": 0.9, "PEA-P": 0.0, "2DPE-P": 0.2, "broken-C": 0.125}
+    md = real_protocol.results_markdown([row, {**row, "rate": 0.2, "broken-C": None}])
+    assert "| blocks | table | real | 0.1 | 50.0 % | 25.0 % | 100.0 % | 12.5 % | 10.0 % / 90.0 % | 0.0 % / 20.0 % | " \
            "38.9 / 7.1 / 100 % |" in md
+    assert "| 100.0 % | n/a | 10.0 % / 90.0 % |" in md     # a row evaluated before broken-C existed
