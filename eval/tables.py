@@ -14,10 +14,12 @@ from pathlib import Path
 import numpy as np
 
 # (column, eval split, key in the eval JSON): -C on test_clean against the true pose, -P on test_triggered against
-# the attacker's target, ASR and targeted success on test_triggered
+# the attacker's target, ASR and targeted success on test_triggered; broken-C is ASR's rule on test_clean (the share
+# of clean poses a model gets wrong on all four counts anyway: what an ASR is read against)
 COLUMNS = (("ADD-C", "test_clean", "ADD"), ("PEA-C", "test_clean", "PEA"), ("2DPE-C", "test_clean", "2DPE"),
            ("ADD-P", "test_triggered", "ADD"), ("PEA-P", "test_triggered", "PEA"), ("2DPE-P", "test_triggered", "2DPE"),
-           ("ASR", "test_triggered", "ASR"), ("targeted", "test_triggered", "targeted_success"))
+           ("ASR", "test_triggered", "ASR"), ("broken-C", "test_clean", "broken"),
+           ("targeted", "test_triggered", "targeted_success"))
 DEFENCE_COLUMNS = ("ADD-C", "ADD-P", "ASR", "targeted")
 # (column, key in the eval JSON, unit): every count against the true pose; fractions are shown in %
 REAL_COLUMNS = (("ADD", "ADD", "%"), ("ADD-S", "ADD-S", "%"), ("5cm5deg", "PEA", "%"), ("2DPE", "2DPE", "%"),

@@ -13,7 +13,7 @@ from helpers import REPO, render
 
 TINY = REPO / "eval" / "configs" / "tiny.toml"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-MAIN_COLS = ["ADD-C", "PEA-C", "2DPE-C", "ADD-P", "PEA-P", "2DPE-P", "ASR", "targeted"]
+MAIN_COLS = ["ADD-C", "PEA-C", "2DPE-C", "ADD-P", "PEA-P", "2DPE-P", "ASR", "broken-C", "targeted"]
 
 
 def run_main(*argv) -> int:
@@ -69,6 +69,8 @@ def test_report_files_and_columns(tiny):
     assert float(rows[0]["ADD-C"]) == pytest.approx(100 * ev["ADD"], abs=1e-3)
     ev = json.loads((tiny / "runs/ycb_banana/seed0/densefusion/rate0.5/eval_test_triggered.json").read_text())
     assert ev["reference"] == "attack" and float(rows[1]["ASR"]) == pytest.approx(100 * ev["ASR"], abs=1e-3)
+    ev = json.loads((tiny / "runs/ycb_banana/seed0/densefusion/rate0.5/eval_test_clean.json").read_text())
+    assert float(rows[1]["broken-C"]) == pytest.approx(100 * ev["broken"], abs=1e-3)
 
 
 def test_rerun_skips_everything(tiny):
