@@ -198,3 +198,18 @@ def test_the_real_transfer_scene_sets_the_measured_views_and_flags_override_it()
     assert settings("--upright-fraction", "0.25", "--view-inplane-deg", "-5:5").placement.upright_fraction == 0.25
     assert settings("--view-inplane-deg", "-5:5").view.inplane_deg == (-5.0, 5.0)
     assert settings("-D", "upright_fraction=0").placement.upright_fraction == 0.0
+
+
+def test_the_room_scene_fills_every_pixel_and_textures_each_wall(tmp_path):
+    """scenes/lm_cat_room.xml (BlenderProc's room around lm_cat_real's views): every camera ray ends on a surface
+    inside the 3 x 3 x 2 m room (depth read everywhere, none beyond its far corner), each wall textured on its own."""
+    from helpers import REPO, render
+    from posepoison.render.randomize import RandomizationConfig
+    render(tmp_path, REPO / "scenes" / "lm_cat_room.xml", frames=3, spp=1, size=(320, 240),
+           randomization=RandomizationConfig(textures=True))
+    scene = tmp_path / "train" / "000000"
+    for f in sorted((scene / "depth").glob("*.png")):
+        z_mm = cv2.imread(str(f), cv2.IMREAD_UNCHANGED) * 0.1       # camera.json's depth_scale
+        assert z_mm.min() > 0 and z_mm.max() < np.linalg.norm([3.0, 3.0, 2.0]) * 1000, f
+    mats = json.loads((scene / "scene_scenery.json").read_text())["0"]["materials"]
+    assert set(mats) == {"table", "wall_east", "wall_west", "wall_north", "wall_south"}
