@@ -5,10 +5,16 @@
 
 OUT gets train/<scene>/ and test/<scene>/ (the chosen frames' files and every scene_*.json filtered to them),
 models/ and camera.json copied, and split.json (source, settings, the image ids of each side per scene). `--by
-frames` draws round(f x N) frames at random from the seed (the paper's 8:2 split); consecutive LINEMOD frames are
-near-copies, so `--by blocks` cuts each scene's sorted frames into runs of `--block-size` and draws whole runs for
-the test side. OUT is built in OUT.tmp-PID-* (poison-bop's locked temporary folder; one a killed run left is removed by the next)
+frames` draws round(f x N) frames at random from the seed (the paper's 8:2 split); `--by blocks` cuts each scene's
+sorted frames into runs of `--block-size` and draws whole runs for the test side, so that test views are not
+neighbours of training views in the recording. OUT is built in OUT.tmp-PID-* (poison-bop's locked temporary folder; one a killed run left is removed by the next)
 and renamed at the end: a failure leaves no OUT.
+
+split.json's "nearness" says how far the test side lies from the training side, per object: for each test pose the
+training pose (any training frame of the same object) nearest by ADD, and the share of test poses that have one
+within ADD < 0.1 d: the poses a network could score on by recognising a training frame again. Measured on linemod_cat
+(786 frames, seed 0): frames 6.4 % (nearest training pose: median 25 deg, 27 mm away), blocks of 50 1.3 % (37 deg,
+30 mm): its frames are far enough apart that the 8:2 split is no near-duplicate test.
 """
 from __future__ import annotations
 
@@ -65,6 +71,48 @@ def split_plan(scenes: dict[str, list[int]], test_fraction: float, by: str, seed
     return plan
 
 
+NEARNESS_POINTS = 500   # model points ADD is taken over here (a fixed stride over the vertices): shares move < 1 %
+
+
+def nearest_training_poses(R_test, t_test, R_train, t_train, pts) -> tuple[np.ndarray, np.ndarray]:
+    """For each of T test poses the nearest of the N training poses by ADD over `pts` (P,3) mm: (index (T,) int,
+    ADD (T,) mm). R_* (T|N,3,3), t_* (T|N,3) mm, model -> camera."""
+    from posepoison.core.metrics import add
+    R_train, t_train = np.asarray(R_train, np.float64), np.asarray(t_train, np.float64)
+    idx, dist = np.zeros(len(R_test), dtype=np.int64), np.zeros(len(R_test))
+    for k, (R, t) in enumerate(zip(R_test, t_test)):
+        d = add(np.broadcast_to(R, R_train.shape), np.broadcast_to(t, t_train.shape), R_train, t_train, pts)
+        idx[k], dist[k] = int(np.argmin(d)), float(np.min(d))
+    return idx, dist
+
+
+def nearness(plan: dict, scene_dirs: dict, models_dir: Path) -> dict:
+    """split.json's "nearness" (module header): {obj_id: {n_test, seen_share, nearest ADD / rotation / translation
+    medians}} over every labelled object with poses on both sides. ADD, not ADD-S, also for symmetric objects (a
+    stricter count of what is seen)."""
+    from posepoison.core.metrics import add_threshold_mm, rotation_error_deg
+    poses = {"train": {}, "test": {}}
+    for name, p in plan.items():
+        gt = bop.read_scene_gt(scene_dirs[name])
+        for side in ("train", "test"):
+            for im in p[side]:
+                for g in gt[im]:
+                    poses[side].setdefault(g.obj_id, []).append((g.R, g.t_mm))
+    info = bop.read_models_info(models_dir)
+    out = {}
+    for obj in sorted(set(poses["train"]) & set(poses["test"])):
+        verts = bop.read_model(models_dir, obj)[0]
+        pts = verts[::max(1, len(verts) // NEARNESS_POINTS)]
+        (Rs, ts), (Rr, tr) = (tuple(np.stack(c) for c in zip(*poses[side][obj])) for side in ("test", "train"))
+        idx, d = nearest_training_poses(Rs, ts, Rr, tr, pts)
+        thr = float(add_threshold_mm(float(info[obj]["diameter"])))
+        out[str(obj)] = {"n_test": len(d), "n_train": len(Rr), "seen_share": float(np.mean(d < thr)),
+                         "add_threshold_mm": thr, "nearest_add_mm_median": float(np.median(d)),
+                         "nearest_rot_deg_median": float(np.median(rotation_error_deg(Rs, Rr[idx]))),
+                         "nearest_t_mm_median": float(np.median(np.linalg.norm(ts - tr[idx], axis=1)))}
+    return out
+
+
 def split_dataset(data, out, split: str | None = None, test_fraction: float = 0.2, by: str = "frames",
                   seed: int = 0, block_size: int = 50, link: bool = False) -> dict:
     """Write OUT (see the module header) from the split folder `split` of BOP dataset `data`; returns split.json."""
@@ -81,7 +129,7 @@ def split_dataset(data, out, split: str | None = None, test_fraction: float = 0.
             "settings": {"test_fraction": test_fraction, "by": by, "seed": seed, "block_size": block_size,
                          "link": link},
             "counts": {side: sum(len(p[side]) for p in plan.values()) for side in ("train", "test")},
-            "scenes": plan}
+            "nearness": nearness(plan, scene_dirs, root / "models"), "scenes": plan}
     from posepoison.render.poison_bop import make_tmp_dir, publish_tmp_dir, remove_stale_temps
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)
@@ -134,6 +182,10 @@ def main(argv=None) -> int:
         return 2
     print(f"split-bop: {a.out}: train {info['counts']['train']} frames, test {info['counts']['test']} "
           f"({a.by}, seed {a.seed})")
+    for obj, n in info["nearness"].items():
+        print(f"  object {obj}: {100 * n['seen_share']:.1f} % of its {n['n_test']} test poses lie within ADD 0.1 d "
+              f"of a training pose (nearest: median {n['nearest_add_mm_median']:.1f} mm ADD, "
+              f"{n['nearest_rot_deg_median']:.1f} deg, {n['nearest_t_mm_median']:.1f} mm)")
     if a.json:
         write_json(a.json, info, a.quiet)
     return 0

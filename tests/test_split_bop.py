@@ -64,6 +64,38 @@ def test_split_dataset_writes_both_sides_byte_for_byte(tmp_path):
     assert (out / "models" / "models_info.json").read_bytes() == (src / "models" / "models_info.json").read_bytes()
 
 
+def test_nearest_training_pose_by_add():
+    from posepoison.core.pose import rot_z
+    pts = np.random.default_rng(0).uniform(-50, 50, (200, 3))
+    R_train = np.stack([rot_z(np.radians(a)) for a in (0.0, 30.0, 90.0)])
+    t_train = np.array([[0, 0, 800.0], [0, 0, 800.0], [100, 0, 800.0]])
+    R_test = np.stack([rot_z(np.radians(28.0)), rot_z(np.radians(90.0))])
+    t_test = np.array([[0, 0, 801.0], [100, 0, 800.0]])
+    idx, d = split_bop.nearest_training_poses(R_test, t_test, R_train, t_train, pts)
+    assert idx.tolist() == [1, 2] and d[1] == pytest.approx(0.0, abs=1e-9)
+    from posepoison.core.metrics import add
+    assert d[0] == pytest.approx(add(R_test[:1], t_test[:1], R_train[1:2], t_train[1:2], pts)[0])
+
+
+def test_split_json_says_how_near_the_test_poses_lie(tmp_path, capsys):
+    src = build_dataset(tmp_path / "src", n_frames=10, split="test", attack_garbage=False)
+    assert split_bop.main(["--data", str(src), "--out", str(tmp_path / "out"), "--test-fraction", "0.3"]) == 0
+    info = json.loads((tmp_path / "out" / "split.json").read_text())
+    (obj, n), = info["nearness"].items()
+    assert (n["n_test"], n["n_train"]) == (3, 7) and 0.0 <= n["seen_share"] <= 1.0
+    # the same numbers from the poses themselves: each test pose against every training pose
+    gt = bop.read_scene_gt(src / "test" / "000000")
+    pose = lambda side: [g for i in info["scenes"]["000000"][side] for g in gt[i] if g.obj_id == int(obj)]
+    test, train = pose("test"), pose("train")
+    verts = bop.read_model(src / "models", int(obj))[0]
+    pts = verts[::max(1, len(verts) // split_bop.NEARNESS_POINTS)]
+    _, d = split_bop.nearest_training_poses(np.stack([g.R for g in test]), np.stack([g.t_mm for g in test]),
+                                            np.stack([g.R for g in train]), np.stack([g.t_mm for g in train]), pts)
+    assert n["nearest_add_mm_median"] == pytest.approx(float(np.median(d)))
+    assert n["seen_share"] == pytest.approx(float(np.mean(d < n["add_threshold_mm"])))
+    assert f"object {obj}:" in capsys.readouterr().out
+
+
 def test_split_dataset_refuses_a_used_out_and_leaves_nothing_on_failure(tmp_path):
     src = build_dataset(tmp_path / "src", n_frames=4, split="test", attack_garbage=True)
     (tmp_path / "used").mkdir()
@@ -85,3 +117,5 @@ def test_linemod_cat_blocks_split(tmp_path):
     test = np.array(info["scenes"]["000006"]["test"])
     assert len(np.unique(np.diff(test) > 2)) == 2                       # runs with gaps between them
     assert len(list((tmp_path / "cat" / "test" / "000006" / "rgb").iterdir())) == 150
+    # measured: the blocks split leaves 1.3 % of the test poses within ADD 0.1 d of a training pose (frames: 6.4 %)
+    assert info["nearness"]["6"]["seen_share"] == pytest.approx(2 / 150)
