@@ -45,7 +45,9 @@ real: $(STAMP)
 	$(BIN)/run-experiment eval/configs/real_cat.toml
 	@echo "report: out/experiments/real_cat/report/results.md"
 
-# the paper's protocol on the real linemod_cat frames (needs ../shared): PVNet-style trained on poisoned real frames
+# the paper's protocol on the real linemod_cat frames (needs ../shared): PVNet-style trained on poisoned real frames;
+# both splits x both placements x rates 0-20 %: 18 PVNet runs, about 8 h here (estimated from the measured steps,
+# README "Real photographs"); a rerun resumes
 real-paper: $(STAMP)
 	$(BIN)/python -m posepoison.eval.real_protocol --data ../shared/datasets/linemod_cat \
 	  --trigger ../shared/assets/6dattack_mouse/mouse.gltf --trigger-scale 1 --out out/real_paper
