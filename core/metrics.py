@@ -284,8 +284,7 @@ def summarize_outcomes(o: dict) -> dict:
     frac = lambda m, d: float(np.count_nonzero(m) / d) if d else float("nan")
     s = {"n_frames": n, "n_missing": int(n - np.count_nonzero(o["has_pred"]))}
     for k in ("ADD", "PEA", "2DPE", "broken"):
-        if k in o:
-            s[k] = frac(o[k], n)
+        s[k] = frac(o[k], n)
     if "ASR" in o:
         trig = np.asarray(o["triggered"], dtype=bool)
         s["n_triggered"] = int(np.count_nonzero(trig))

@@ -66,8 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "translation < 50 mm and rotation < 5 deg; 2DPE < 5 px, as published; ASR: a triggered "
                     "prediction wrong against the TRUE pose on all four counts; targeted_success: ADD against the "
                     "attacker's target < 0.1 x diameter; broken: ASR's rule on every frame of any split, clean ones "
-                    "included (the share an ASR is read against). The objects named in the CSV are scored on every frame of the "
-                    "split that shows them; frames without a prediction count as failures (n_missing).",
+                    "included (the share an ASR is read against). The objects named in the CSV are scored on every "
+                    "frame of the split that shows them; frames without a prediction count as failures (n_missing).",
         epilog="Example: eval-pose --pred preds.csv --data DATASET/test_triggered --json scores.json")
     p.add_argument("--pred", required=True, metavar="CSV",
                    help="BOP results CSV (scene_id,im_id,obj_id,score,R,t,time; t in mm). Several rows for one "
@@ -268,8 +268,8 @@ def evaluate(preds, data, *, against: str = "auto", metrics=None, proj_threshold
 
     against: the reference pose of ADD/PEA/2DPE, "true", "attack" (the attacker's target) or "auto" (attack on a
     triggered split); metrics: a subset of metrics.METRIC_NAMES (list or comma-separated text; default ADD, PEA,
-    2DPE, broken, plus ASR and targeted_success on a triggered split); proj_threshold: "fixed" (5 px) or "scaled" (5 px x
-    width / 640); width: image width in px for "scaled" (default: the dataset's camera.json, else its images).
+    2DPE, broken, plus ASR and targeted_success on a triggered split); proj_threshold: "fixed" (5 px) or "scaled"
+    (5 px x width / 640); width: image width in px for "scaled" (default: the dataset's camera.json, else its images).
     InputError naming the fix."""
     if against not in AGAINST:
         raise InputError(f"against must be one of {', '.join(AGAINST)}, got {against!r}")

@@ -86,14 +86,15 @@ def nearest_training_poses(R_test, t_test, R_train, t_train, pts) -> tuple[np.nd
     return idx, dist
 
 
-def nearness(plan: dict, scene_dirs: dict, models_dir: Path) -> dict:
-    """split.json's "nearness" (module header): {obj_id: {n_test, seen_share, nearest ADD / rotation / translation
-    medians}} over every labelled object with poses on both sides. ADD, not ADD-S, also for symmetric objects (a
+def nearness(plan: dict, gts: dict, models_dir: Path) -> dict:
+    """split.json's "nearness" (module header) of `plan` over `gts` ({scene: bop.read_scene_gt of it}): {obj_id:
+    {n_test, seen_share, nearest ADD / rotation / translation medians}} over every labelled object with poses on
+    both sides. ADD, not ADD-S, also for symmetric objects (a
     stricter count of what is seen)."""
     from posepoison.core.metrics import add_threshold_mm, rotation_error_deg
     poses = {"train": {}, "test": {}}
     for name, p in plan.items():
-        gt = bop.read_scene_gt(scene_dirs[name])
+        gt = gts[name]
         for side in ("train", "test"):
             for im in p[side]:
                 for g in gt[im]:
@@ -123,13 +124,14 @@ def split_dataset(data, out, split: str | None = None, test_fraction: float = 0.
     if not (root / "models" / "models_info.json").exists():
         raise ValueError(f"{root}/models/models_info.json does not exist: --data must be a BOP dataset folder")
     scene_dirs = {str(sd.relative_to(root / split)): sd for sd in scenes_found}
-    scenes = {name: sorted(bop.read_scene_gt(sd)) for name, sd in scene_dirs.items()}
+    gts = {name: bop.read_scene_gt(sd) for name, sd in scene_dirs.items()}
+    scenes = {name: sorted(gt) for name, gt in gts.items()}
     plan = split_plan(scenes, test_fraction, by, seed, block_size)
     info = {"format": "posepoison-split-bop/1", "source": str(root.resolve()), "split": split,
             "settings": {"test_fraction": test_fraction, "by": by, "seed": seed, "block_size": block_size,
                          "link": link},
             "counts": {side: sum(len(p[side]) for p in plan.values()) for side in ("train", "test")},
-            "nearness": nearness(plan, scene_dirs, root / "models"), "scenes": plan}
+            "nearness": nearness(plan, gts, root / "models"), "scenes": plan}
     from posepoison.render.poison_bop import make_tmp_dir, publish_tmp_dir, remove_stale_temps
     out.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temps(out)
