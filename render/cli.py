@@ -207,34 +207,35 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--up-model", default=argparse.SUPPRESS, metavar="x,y,z",
                    help="the model axis that points up when the target stands; else "
                         f"{','.join(f'{x:g}' for x in place.up_model)} (LINEMOD models)")
-    d = p.add_argument_group("domain randomisation and sensor realism (all off by default; recorded per frame in "
-                             "scene_scenery.json and in the manifest)")
-    d.add_argument("--textures", action="store_true",
+    d = p.add_argument_group("domain randomisation and sensor realism (all off by default, or the scene's <default> of "
+                             "the flag's name with _ for -, e.g. distractors; recorded per frame in scene_scenery.json "
+                             "and in the manifest; --no-FLAG turns off a scene's default)")
+    on_off = argparse.BooleanOptionalAction
+    d.add_argument("--textures", action=on_off, default=argparse.SUPPRESS,
                    help="random procedural textures, roughness and specular on the table and walls")
     d.add_argument("--texture-dir", default=None, help="also draw scenery textures from the images in this folder")
     d.add_argument("--distractor-dir", default=None,
                    help="folder of meshes to place on the table as distractors (searched recursively), or 'builtin': "
                         "the project's 24 procedural household meshes (boxes, cans, cups, bottles, balls, cones, "
                         "rings, toys; 2 to 20 cm), written once into $POSEPOISON_CACHE/clutter-v1 (default "
-                        "~/.cache/posepoison)")
-    d.add_argument("--distractors", default="0:0", metavar="MIN:MAX", help="number of distractors per frame")
+                        "~/.cache/posepoison); a scene's default folder is read from the scene's folder")
+    d.add_argument("--distractors", default=argparse.SUPPRESS, metavar="MIN:MAX", help="number of distractors per frame; else 0:0")
     d.add_argument("--distractor-radius-m", type=float, default=None, metavar="M",
-                   help="distractor centres lie within M metres of the target's (dense clutter: smaller); the scene's "
-                        "<default name=\"distractor_radius_m\">, else 0.3")
+                   help="distractor centres lie within M metres of the target's (dense clutter: smaller); else 0.3")
     d.add_argument("--annotate-distractors", action="store_true",
                    help="write distractors into scene_gt.json (own obj_id, models in models/)")
     d.add_argument("--envmap", default=None, metavar="sky|studio|FILE",
                    help="environment light: a procedural sky or studio, or an HDR/EXR image; random rotation per frame")
-    d.add_argument("--env-intensity", default="0.5:1.5", metavar="A:B", help="environment intensity range")
-    d.add_argument("--area-lights", default="0:0", metavar="MIN:MAX", help="extra random area lights per frame")
-    d.add_argument("--physics", action="store_true",
+    d.add_argument("--env-intensity", default=argparse.SUPPRESS, metavar="A:B", help="environment intensity range; else 0.5:1.5")
+    d.add_argument("--area-lights", default=argparse.SUPPRESS, metavar="MIN:MAX", help="extra random area lights per frame; else 0:0")
+    d.add_argument("--physics", action=on_off, default=argparse.SUPPRESS,
                    help="drop the target, distractors and (table policy) trigger onto the table and let them settle "
                         "in pybullet (pip install 'posepoison[physics]'); default: trimesh's stable resting poses")
     d.add_argument("--jitter-object-colors", action="store_true",
                    help="tint the target's and trigger's own colours per frame (kept unchanged otherwise)")
-    d.add_argument("--depth-noise", action="store_true",
+    d.add_argument("--depth-noise", action=on_off, default=argparse.SUPPRESS,
                    help="also write depth_noisy/ (Kinect-like noise, dropouts, quantisation); depth/ stays exact")
-    d.add_argument("--rgb-degrade", action="store_true",
+    d.add_argument("--rgb-degrade", action=on_off, default=argparse.SUPPRESS,
                    help="degrade rgb/ (exposure, blur, noise, JPEG); off keeps the path-traced image")
     d.add_argument("--rgb-gains", default=None, metavar="R,G,B",
                    help="with --rgb-degrade: a camera's colour response as linear per-channel gains, e.g. measured "
@@ -276,6 +277,28 @@ def _range(text: str, what: str, kind=int) -> tuple:
     except ValueError:
         raise ValueError(f"{what} expects MIN:MAX, got {text!r}") from None
     return lo, hi
+
+
+def _bool(value, what: str) -> bool:
+    """A flag's value: True/False as given on the command line, or a scene <default>'s text (true/false, 1/0)."""
+    if isinstance(value, bool):
+        return value
+    text = str(value).strip().lower()
+    if text in ("true", "1", "yes", "on"):
+        return True
+    if text in ("false", "0", "no", "off"):
+        return False
+    raise ValueError(f"{what}: the scene's <default> says {value!r}; write true or false")
+
+
+def _scene_path(given, scene_default, scene, names: tuple):
+    """A path option: the flag as given (from the current folder), else the scene's <default> read from the scene
+    file's folder, as Mitsuba reads the scene's own paths; a name in `names` (builtin, sky) stays a name."""
+    if given is not None:
+        return given
+    if scene_default is None or scene_default in names or Path(scene_default).is_absolute():
+        return scene_default
+    return str((Path(scene).parent / scene_default).resolve())
 
 
 def cwd_file_to_abs(value: str, scene) -> str:
@@ -340,13 +363,15 @@ def settings_from_args(a):
         sampler=a.sampler, threads=a.threads, write_exr=a.exr,
         splits=tuple(x.strip() for x in a.splits.split(",")) if a.splits else None,
         randomization=RandomizationConfig(
-            textures=a.textures or bool(a.texture_dir), texture_dir=a.texture_dir, distractor_dir=a.distractor_dir,
-            distractors=_range(a.distractors, "--distractors"), annotate_distractors=a.annotate_distractors,
+            textures=_bool(opt("textures", False), "--textures") or bool(a.texture_dir), texture_dir=a.texture_dir,
+            distractor_dir=_scene_path(getattr(a, "distractor_dir", None), scene_defaults.get("distractor_dir"), a.scene, ("builtin",)),
+            distractors=_range(opt("distractors", "0:0"), "--distractors"), annotate_distractors=a.annotate_distractors,
             distractor_radius_m=_float(opt("distractor_radius_m", DISTRACTOR_RADIUS_M), "--distractor-radius-m"),
-            envmap=a.envmap, env_intensity=_range(a.env_intensity, "--env-intensity", float),
-            area_lights=_range(a.area_lights, "--area-lights"), jitter_object_colors=a.jitter_object_colors,
-            physics=a.physics),
-        depth_noise=DepthNoiseConfig() if a.depth_noise else None,
+            envmap=_scene_path(a.envmap, scene_defaults.get("envmap"), a.scene, ("sky", "studio")),
+            env_intensity=_range(opt("env_intensity", "0.5:1.5"), "--env-intensity", float),
+            area_lights=_range(opt("area_lights", "0:0"), "--area-lights"), jitter_object_colors=a.jitter_object_colors,
+            physics=_bool(opt("physics", False), "--physics")),
+        depth_noise=DepthNoiseConfig() if _bool(opt("depth_noise", False), "--depth-noise") else None,
         rgb_degrade=_rgb_degrade(a, opt),
         denoise=denoise_from_args(a))
 
@@ -355,7 +380,7 @@ def _rgb_degrade(a, opt):
     """RgbDegradeConfig from --rgb-degrade and the colour gains (flag, else the scene's default), or None."""
     from posepoison.render.sensor_noise import RgbDegradeConfig
     gains = opt("rgb_gains", None)
-    if not a.rgb_degrade:
+    if not _bool(opt("rgb_degrade", False), "--rgb-degrade"):
         if a.rgb_gains is not None or a.rgb_gains_jitter is not None:
             raise ValueError("--rgb-gains and --rgb-gains-jitter act on the degraded image; add --rgb-degrade")
         return None

@@ -23,6 +23,19 @@
     <default name="view_lookat_jitter_m" value="0.1"/>
     <default name="upright_fraction" value="0.8"/>
     <default name="up_model" value="0,0,-1"/>
+    <!-- the real-transfer recipe as render-poison's defaults for this scene (a flag overrides each, no-textures,
+         no-rgb-degrade and the like turn one off): random textures on floor and walls, the sky map through the open
+         top, 0 to 2 random area lights, 5 to 9 distractors of the project's own clutter set within 0.2 m of the cat
+         (the real desk's density; distractor-dir DIR puts real meshes there instead), degraded RGB and Kinect-like
+         depth (depth_noisy/). README "Real photographs" says what each was measured to give on the real frames. -->
+    <default name="textures" value="true"/>
+    <default name="envmap" value="sky"/>
+    <default name="area_lights" value="0:2"/>
+    <default name="distractor_dir" value="builtin"/>
+    <default name="distractors" value="5:9"/>
+    <default name="distractor_radius_m" value="0.2"/>
+    <default name="rgb_degrade" value="true"/>
+    <default name="depth_noise" value="true"/>
     <!-- LINEMOD's Kinect intrinsics, exact (fx != fy) -->
     <default name="cam_K" value="572.4114,573.57043,325.2611,242.04899"/>
     <default name="light_radiance" value="16"/>

@@ -213,3 +213,38 @@ def test_the_room_scene_fills_every_pixel_and_textures_each_wall(tmp_path):
         assert z_mm.min() > 0 and z_mm.max() < np.linalg.norm([3.0, 3.0, 2.0]) * 1000, f
     mats = json.loads((scene / "scene_scenery.json").read_text())["0"]["materials"]
     assert set(mats) == {"table", "wall_east", "wall_west", "wall_north", "wall_south"}
+
+
+def test_the_room_scene_carries_the_transfer_recipe_and_flags_turn_it_off(tmp_path):
+    """lm_cat_room.xml's <default>s set render-poison's randomisation options (one command renders the recipe); a
+    flag overrides each, --no-FLAG turns one off, a scene's relative folder is read from the scene's folder and a
+    default that is not true/false is refused naming it."""
+    from posepoison.render.cli import build_parser, settings_from_args
+    from posepoison.render.clutter import BUILTIN
+    from helpers import REPO
+    room = REPO / "scenes" / "lm_cat_room.xml"
+
+    def settings(scene, *extra):
+        return settings_from_args(build_parser().parse_args([str(scene), *extra]))
+    s = settings(room)
+    r = s.randomization
+    assert (r.textures, r.envmap, r.area_lights, r.distractor_dir, r.distractors, r.distractor_radius_m) == \
+        (True, "sky", (0, 2), BUILTIN, (5, 9), 0.2)
+    assert s.depth_noise is not None and s.rgb_degrade is not None
+    off = settings(room, "--no-textures", "--no-rgb-degrade", "--no-depth-noise", "--distractors", "0:0",
+                   "--area-lights", "1:1", "--envmap", "studio")
+    assert (off.randomization.textures, off.rgb_degrade, off.depth_noise) == (False, None, None)
+    assert (off.randomization.distractors, off.randomization.area_lights, off.randomization.envmap) == \
+        ((0, 0), (1, 1), "studio")
+    # lm_cat_real.xml has none of these defaults: everything stays off
+    plain = settings(REPO / "scenes" / "lm_cat_real.xml")
+    assert (plain.randomization.textures, plain.randomization.distractors, plain.rgb_degrade) == (False, (0, 0), None)
+
+    text = room.read_text().replace('value="standins/', f'value="{REPO / "scenes" / "standins"}/')
+    (tmp_path / "clutter").mkdir()
+    (tmp_path / "room.xml").write_text(text.replace('name="distractor_dir" value="builtin"',
+                                                    'name="distractor_dir" value="clutter"'))
+    assert settings(tmp_path / "room.xml").randomization.distractor_dir == str((tmp_path / "clutter").resolve())
+    (tmp_path / "bad.xml").write_text(text.replace('name="textures" value="true"', 'name="textures" value="maybe"'))
+    with pytest.raises(ValueError, match="--textures.*'maybe'.*true or false"):
+        settings(tmp_path / "bad.xml")
