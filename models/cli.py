@@ -21,6 +21,18 @@ def _fail(prog: str, msg: str):
     raise SystemExit(2)
 
 
+def _floats(text: str, what: str) -> tuple:
+    """x,y,z as three floats; PredictError naming the option otherwise."""
+    from .predict import PredictError
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 3:
+        raise PredictError(f"{what} expects x,y,z (three numbers), got {text!r}")
+    return v
+
+
 def build_train_parser() -> argparse.ArgumentParser:
     """train-pose's options."""
     from .train import DEFAULT_LR, KINDS, PRECISIONS, TrainSettings
@@ -97,6 +109,12 @@ def build_predict_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine", choices=("none", "icp"), default="none",
                    help="icp: refine each pose by ICP on the frame's depth inside its mask_visib, or the --segmentation "
                         "mask (needs depth, and masks without --segmentation)")
+    p.add_argument("--icp-turns", type=int, default=1, metavar="N",
+                   help="with --refine icp: also start ICP from the estimate turned by 360/N degrees at a time about "
+                        "the model's --icp-axis and keep the start whose result best explains the depth (points on "
+                        "the model, no model surface in front of the observed depth); 1: the estimate alone")
+    p.add_argument("--icp-axis", default="0,0,1", metavar="x,y,z",
+                   help="model-frame axis of --icp-turns (LINEMOD and BOP models stand on their z axis)")
     p.add_argument("--segmentation", metavar="SEG_RUN",
                    help="run folder (last.pt) or checkpoint of train-pose --model segmentation: its masks (and their "
                         "boxes) replace the frames' oracle mask_visib, for the network and for --refine icp")
@@ -110,8 +128,10 @@ def predict_main(argv=None):
     p = build_predict_parser()
     a = p.parse_args(argv)
     try:
+        axis = _floats(a.icp_axis, "--icp-axis")
         write_predictions(a.ckpt, a.data, a.out, refine=a.refine, segmentation=a.segmentation, best=a.best,
-                          threads=a.threads, **({"say": _silent} if a.quiet else {}))
+                          threads=a.threads, icp_turns=a.icp_turns, icp_axis=axis,
+                          **({"say": _silent} if a.quiet else {}))
     except PredictError as e:
         _fail(p.prog, str(e))
     return 0

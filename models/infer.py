@@ -22,7 +22,7 @@ from . import posediffusion
 from .densefusion import estimate
 from .keypoints import ObjectGeometry
 from .pvnet import largest_component, pose_from_keypoints, vote_keypoints
-from .refine import icp_refine
+from .refine import icp_multistart
 
 N_ICP_POINTS = 2000  # observed depth points used by the ICP refinement
 
@@ -100,13 +100,15 @@ def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: Ob
 
 
 def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
-                  n_points: int, seed: int, refine_points_mm=None, crop_scale: float = data.BOX_SCALE):
+                  n_points: int, seed: int, refine_points_mm=None, crop_scale: float = data.BOX_SCALE,
+                  icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0)):
     """Dispatch on the model kind; randomness (RANSAC, point sampling) is seeded by (seed, scene_id, im_id).
     crop_scale: crop side / the visible mask's bbox side, as the network was trained (TrainSettings.crop_scale).
 
-    refine_points_mm: (M,3) dense model surface samples, or `refine.surface_tree` of them (built once per object);
-    when given, the network's pose is refined by ICP on the
-    frame's depth inside its visible mask (frames without mask or depth keep the network's pose)."""
+    refine_points_mm: `refine.surface_tree` of dense model surface samples (mm, built once per object); when given,
+    the network's pose is refined by ICP on the frame's depth inside its visible mask (frames without mask or depth
+    keep the network's pose), started from icp_turns turns of it about the model's icp_axis
+    (`refine.icp_multistart`; 1: from the network's pose alone)."""
     res = _predict_network(kind, model, ref, frame, geom, size, n_points, seed, crop_scale)
     if res is None or refine_points_mm is None or frame.mask is None:
         return res
@@ -114,7 +116,8 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
     pts, _ = depth_to_points(ref.K, frame.depth_mm, frame.mask)
     if len(pts) > N_ICP_POINTS:
         pts = pts[np.random.default_rng([seed, ref.scene_id, ref.im_id, 1]).choice(len(pts), N_ICP_POINTS, replace=False)]
-    R, t = icp_refine(res[0], res[1], pts, refine_points_mm)
+    R, t = icp_multistart(res[0], res[1], pts, refine_points_mm, np.asarray(ref.K, np.float64),
+                          np.asarray(frame.depth_mm, np.float64), geom.diameter_mm, icp_turns, icp_axis)
     return R, t, res[2]
 
 

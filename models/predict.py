@@ -37,6 +37,8 @@ class Predictor:
     refine: str = "none"
     segmentation: str | None = None
     seg: tuple | None = None
+    icp_turns: int = 1                  # ICP starts: the estimate turned 360/icp_turns degrees at a time about icp_axis
+    icp_axis: tuple = (0.0, 0.0, 1.0)   # model frame
 
     @property
     def mask_source(self) -> str:
@@ -53,11 +55,19 @@ def checkpoint_path(run, best: bool = False) -> Path:
     return p / ("best.pt" if best else "last.pt") if p.is_dir() else p
 
 
-def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool = False) -> Predictor:
+def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool = False, icp_turns: int = 1,
+                   icp_axis=(0.0, 0.0, 1.0)) -> Predictor:
     """The Predictor of a pose run folder (or checkpoint file); ValueError or FileNotFoundError naming the fix."""
     from .train import load_checkpoint, model_from_checkpoint
     if refine not in REFINES:
         raise ValueError(f"refine must be one of {', '.join(REFINES)}, got {refine!r}")
+    if int(icp_turns) != icp_turns or icp_turns < 1:
+        raise ValueError(f"--icp-turns must be a whole number >= 1, got {icp_turns}")
+    if icp_turns > 1 and refine != "icp":
+        raise ValueError(f"--icp-turns {icp_turns} sets where ICP starts; add --refine icp")
+    icp_axis = tuple(float(x) for x in icp_axis)
+    if len(icp_axis) != 3 or not np.isfinite(icp_axis).all() or np.linalg.norm(icp_axis) == 0:
+        raise ValueError(f"--icp-axis must be a non-zero model-frame direction x,y,z, got {icp_axis}")
     ck_path = checkpoint_path(run, best)
     kind, model, s, geom = model_from_checkpoint(load_checkpoint(ck_path), where=ck_path)
     if kind == "segmentation":
@@ -73,7 +83,8 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
             seg = load_segmenter(segmentation, geom.obj_id)
         except (ValueError, FileNotFoundError) as e:
             raise ValueError(f"--segmentation: {e}") from None
-    return Predictor(ck_path, kind, model, s, geom, refine, None if segmentation is None else str(segmentation), seg)
+    return Predictor(ck_path, kind, model, s, geom, refine, None if segmentation is None else str(segmentation), seg,
+                     int(icp_turns), icp_axis)
 
 
 def icp_surface(p: Predictor, refs: list):
@@ -111,7 +122,8 @@ def predict_refs(p: Predictor, refs: list, dense=None) -> tuple:
             n_unseg += int(not pred.any())
             frame = replace(frame, mask=pred)
         res = infer.predict_frame(p.kind, p.model, ref, frame, p.geom, s.crop_size, s.n_points, s.seed,
-                                  refine_points_mm=dense, crop_scale=s.crop_scale)
+                                  refine_points_mm=dense, crop_scale=s.crop_scale, icp_turns=p.icp_turns,
+                                  icp_axis=p.icp_axis)
         dt = time.perf_counter() - t0
         if res is None:
             n_fail += 1
@@ -126,7 +138,7 @@ def predict_refs(p: Predictor, refs: list, dense=None) -> tuple:
 
 
 def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, best: bool = False,
-            threads: int = 0) -> list:
+            threads: int = 0, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0)) -> list:
     """The target's pose in every frame of `data_dirs` (a split or scene folder, or a list of them) by the pose run
     `run` (a run folder: its last.pt, best.pt with best=True; or a checkpoint file), as predict-pose predicts them:
     list[bop.PoseEstimate] (scene_id, im_id, obj_id, score, R (3,3), t_mm (3,) model -> camera in mm, time_s),
@@ -134,10 +146,12 @@ def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, bes
 
     refine: None or "none", or "icp" (refine each pose by ICP on the frame's depth inside its mask); segmentation:
     a segmentation run (folder or checkpoint) whose masks replace the frames' mask_visib; threads: torch CPU threads
-    (0: torch's default). ValueError or FileNotFoundError naming the fix."""
+    (0: torch's default); icp_turns, icp_axis: ICP also started from the estimate turned about that model-frame axis
+    (models/refine.icp_multistart). ValueError or FileNotFoundError naming the fix."""
     if threads > 0:
         torch.set_num_threads(threads)
-    p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best)
+    p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
+                       icp_axis=icp_axis)
     refs = data.index_frames(_dirs(data_dirs), labelled=False)
     return predict_refs(p, refs, icp_surface(p, refs))[0]
 
@@ -147,7 +161,7 @@ def _stderr(msg: str) -> None:
 
 
 def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, segmentation=None, best: bool = False,
-                      threads: int = 0, say=_stderr) -> Path:
+                      threads: int = 0, say=_stderr, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0)) -> Path:
     """predict-pose: `predict`'s poses written as a BOP results CSV at `out` (default: in the run folder, named as
     bop_toolkit parses it, default_results_name) and its .predict.json (prediction_meta_path); returns the CSV's
     path. `say` takes the progress lines (default: stderr). PredictError naming the fix, before predicting where
@@ -156,7 +170,8 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
     if threads > 0:
         torch.set_num_threads(threads)
     try:
-        p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best)
+        p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
+                           icp_axis=icp_axis)
         out = Path(out) if out else p.ck_path.parent / default_results_name(p.kind, data_dirs)
         refs = data.index_frames(data_dirs, labelled=False)
     except (ValueError, FileNotFoundError) as e:
@@ -170,7 +185,7 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
     est, counts, ious = predict_refs(p, refs, dense)
     bop.write_results_csv(out, est)
     meta = {"ckpt": str(p.ck_path), "data": [str(d) for d in data_dirs], "refine": p.refine, "mask": p.mask_source,
-            **counts}
+            **({"icp_turns": p.icp_turns, "icp_axis": list(p.icp_axis)} if p.icp_turns > 1 else {}), **counts}
     say(f"{len(est)} poses written to {out} ({counts['frames_without_pose']} frames without a detection)")
     if p.seg is not None:
         n_unseg, miou = counts["frames_not_segmented"], counts["mean_iou_vs_mask_visib"]

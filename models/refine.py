@@ -51,3 +51,53 @@ def icp_refine(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, model_poi
         if moved < tol_mm:
             break
     return R, t
+
+
+def turns_about_axis(n: int, axis=(0.0, 0.0, 1.0)) -> list[np.ndarray]:
+    """The n rotations (3,3) by 360 k / n degrees (k = 0 .. n-1) about the unit model-frame `axis`; k = 0 is identity."""
+    a = np.asarray(axis, np.float64)
+    a = a / np.linalg.norm(a)
+    A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return [np.eye(3) + np.sin(th) * A + (1 - np.cos(th)) * A @ A for th in 2 * np.pi * np.arange(n) / n]
+
+
+def depth_fit_score(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, tree: cKDTree, K: np.ndarray,
+                    depth_mm: np.ndarray, inlier_mm: float, free_mm: float) -> float:
+    """How well a pose explains the frame's depth, in [-1, 1]: the share of the (N,3) observed points within
+    inlier_mm of the model surface, minus the share of model samples that would stand more than free_mm in front
+    of the observed depth at their pixel (the sensor saw through them, so the pose cannot be right). The second
+    term is what tells a front-for-back turn from the true pose when both fit the visible points."""
+    dist, _ = tree.query((np.asarray(points_mm, np.float64) - t_mm) @ R)
+    inliers = float(np.mean(dist <= inlier_mm)) if len(dist) else 0.0
+    X = tree.data @ R.T + t_mm                                   # model samples in the camera frame (mm)
+    X = X[X[:, 2] > 1.0]
+    u = np.round(K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]).astype(np.int64)
+    v = np.round(K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]).astype(np.int64)
+    h, w = depth_mm.shape
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    z_obs = depth_mm[v[ok], u[ok]]
+    seen = z_obs > 0
+    in_front = float(np.mean(X[ok, 2][seen] < z_obs[seen] - free_mm)) if seen.any() else 0.0
+    return inliers - in_front
+
+
+def icp_multistart(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, tree: cKDTree, K: np.ndarray,
+                   depth_mm: np.ndarray, diameter_mm: float, turns: int = 1, axis=(0.0, 0.0, 1.0)):
+    """`icp_refine` started from the pose and from it turned by 360/turns-degree steps about the model-frame `axis`
+    through the model samples' centroid, keeping the result with the best `depth_fit_score` (inliers within 2 % of
+    the diameter, model samples more than 5 % of it in front of the observed depth). ICP alone cannot leave a wrong
+    basin; a misread yaw (front for back) is the common one for objects standing on a base. turns=1 is plain
+    `icp_refine`. Returns (R, t mm)."""
+    if turns <= 1 or len(points_mm) < 10:
+        return icp_refine(R, t_mm, points_mm, tree)
+    R, t = np.asarray(R, np.float64), np.asarray(t_mm, np.float64)
+    c = tree.data.mean(0)
+    best, best_score = None, -np.inf
+    for H in turns_about_axis(turns, axis):
+        Rh = R @ H
+        th = t + R @ c - Rh @ c                                   # the centroid stays where the estimate put it
+        Ri, ti = icp_refine(Rh, th, points_mm, tree)
+        s = depth_fit_score(Ri, ti, points_mm, tree, K, depth_mm, 0.02 * diameter_mm, 0.05 * diameter_mm)
+        if s > best_score:
+            best, best_score = (Ri, ti), s
+    return best

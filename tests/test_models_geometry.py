@@ -198,3 +198,50 @@ def test_vote_agreement_matches_the_cosine_definition():
         clear = (cos - c).abs() > 1e-5
         got = ransac.agreeing(hyp, coords, dirs, c)
         assert torch.equal(got[clear], (cos > c)[clear]) and got.any() and (~got).any()
+
+
+def _zbuffer_depth(points_cam_mm, K, h=480, w=640):
+    """(h,w) depth in mm of camera-frame points splatted to their pixel, nearest point wins (0: no reading)."""
+    u = np.round(K[0, 0] * points_cam_mm[:, 0] / points_cam_mm[:, 2] + K[0, 2]).astype(int)
+    v = np.round(K[1, 1] * points_cam_mm[:, 1] / points_cam_mm[:, 2] + K[1, 2]).astype(int)
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    depth = np.full((h, w), np.inf)
+    np.minimum.at(depth, (v[ok], u[ok]), points_cam_mm[ok, 2])
+    depth[np.isinf(depth)] = 0.0
+    return depth
+
+
+def test_icp_multistart_undoes_a_front_for_back_yaw_that_icp_alone_keeps():
+    """An object standing on its base (model z up), seen from the side, its estimate turned 180 degrees about z:
+    ICP from the estimate stays turned; started also from the estimate's turns it finds the true pose, because the
+    turned pose would put model surface in front of what the depth camera saw. turns=1 is plain ICP exactly."""
+    import trimesh
+    from posepoison.core.camera import depth_to_points
+    rng = np.random.default_rng(3)
+    # a 160 x 60 x 100 mm block with a 60 mm nose on its +x face, z up from the base
+    mesh = trimesh.util.concatenate([trimesh.creation.box((160, 60, 100), trimesh.transformations.translation_matrix((0, 0, 50))),
+                                     trimesh.creation.box((60, 40, 40), trimesh.transformations.translation_matrix((110, 0, 70)))])
+    model = keypoints.sample_surface_points(mesh.vertices, mesh.faces, 20000, rng)
+    # camera 700 mm away looking along the model's -y side at 20 degrees elevation, the nose to the camera's right
+    R = Rotation.from_euler("xyz", [-110, 0, 10], degrees=True).as_matrix()
+    t = np.array([0.0, 20.0, 700.0])
+    depth = _zbuffer_depth(model @ R.T + t, K_LM)
+    pts, _ = depth_to_points(K_LM, depth, depth > 0)
+    tree = refine.surface_tree(model[::4])
+    c = tree.data.mean(0)
+    H = refine.turns_about_axis(2)[1]                               # 180 degrees about model z
+    R0 = R @ H
+    t0 = t + R @ c - R0 @ c + np.array([4.0, -3.0, 6.0])
+    R1, t1 = refine.icp_refine(R0, t0, pts, tree)
+    assert rotation_angle_deg(R1, R) > 150                         # ICP alone keeps the wrong basin
+    R4, t4 = refine.icp_multistart(R0, t0, pts, tree, K_LM, depth, 186.0, turns=4)
+    assert rotation_angle_deg(R4, R) < 2.0 and np.linalg.norm(t4 - t) < 3.0, (rotation_angle_deg(R4, R), t4 - t)
+    Rs, ts = refine.icp_multistart(R0, t0, pts, tree, K_LM, depth, 186.0, turns=1)
+    assert np.array_equal(Rs, R1) and np.array_equal(ts, t1)
+    # the score prefers the truth to the turned pose; the turns are rotations about the axis
+    s_true = refine.depth_fit_score(R, t, pts, tree, K_LM, depth, 4.0, 9.0)
+    s_turned = refine.depth_fit_score(R1, t1, pts, tree, K_LM, depth, 4.0, 9.0)
+    assert s_true > 0.9 and s_turned < s_true - 0.2, (s_true, s_turned)
+    for k, T in enumerate(refine.turns_about_axis(8, (0, 0, 2))):
+        assert np.allclose(T @ T.T, np.eye(3), atol=1e-12) and np.allclose(T @ [0, 0, 1], [0, 0, 1], atol=1e-12)
+        assert abs(rotation_angle_deg(T, np.eye(3)) - min(45 * k, 360 - 45 * k)) < 1e-9

@@ -329,6 +329,17 @@ def test_predict_refuses_weights_of_another_kind_and_unknown_kinds(dataset, tiny
     assert not (tmp_path / "p.csv").exists()
 
 
+def test_predict_cli_refuses_bad_icp_turns_before_predicting(dataset, tiny_run, tmp_path, capsys):
+    base = ["--ckpt", tiny_run[0], "--data", dataset / "train", "--out", tmp_path / "p.csv"]
+    _exit_2(cli.predict_main, base + ["--icp-turns", "4"], capsys, "--icp-turns 4", "add --refine icp")
+    _exit_2(cli.predict_main, base + ["--refine", "icp", "--icp-turns", "0"], capsys, "whole number >= 1")
+    _exit_2(cli.predict_main, base + ["--refine", "icp", "--icp-turns", "4", "--icp-axis", "0,0"], capsys,
+            "--icp-axis expects x,y,z")
+    _exit_2(cli.predict_main, base + ["--refine", "icp", "--icp-turns", "4", "--icp-axis", "0,0,0"], capsys,
+            "non-zero model-frame direction")
+    assert not (tmp_path / "p.csv").exists()
+
+
 def _fixed_pose(*_, **__):
     return np.eye(3), np.array([0.0, 0.0, 500.0]), 1.0
 
