@@ -219,15 +219,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "the project's 24 procedural household meshes (boxes, cans, cups, bottles, balls, cones, "
                         "rings, toys; 2 to 20 cm), written once into $POSEPOISON_CACHE/clutter-v1 (default "
                         "~/.cache/posepoison); a scene's default folder is read from the scene's folder")
-    d.add_argument("--distractors", default=argparse.SUPPRESS, metavar="MIN:MAX", help="number of distractors per frame; else 0:0")
+    d.add_argument("--distractors", default=argparse.SUPPRESS, metavar="MIN:MAX",
+                   help="number of distractors per frame; else 0:0")
     d.add_argument("--distractor-radius-m", type=float, default=None, metavar="M",
                    help="distractor centres lie within M metres of the target's (dense clutter: smaller); else 0.3")
     d.add_argument("--annotate-distractors", action="store_true",
                    help="write distractors into scene_gt.json (own obj_id, models in models/)")
     d.add_argument("--envmap", default=None, metavar="sky|studio|FILE",
                    help="environment light: a procedural sky or studio, or an HDR/EXR image; random rotation per frame")
-    d.add_argument("--env-intensity", default=argparse.SUPPRESS, metavar="A:B", help="environment intensity range; else 0.5:1.5")
-    d.add_argument("--area-lights", default=argparse.SUPPRESS, metavar="MIN:MAX", help="extra random area lights per frame; else 0:0")
+    d.add_argument("--env-intensity", default=argparse.SUPPRESS, metavar="A:B",
+                   help="environment intensity range; else 0.5:1.5")
+    d.add_argument("--area-lights", default=argparse.SUPPRESS, metavar="MIN:MAX",
+                   help="extra random area lights per frame; else 0:0")
     d.add_argument("--physics", action=on_off, default=argparse.SUPPRESS,
                    help="drop the target, distractors and (table policy) trigger onto the table and let them settle "
                         "in pybullet (pip install 'posepoison[physics]'); default: trimesh's stable resting poses")
@@ -364,7 +367,7 @@ def settings_from_args(a):
         splits=tuple(x.strip() for x in a.splits.split(",")) if a.splits else None,
         randomization=RandomizationConfig(
             textures=_bool(opt("textures", False), "--textures") or bool(a.texture_dir), texture_dir=a.texture_dir,
-            distractor_dir=_scene_path(getattr(a, "distractor_dir", None), scene_defaults.get("distractor_dir"), a.scene, ("builtin",)),
+            distractor_dir=_scene_path(a.distractor_dir, scene_defaults.get("distractor_dir"), a.scene, ("builtin",)),
             distractors=_range(opt("distractors", "0:0"), "--distractors"), annotate_distractors=a.annotate_distractors,
             distractor_radius_m=_float(opt("distractor_radius_m", DISTRACTOR_RADIUS_M), "--distractor-radius-m"),
             envmap=_scene_path(a.envmap, scene_defaults.get("envmap"), a.scene, ("sky", "studio")),
