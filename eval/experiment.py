@@ -286,7 +286,8 @@ def check_finetune_source(run: Path, source_run: Path) -> None:
 
 
 # ----------------------------------------------------------------------------------------- prediction and evaluation
-def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str, refine: str = "none") -> None:
+def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str, refine: str = "none",
+            icp_turns: int = 1) -> None:
     """predict-pose of the run on the split into csv; skipped when csv exists. RuntimeError on unusable input."""
     from posepoison.models.predict import PredictError, write_predictions
     if csv.exists():
@@ -294,7 +295,7 @@ def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: 
         return
     t0 = time.perf_counter()
     try:
-        write_predictions(run, split_dir, csv, refine=refine, threads=threads)
+        write_predictions(run, split_dir, csv, refine=refine, threads=threads, icp_turns=icp_turns)
     except PredictError as e:
         raise RuntimeError(f"predict {key}: {e}") from None
     log.step("predict", key, False, time.perf_counter() - t0)
@@ -448,9 +449,11 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str) -> None:
             out_json.unlink()
         if not out_json.exists():
             csv.unlink(missing_ok=True)  # a prediction is trusted only with its evaluation's record of the frames
-        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine)
+        turns = rs.cfg.icp_turns if refine == "icp" else 1
+        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns)
         evaluate(csv, rs.data, out_json, obj_id, log, f"{key} {tag}",
-                 {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": refine})
+                 {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": refine,
+                  **({"icp_turns": turns} if turns > 1 else {})})
 
 
 def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str, real: tuple = ()) -> None:
@@ -626,7 +629,8 @@ def plan_text(cfg: Config) -> str:
             f"{list(cfg.rates)}, {cfg.render.train_frames}+{cfg.render.test_frames}+{cfg.render.test_frames} frames "
             f"at {cfg.render.spp} spp, {n_runs} training runs (defence included)"
             + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"
-                      f"{', with and without ICP' if r.icp else ''})" for r in cfg.real)
+                      f"{', with and without ICP' if r.icp else ''}"
+                      f"{f' (ICP from {r.icp_turns} turns)' if r.icp and r.icp_turns > 1 else ''})" for r in cfg.real)
             + f" into {cfg.output}")
 
 

@@ -99,6 +99,7 @@ class RealCfg:
     max_frames: int | None = None      # after stride: the first max_frames frames
     stride: int = 1                    # every stride-th labelled frame, in (scene, image) order
     icp: bool = True                   # also score predict-pose --refine icp
+    icp_turns: int = 1                 # its --icp-turns (ICP also started from the estimate turned about model z)
 
     @property
     def split_dir(self) -> Path:
@@ -342,7 +343,7 @@ def real_frames(r: RealCfg, where: str) -> list:
     return frames[:r.max_frames] if r.max_frames is not None else frames
 
 
-REAL_KEYS = ("name", "path", "split", "obj_id", "max_frames", "stride", "icp")
+REAL_KEYS = ("name", "path", "split", "obj_id", "max_frames", "stride", "icp", "icp_turns")
 
 
 def _parse_real(v, scenes: list) -> tuple:
@@ -361,7 +362,7 @@ def _parse_real(v, scenes: list) -> tuple:
         for key in ("name", "path", "split", "obj_id"):
             if key not in d:
                 raise ConfigError(f"{where}.{key} is required (name, path, split, obj_id; optional max_frames, "
-                                  "stride, icp)")
+                                  "stride, icp, icp_turns)")
         name = d["name"]
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) \
                 or name in [r.name for r in out]:
@@ -373,7 +374,10 @@ def _parse_real(v, scenes: list) -> tuple:
             raise ConfigError(f"{where}.icp must be true or false, got {d['icp']!r}")
         r = RealCfg(name, Path(d["path"]), d["split"], _num(d["obj_id"], f"{where}.obj_id", int, 1),
                     None if d.get("max_frames") is None else _num(d["max_frames"], f"{where}.max_frames", int, 1),
-                    _num(d.get("stride", 1), f"{where}.stride", int, 1), d.get("icp", True))
+                    _num(d.get("stride", 1), f"{where}.stride", int, 1), d.get("icp", True),
+                    _num(d.get("icp_turns", 1), f"{where}.icp_turns", int, 1))
+        if r.icp_turns > 1 and not r.icp:
+            raise ConfigError(f"{where}.icp_turns {r.icp_turns} sets where ICP starts; set icp = true or drop it")
         other = {n: o for n, o in targets.items() if o != r.obj_id}
         if other:
             raise ConfigError(f"{where}.obj_id {r.obj_id} is not the target the models learn (scene(s) "

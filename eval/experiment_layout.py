@@ -49,5 +49,14 @@ def prediction_csv(run: Path, split: str) -> Path:
 
 
 def real_tags(r: RealCfg) -> list:
-    """[(file tag, predict-pose --refine)] of a real set: real_NAME, and real_NAME_icp with r.icp."""
-    return [(f"real_{r.name}", "none")] + ([(f"real_{r.name}_icp", "icp")] if r.icp else [])
+    """[(file tag, predict-pose --refine)] of a real set: real_NAME, and with r.icp real_NAME_icp (real_NAME_icpN
+    with r.icp_turns N > 1, so that a changed setting predicts anew)."""
+    icp = f"real_{r.name}_icp" + (str(r.icp_turns) if r.icp_turns > 1 else "")
+    return [(f"real_{r.name}", "none")] + ([(icp, "icp")] if r.icp else [])
+
+
+def refine_label(r: RealCfg, refine: str) -> str:
+    """The report's name of a real set's row: NAME, NAME + ICP, NAME + ICP (N turns)."""
+    if refine != "icp":
+        return r.name
+    return r.name + " + ICP" + (f" ({r.icp_turns} turns)" if r.icp_turns > 1 else "")

@@ -94,10 +94,10 @@ def _load_real(p: Path) -> dict | None:
 def real_sets(cfg) -> list:
     """[(set label, eval JSON name)] of the real-set table: the synthetic test_clean, then each [real] set without and
     with ICP."""
-    from .experiment_layout import real_tags
+    from .experiment_layout import real_tags, refine_label
     out = [(SYNTHETIC_SET, "eval_test_clean.json")]
     for r in cfg.real:
-        out += [(r.name + (" + ICP" if refine == "icp" else ""), f"eval_{tag}.json") for tag, refine in real_tags(r)]
+        out += [(refine_label(r, refine), f"eval_{tag}.json") for tag, refine in real_tags(r)]
     return out
 
 

@@ -374,15 +374,17 @@ def _subset_by_hand(src, split, scene, keep, dst):
     return dst / split
 
 
-def _by_hand(run, data, tmp, refine="none") -> dict:
-    """predict-pose and eval-pose run by hand on `data` with the run's checkpoint; ADD-S counted here from the CSV."""
+def _by_hand(run, data, tmp, refine="none", *extra) -> dict:
+    """predict-pose (with `extra` options) and eval-pose run by hand on `data` with the run's checkpoint; ADD-S
+    counted here from the CSV."""
     import numpy as np
     from posepoison.eval.cli import main as eval_main
     from posepoison.eval.metrics import adds
     from posepoison.models.cli import predict_main
     from posepoison.core import bop
     csv_p, js = tmp / f"hand_{refine}.csv", tmp / f"hand_{refine}.json"
-    assert predict_main(["--ckpt", str(run), "--data", str(data), "--out", str(csv_p), "--refine", refine]) == 0
+    assert predict_main(["--ckpt", str(run), "--data", str(data), "--out", str(csv_p), "--refine", refine,
+                         *extra]) == 0
     assert eval_main(["--pred", str(csv_p), "--data", str(data), "--json", str(js)]) == 0
     res = json.loads(js.read_text())
     models = bop.find_models_dir(bop.find_scene_dirs(data)[0])
@@ -425,7 +427,7 @@ def real_exp(tmp_path_factory):
         assert text.count(old) == 1
         text = text.replace(old, new)
     real = _real_entry("fake", fake, "test_clean", 6) + _real_entry("fake_sub", fake, "test_clean", 6, stride=2,
-                                                                    icp=False)
+                                                                    icp=True, icp_turns=2)
     if LINEMOD_CAT.is_dir():
         real += _real_entry("linemod_cat", "../shared/datasets/linemod_cat", "test", 6, max_frames=3)
     cfg = tmp / "real.toml"
@@ -438,13 +440,16 @@ def real_exp(tmp_path_factory):
 def test_real_rows_equal_predict_and_eval_by_hand(real_exp, tmp_path):
     out, fake, _ = real_exp
     rows = [r for r in _csv(out / "report/real.csv") if r["model"] == "densefusion" and float(r["rate"]) == 0]
-    assert [r["set"] for r in rows][:4] == ["test_clean (synthetic)", "fake", "fake + ICP", "fake_sub"]
+    assert [r["set"] for r in rows][:5] == ["test_clean (synthetic)", "fake", "fake + ICP", "fake_sub",
+                                            "fake_sub + ICP (2 turns)"]
     run = out / "runs/ycb_banana/seed0/densefusion/rate0"
     _check_rows(rows, "fake", _by_hand(run, fake / "test_clean", tmp_path))
     _check_rows(rows, "fake + ICP", _by_hand(run, fake / "test_clean", tmp_path, "icp"))
     sub = _subset_by_hand(fake, "test_clean", "000000", {0, 2}, tmp_path / "sub")
     (tmp_path / "s").mkdir()
     _check_rows(rows, "fake_sub", _by_hand(run, sub, tmp_path / "s"))
+    _check_rows(rows, "fake_sub + ICP (2 turns)", _by_hand(run, sub, tmp_path / "s", "icp", "--icp-turns", "2"))
+    assert json.loads((run / "eval_real_fake_sub_icp2.json").read_text())["icp_turns"] == 2
     ev = json.loads((run / "eval_test_clean.json").read_text())
     _check_rows(rows, "test_clean (synthetic)", ev)
     # the Markdown report holds the same table, one per model and rate
@@ -486,7 +491,9 @@ def test_real_rerun_skips_and_a_changed_selection_is_scored_again(real_exp):
                 for line in (out / "log.txt").read_text().splitlines()[n_log:] if " done " in line]
         assert [d for d in done if not d.startswith("report")] == [
             "real subset fake_sub", "predict ycb_banana seed0 densefusion rate0 real_fake_sub",
-            "eval ycb_banana seed0 densefusion rate0 real_fake_sub"]
+            "eval ycb_banana seed0 densefusion rate0 real_fake_sub",
+            "predict ycb_banana seed0 densefusion rate0 real_fake_sub_icp2",
+            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2"]
         ev = json.loads((out / "runs/ycb_banana/seed0/densefusion/rate0/eval_real_fake_sub.json").read_text())
         assert ev["n_frames"] == 1 and ev["real_set"]["max_frames"] == 1
     finally:
@@ -521,6 +528,8 @@ BAD_REAL = {  # case: ([[real]] keys, words the message must hold); BOP stands f
     "max_frames 0": (dict(max_frames=0), "real[0].max_frames must be >= 1"),
     "stride not an integer": (dict(stride=1.5), "real[0].stride must be an integer"),
     "icp not a boolean": (dict(icp='"yes"'), "real[0].icp must be true or false"),
+    "icp_turns 0": (dict(icp_turns=0), "real[0].icp_turns must be >= 1"),
+    "icp_turns without icp": (dict(icp="false", icp_turns=4), "real[0].icp_turns 4 sets where ICP starts; set icp = true"),
     "name with a slash": (dict(name='"a/b"'), "real[0].name 'a/b' must be unique"),
 }
 
@@ -641,7 +650,7 @@ def test_real_cat_config_reads_and_plans(capsys, monkeypatch):
     out = capsys.readouterr().out
     assert ("models pvnet, densefusion, posediffusion, rates [0.0], 500+40+40 frames at 8 spp, 3 training runs "
             "(defence included), scored on real set linemod_cat (../shared/datasets/linemod_cat/test, obj_id 6, "
-            "with and without ICP)") in out, out
+            "with and without ICP (ICP from 4 turns))") in out, out
 
 
 @pytest.mark.skipif(not LINEMOD_CAT.is_dir(), reason=f"{LINEMOD_CAT} absent")
