@@ -12,6 +12,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from posepoison.core.camera import project
+from posepoison.core.pose import axis_angle_to_R
+
 
 def kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R (3,3), t (3,)) minimising sum |R a_i + t - b_i|^2 over (N,3) pairs A, B (proper rotation, det +1)."""
@@ -55,10 +58,8 @@ def icp_refine(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, model_poi
 
 def turns_about_axis(n: int, axis=(0.0, 0.0, 1.0)) -> list[np.ndarray]:
     """The n rotations (3,3) by 360 k / n degrees (k = 0 .. n-1) about the unit model-frame `axis`; k = 0 is identity."""
-    a = np.asarray(axis, np.float64)
-    a = a / np.linalg.norm(a)
-    A = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return [np.eye(3) + np.sin(th) * A + (1 - np.cos(th)) * A @ A for th in 2 * np.pi * np.arange(n) / n]
+    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    return [np.eye(3)] + [axis_angle_to_R(a * th) for th in 2 * np.pi * np.arange(1, n) / n]
 
 
 def depth_fit_score(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, tree: cKDTree, K: np.ndarray,
@@ -71,8 +72,7 @@ def depth_fit_score(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, tree
     inliers = float(np.mean(dist <= inlier_mm)) if len(dist) else 0.0
     X = tree.data @ R.T + t_mm                                   # model samples in the camera frame (mm)
     X = X[X[:, 2] > 1.0]
-    u = np.round(K[0, 0] * X[:, 0] / X[:, 2] + K[0, 2]).astype(np.int64)
-    v = np.round(K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]).astype(np.int64)
+    u, v = np.round(project(K, X)).astype(np.int64).T
     h, w = depth_mm.shape
     ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     z_obs = depth_mm[v[ok], u[ok]]

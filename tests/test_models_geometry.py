@@ -202,8 +202,7 @@ def test_vote_agreement_matches_the_cosine_definition():
 
 def _zbuffer_depth(points_cam_mm, K, h=480, w=640):
     """(h,w) depth in mm of camera-frame points splatted to their pixel, nearest point wins (0: no reading)."""
-    u = np.round(K[0, 0] * points_cam_mm[:, 0] / points_cam_mm[:, 2] + K[0, 2]).astype(int)
-    v = np.round(K[1, 1] * points_cam_mm[:, 1] / points_cam_mm[:, 2] + K[1, 2]).astype(int)
+    u, v = np.round(project(K, points_cam_mm)).astype(int).T
     ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
     depth = np.full((h, w), np.inf)
     np.minimum.at(depth, (v[ok], u[ok]), points_cam_mm[ok, 2])
