@@ -3,11 +3,15 @@ prediction uses instead of the frames' oracle mask_visib (predict-pose --segment
 
 The network is PVNet's encoder-decoder with only its 2-class segmentation head (`build_segmenter`), trained with
 PVNet's loader: crops around the visible mask (jittered, colour-augmented) and, with probability
-TrainSettings.full_frame_prob, the whole letterboxed image. Prediction takes PVNet's two stages (`predict_mask`):
-the whole image downscaled to the crop size gives a coarse mask, whose largest component gives a square box
-(`infer.detect_box`); the crop of that box is segmented again at crop resolution and the foreground probability is
-pasted back to full resolution (`data.paste_crop`), thresholded at 0.5; the largest component is the mask. An empty
-mask means "not found".
+TrainSettings.full_frame_prob, the whole letterboxed image. Prediction (`predict_mask`) starts as PVNet's two
+stages: the whole image downscaled to the crop size gives a coarse mask, whose largest component gives a square box
+(`infer.detect_box`), COARSE_BOX_SCALE times its extent; the crop of that box is segmented again at crop resolution
+and the foreground probability is pasted back to full resolution (`data.paste_crop`), thresholded at 0.5, its largest
+component the mask. The fine pass is repeated FINE_PASSES times in all, each on the box of the previous mask at the
+training crop scale. Why: on real photographs the coarse pass often finds only part of the object (a small object in
+a 640 x 480 image downscaled to 160 px), and a box 1.3 x that part hides the rest from the fine pass; a wider first box
+and re-boxing on the fine mask recover it (measured in the README's "Real photographs"). An empty mask means "not
+found".
 
 Measuring it: `mean_iou` against mask_visib over a split, printed by
 `python -m posepoison.models.segmentation --ckpt RUN --data SPLIT` (and by predict-pose --segmentation where the
@@ -27,6 +31,8 @@ from .infer import crop_tensor, detect_box
 from .pvnet import PVNet, largest_component
 
 KIND = "segmentation"
+COARSE_BOX_SCALE = 2.0   # first crop / coarse component's extent (1.3 before: real IoU 0.454 -> 0.534 alone)
+FINE_PASSES = 3          # fine passes, each re-boxed on the last mask (with the 2.0 box: real IoU 0.534 -> 0.551)
 
 
 def build_segmenter(width: int = 32) -> PVNet:
@@ -41,16 +47,24 @@ def segmentation_loss(seg: torch.Tensor, batch: dict):
 
 
 @torch.no_grad()
-def predict_mask(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE) -> np.ndarray:
-    """(H,W) bool mask of the target in an (H,W,3) uint8 image (two stages, see module docstring); all False when the
-    coarse pass finds nothing."""
+def predict_mask(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE,
+                 coarse_scale: float = COARSE_BOX_SCALE, passes: int = FINE_PASSES) -> np.ndarray:
+    """(H,W) bool mask of the target in an (H,W,3) uint8 image: the coarse pass, then `passes` fine passes, the first
+    on a box `coarse_scale` x the coarse component, each next one on a box `crop_scale` x the last mask (module
+    docstring); all False when the coarse pass finds nothing, the last non-empty mask when a later pass loses it."""
     h, w = rgb.shape[:2]
-    box = detect_box(model, rgb, size, crop_scale)
-    if box is None:
-        return np.zeros((h, w), bool)
-    prob_c = torch.softmax(model(crop_tensor(rgb, box, size))[0][0].float(), 0)[1].numpy()
-    full = data.paste_crop(np.ascontiguousarray(prob_c, np.float32), box, (h, w)) > 0.5
-    return largest_component(full) if full.any() else full
+    mask = np.zeros((h, w), bool)
+    box = detect_box(model, rgb, size, coarse_scale)
+    for _ in range(passes):
+        if box is None:
+            break
+        prob_c = torch.softmax(model(crop_tensor(rgb, box, size))[0][0].float(), 0)[1].numpy()
+        full = data.paste_crop(np.ascontiguousarray(prob_c, np.float32), box, (h, w)) > 0.5
+        if not full.any():
+            break
+        mask = largest_component(full)
+        box = data.box_from_mask(mask, crop_scale)
+    return mask
 
 
 def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:

@@ -127,3 +127,38 @@ def test_train_cli_trains_a_segmentation_run(dataset, tmp_path):
     hist = [json.loads(l) for l in (out / "log.jsonl").read_text().splitlines()]
     assert len(hist) == 1 and "miou" in hist[0]["val"] and (out / "best.pt").exists()
     assert T.load_checkpoint(out)["settings"]["model"] == "segmentation"
+
+
+class _PartFirstSegmenter:
+    """Stand-in network: foreground = the red pixels of its crop, except on its first call (the coarse pass), where it
+    sees only the top-left 60 % of the red square's side, as the learnt network under-segments small objects there."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def __call__(self, x):
+        img = x[0].numpy().astype(np.int16)  # (3,S,S)
+        fg = (img[0] > 150) & (img[1] < 80)
+        if self.calls == 0 and fg.any():
+            ys, xs = np.nonzero(fg)
+            keep_y = np.arange(fg.shape[0])[:, None] <= ys.min() + 0.6 * (ys.max() - ys.min())
+            keep_x = np.arange(fg.shape[1])[None, :] <= xs.min() + 0.6 * (xs.max() - xs.min())
+            fg = fg & keep_y & keep_x
+        self.calls += 1
+        logits = torch.from_numpy(np.stack([np.zeros(fg.shape), np.where(fg, 10.0, -10.0)]).astype(np.float32))
+        return logits[None], torch.zeros(1, 0, *fg.shape)
+
+
+def test_a_wider_first_box_and_re_boxing_recover_an_object_the_coarse_pass_sees_in_part():
+    rgb = np.full((480, 640, 3), 90, np.uint8)
+    rgb[200:280, 300:380] = (220, 30, 30)  # an 80 x 80 px red square
+    true = np.zeros((480, 640), bool)
+    true[200:280, 300:380] = True
+    # PVNet's two stages (a 1.3 box on the coarse part, one fine pass): the fine crop holds only part of the square
+    two_stage = S.mask_iou(S.predict_mask(_PartFirstSegmenter(), rgb, 128, 1.3, coarse_scale=1.3, passes=1), true)
+    m = _PartFirstSegmenter()
+    full = S.predict_mask(m, rgb, 128, 1.3)  # the defaults: a 2.0 box, then re-boxed on the fine mask
+    assert two_stage < 0.6, two_stage
+    assert S.mask_iou(full, true) > 0.99 and m.calls == 1 + S.FINE_PASSES  # 1.0; one pass of 1.3: 0.54
+    # nothing found by the coarse pass: an empty mask, no fine pass
+    assert not S.predict_mask(_PartFirstSegmenter(), np.full_like(rgb, 90), 128).any()
