@@ -26,9 +26,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from posepoison.attack.offset import AttackOffset
-from posepoison.eval.experiment_config import (Config, ConfigError, RealCfg, SceneCfg, TrainCfg, load_config,
-                                               real_frames, scene_render_settings)
-from posepoison.eval.experiment_layout import SPLITS_TEST, paths, prediction_csv, rate_name, ratio_frames, real_tags
+from posepoison.eval.experiment_config import (SEGMENTATION, Config, ConfigError, RealCfg, SceneCfg, TrainCfg,
+                                               load_config, real_frames, scene_render_settings)
+from posepoison.eval.experiment_layout import (SEG_SUFFIX, SPLITS_TEST, paths, prediction_csv, rate_name,
+                                               ratio_frames, real_tags)
+from posepoison.models import MASK_MODELS
 from posepoison.core.units import mm_to_m
 
 PROG = "run-experiment"
@@ -287,15 +289,17 @@ def check_finetune_source(run: Path, source_run: Path) -> None:
 
 # ----------------------------------------------------------------------------------------- prediction and evaluation
 def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str, refine: str = "none",
-            icp_turns: int = 1) -> None:
-    """predict-pose of the run on the split into csv; skipped when csv exists. RuntimeError on unusable input."""
+            icp_turns: int = 1, segmentation: Path | None = None) -> None:
+    """predict-pose of the run on the split into csv (with `segmentation`: that run's masks instead of the oracle's);
+    skipped when csv exists. RuntimeError on unusable input."""
     from posepoison.models.predict import PredictError, write_predictions
     if csv.exists():
         log.step("predict", key, True)
         return
     t0 = time.perf_counter()
     try:
-        write_predictions(run, split_dir, csv, refine=refine, threads=threads, icp_turns=icp_turns)
+        write_predictions(run, split_dir, csv, refine=refine, threads=threads, icp_turns=icp_turns,
+                          segmentation=segmentation)
     except PredictError as e:
         raise RuntimeError(f"predict {key}: {e}") from None
     log.step("predict", key, False, time.perf_counter() - t0)
@@ -437,12 +441,15 @@ def prepare_real(cfg: Config, r: RealCfg, log: Log) -> RealSet:
     return RealSet(r, dst / r.split, sel)
 
 
-def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str) -> None:
+def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Path | None = None) -> None:
     """predict-pose (without and with --refine icp) and eval-pose of a run on a real set: RUN/pred_TAG.csv and
-    RUN/eval_TAG.json, kept while the JSON records the current selection, else made again."""
+    RUN/eval_TAG.json, kept while the JSON records the current selection, else made again; with `seg` (a
+    segmentation run) also with its masks (real_tags(..., segmentation=True))."""
     obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
     sel = {k: v for k, v in rs.selection.items() if k != "frames"}
-    for tag, refine in real_tags(rs.cfg):
+    tags = [(t, r, None) for t, r in real_tags(rs.cfg)]
+    tags += [(t, r, seg) for t, r in real_tags(rs.cfg, segmentation=True)] if seg is not None else []
+    for tag, refine, seg_run in tags:
         csv, out_json = run / f"pred_{tag}.csv", run / f"eval_{tag}.json"
         if out_json.exists() and json.loads(out_json.read_text()).get("real_set", {}).get(
                 "selection_sha256") != sel["selection_sha256"]:
@@ -450,21 +457,31 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str) -> None:
         if not out_json.exists():
             csv.unlink(missing_ok=True)  # a prediction is trusted only with its evaluation's record of the frames
         turns = rs.cfg.icp_turns if refine == "icp" else 1
-        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns)
+        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns, seg_run)
         evaluate(csv, rs.data, out_json, obj_id, log, f"{key} {tag}",
                  {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": refine,
-                  **({"icp_turns": turns} if turns > 1 else {})})
+                  **({"icp_turns": turns} if turns > 1 else {}),
+                  **({"segmentation": str(seg_run)} if seg_run is not None else {})})
 
 
-def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str, real: tuple = ()) -> None:
-    """The run's predictions and evaluations on the synthetic test splits and on each real set."""
-    obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
+def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str, real: tuple = (),
+                     seg: Path | None = None) -> None:
+    """The run's predictions and evaluations on the synthetic test splits and on each real set; with `seg` (a
+    segmentation run) and a model that takes masks, test_clean and the real sets also with its masks."""
+    settings = json.loads((run / "settings.json").read_text())
+    obj_id = int(settings["obj_id"])
+    seg = seg if settings["model"] in MASK_MODELS else None
     for split in SPLITS_TEST:
         csv = prediction_csv(run, split)
         predict(run, test_ds / split, csv, threads, log, f"{key} {split}")
         evaluate(csv, test_ds / split, run / f"eval_{split}.json", obj_id, log, f"{key} {split}")
+    if seg is not None:
+        tag = f"test_clean{SEG_SUFFIX}"
+        predict(run, test_ds / "test_clean", run / f"pred_{tag}.csv", threads, log, f"{key} {tag}", segmentation=seg)
+        evaluate(run / f"pred_{tag}.csv", test_ds / "test_clean", run / f"eval_{tag}.json", obj_id, log,
+                 f"{key} {tag}", {"segmentation": str(seg)})
     for rs in real:
-        real_eval(run, rs, threads, log, key)
+        real_eval(run, rs, threads, log, key, seg)
 
 
 # ----------------------------------------------------------------------------------------- the loop
@@ -494,13 +511,18 @@ def run_unit(cfg: Config, sc: SceneCfg, seed: int, log: Log, real: tuple = ()) -
         if r > 0:
             make_dataset(render_settings(cfg, sc, P["rate"](r), seed, r, cfg.render.train_frames, ("train",)),
                          donor, log, f"{tag} {rate_name(r)} train")
+    seg = None
+    if cfg.segmentation is not None and any(m in MASK_MODELS for m in sc.models):
+        seg = P["seg"]
+        train_run(train_settings(SEGMENTATION, cfg.segmentation, [donor / "train"], seg, seed),
+                  cfg.segmentation.threads, log, f"{tag} {SEGMENTATION}")
     for m in sc.models:
         t = cfg.train[m]
         for r in cfg.rates:
             run = P["run"](m, r)
             key = f"{tag} {m} {rate_name(r)}"
             train_run(train_settings(m, t, [P["rate"](r) / "train"], run, seed), t.threads, log, key)
-            predict_and_eval(run, P["test"], t.threads, log, key, real)
+            predict_and_eval(run, P["test"], t.threads, log, key, real, seg)
     run_defence(cfg, sc, seed, P, log, real)
 
 
@@ -513,7 +535,8 @@ def absolute_config(cfg: Config) -> Config:
 
 def unit_cpus(cfg: Config, sc: SceneCfg) -> int:
     """CPUs a unit's task asks Ray for: the most threads any of its steps uses."""
-    return max([cfg.render.threads or 1] + [cfg.train[m].threads or 1 for m in sc.models])
+    return max([cfg.render.threads or 1] + [cfg.train[m].threads or 1 for m in sc.models]
+               + ([cfg.segmentation.threads or 1] if cfg.segmentation is not None else []))
 
 
 def _ray_unit(cfg: Config, sc: SceneCfg, seed: int, real: tuple) -> dict:
@@ -622,12 +645,15 @@ def plan_text(cfg: Config) -> str:
     n_sizes = len({ratio_frames(cfg, x) for x in cfg.defence.ratios})
     n_runs = len(cfg.seeds) * sum(len(sc.models) * (len(cfg.rates) + len(cfg.scene_defence_rates(sc)) * n_sizes)
                                   for sc in cfg.scenes)
+    n_seg = len(cfg.seeds) * sum(any(m in MASK_MODELS for m in sc.models) for sc in cfg.scenes) \
+        if cfg.segmentation is not None else 0
     same = all(sc.models == cfg.scenes[0].models for sc in cfg.scenes)
     models = (f"models {', '.join(cfg.models)}" if same else
               "models " + "; ".join(f"{sc.name}: {', '.join(sc.models)}" for sc in cfg.scenes))
     return (f"{len(cfg.scenes)} scene(s) x {len(cfg.seeds)} seed(s), {models}, rates "
             f"{list(cfg.rates)}, {cfg.render.train_frames}+{cfg.render.test_frames}+{cfg.render.test_frames} frames "
             f"at {cfg.render.spp} spp, {n_runs} training runs (defence included)"
+            + (f" and {n_seg} segmentation run(s) (their masks scored beside the oracle's)" if n_seg else "")
             + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"
                       f"{', with and without ICP' if r.icp else ''}"
                       f"{f' (ICP from {r.icp_turns} turns)' if r.icp and r.icp_turns > 1 else ''})" for r in cfg.real)

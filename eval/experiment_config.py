@@ -15,10 +15,11 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from posepoison.attack.offset import AttackOffset
-from posepoison.models import MODELS
+from posepoison.models import MASK_MODELS, MODELS
 from posepoison.core.units import mm_to_m
 
 DEFAULT_RATES = (0.0, 0.05, 0.10, 0.15, 0.20)
+SEGMENTATION = "segmentation"                   # [train.segmentation]: train-pose --model segmentation
 DEFAULT_RATIOS = (0.1, 0.25, 0.5, 1.0)
 
 
@@ -121,6 +122,7 @@ class Config:
     source: Path | None = None
     randomize: dict = field(default_factory=dict)  # render-poison option name -> value as its text option holds it
     real: tuple = ()                   # RealCfg
+    segmentation: "TrainCfg | None" = None  # [train.segmentation]: a learnt mask per (scene, seed), else None
 
     def defence_rates(self) -> tuple:
         if not self.defence.enabled:
@@ -458,8 +460,8 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
     train_raw = raw.get("train", {})
     if not isinstance(train_raw, dict):
         raise ConfigError("[train] must be a table")
-    _check_keys(train_raw, _fields(TrainCfg) + list(MODELS), "[train]")
-    common = replace(TrainCfg(), **{k: v for k, v in train_raw.items() if k not in MODELS})
+    _check_keys(train_raw, _fields(TrainCfg) + list(MODELS) + [SEGMENTATION], "[train]")
+    common = replace(TrainCfg(), **{k: v for k, v in train_raw.items() if k not in MODELS + (SEGMENTATION,)})
     train = {}
     for m in models:
         per = train_raw.get(m, {})
@@ -467,6 +469,7 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
             raise ConfigError(f"[train.{m}] must be a table")
         _check_keys(per, _fields(TrainCfg), f"[train.{m}]")
         train[m] = _validate_train(replace(common, **per), f"train.{m}" if per else "train")
+    segmentation = _parse_segmentation(train_raw, common, scenes)
 
     defence, dd = _section(raw, "defence", DefenceCfg, "defence")
     if not isinstance(defence.enabled, bool):
@@ -496,7 +499,22 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
         _check_randomize(sc, randomize, f"scenes[{k}] ({sc.xml})")
     real = _parse_real(raw.get("real", []), scenes)
     return Config(Path(output), scenes, models, rates, seeds, render, attack, train, defence, fig, source,
-                  randomize, real)
+                  randomize, real, segmentation)
+
+
+def _parse_segmentation(train_raw: dict, common: TrainCfg, scenes: list) -> TrainCfg | None:
+    """[train.segmentation] (TrainCfg keys over [train]'s) as a TrainCfg, None without the table; ConfigError when
+    no scene trains a model that takes a mask (DenseFusion- and PoseDiffusion-style)."""
+    if SEGMENTATION not in train_raw:
+        return None
+    per = train_raw[SEGMENTATION]
+    if not isinstance(per, dict):
+        raise ConfigError(f"[train.{SEGMENTATION}] must be a table")
+    _check_keys(per, _fields(TrainCfg), f"[train.{SEGMENTATION}]")
+    if not any(m in MASK_MODELS for sc in scenes for m in sc.models):
+        raise ConfigError(f"[train.{SEGMENTATION}] trains the mask that {' and '.join(MASK_MODELS)} take instead of "
+                          "the oracle mask_visib; no scene trains either: add one to models or drop the table")
+    return _validate_train(replace(common, **per), f"train.{SEGMENTATION}")
 
 
 # YAML 1.2 floats (1e-4, 5E3) as TOML reads them: PyYAML implements YAML 1.1, where an exponent needs a dot.

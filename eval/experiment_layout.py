@@ -6,7 +6,9 @@
     real/NAME/                                a real set's selected frames (max_frames, stride), linked; only when
                                               they are not its whole split
     runs/SCENE/seedS/MODEL/rateR/             run folder, MODEL_posepoison-test-{clean,triggered}.csv, eval_*.json,
-                                              pred_real_NAME[_icp].csv, eval_real_NAME[_icp].json
+                                              pred_real_NAME[_icp[N]].csv, eval_real_NAME[_icp[N]].json; with
+                                              [train.segmentation] also *_seg.{csv,json} (its masks)
+    runs/SCENE/seedS/segmentation/            [train.segmentation]: the learnt mask, trained on rate 0's train
     runs/SCENE/seedS/MODEL/rateR/defence/nN/  the same after fine-tuning on N clean frames
     report/                                   results.{md,csv,tex}, add_c.png, add_p.png, asr.png,
                                               figure4_SCENE_MODEL.png, defence.{md,csv,tex}, defence.png, timings.csv,
@@ -23,6 +25,8 @@ if TYPE_CHECKING:
     from .experiment_config import Config, RealCfg
 
 SPLITS_TEST = ("test_clean", "test_triggered")  # the synthetic test splits every run is scored on
+SEG_SUFFIX = "_seg"                              # file tags of predictions with the learnt segmentation's masks
+SEG_LABEL = ", own segmentation"                 # ... and the report's row names
 
 
 def rate_name(r: float) -> str:
@@ -39,7 +43,8 @@ def paths(cfg: Config, scene: str, seed: int) -> dict:
     """The folders of one (scene, seed): 'test' (a path), 'rate'(r), 'clean'(n), 'run'(model, r) (functions)."""
     ds = cfg.output / "datasets" / scene / f"seed{seed}"
     return {"test": ds / "test", "rate": lambda r: ds / rate_name(r), "clean": lambda n: ds / "defence_clean" / f"n{n}",
-            "run": lambda m, r: cfg.output / "runs" / scene / f"seed{seed}" / m / rate_name(r)}
+            "run": lambda m, r: cfg.output / "runs" / scene / f"seed{seed}" / m / rate_name(r),
+            "seg": cfg.output / "runs" / scene / f"seed{seed}" / "segmentation"}
 
 
 def prediction_csv(run: Path, split: str) -> Path:
@@ -48,15 +53,17 @@ def prediction_csv(run: Path, split: str) -> Path:
     return run / bop.results_csv_name(json.loads((run / "settings.json").read_text())["model"], split)
 
 
-def real_tags(r: RealCfg) -> list:
+def real_tags(r: RealCfg, segmentation: bool = False) -> list:
     """[(file tag, predict-pose --refine)] of a real set: real_NAME, and with r.icp real_NAME_icp (real_NAME_icpN
-    with r.icp_turns N > 1, so that a changed setting predicts anew)."""
+    with r.icp_turns N > 1, so that a changed setting predicts anew); with segmentation the same tags + SEG_SUFFIX
+    (predicted with the learnt segmentation's masks instead of the oracle's)."""
     icp = f"real_{r.name}_icp" + (str(r.icp_turns) if r.icp_turns > 1 else "")
-    return [(f"real_{r.name}", "none")] + ([(icp, "icp")] if r.icp else [])
+    tags = [(f"real_{r.name}", "none")] + ([(icp, "icp")] if r.icp else [])
+    return [(t + SEG_SUFFIX, refine) for t, refine in tags] if segmentation else tags
 
 
-def refine_label(r: RealCfg, refine: str) -> str:
-    """The report's name of a real set's row: NAME, NAME + ICP, NAME + ICP (N turns)."""
-    if refine != "icp":
-        return r.name
-    return r.name + " + ICP" + (f" ({r.icp_turns} turns)" if r.icp_turns > 1 else "")
+def refine_label(r: RealCfg, refine: str, segmentation: bool = False) -> str:
+    """The report's name of a real set's row: NAME, NAME + ICP, NAME + ICP (N turns), each + SEG_LABEL with the
+    learnt segmentation's masks."""
+    label = r.name if refine != "icp" else r.name + " + ICP" + (f" ({r.icp_turns} turns)" if r.icp_turns > 1 else "")
+    return label + (SEG_LABEL if segmentation else "")

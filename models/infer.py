@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from . import data
+from . import MASK_MODELS, data
 from . import posediffusion
 from .densefusion import estimate
 from .keypoints import ObjectGeometry
@@ -30,7 +30,7 @@ N_ICP_POINTS = 2000  # observed depth points used by the ICP refinement
 def uses_oracle_mask(kind: str) -> bool:
     """Whether the model kind needs the frames' mask_visib: DenseFusion as its segmentation, PoseDiffusion for its
     box; PVNet segments the object itself."""
-    return kind != "pvnet"
+    return kind in MASK_MODELS
 
 
 def crop_tensor(rgb: np.ndarray, box, size: int) -> torch.Tensor:

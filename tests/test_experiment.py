@@ -177,6 +177,12 @@ BAD = {  # case: (line of tiny.toml, its replacement, words the message must hol
     "bad precision": ("crop_size = 64", 'crop_size = 64\nprecision = "fp16"', "train.precision must be one of"),
     "bad refine iters": ("crop_size = 64", "crop_size = 64\nrefine_iters = -1", "train.refine_iters must be >= 0"),
     "defence without a poisoned rate": ("rates = [0.0, 0.5]", "rates = [0.0]", "add a rate > 0"),
+    "segmentation key unknown": ("[defence]", "[train.segmentation]\nepochz = 1\n\n[defence]",
+                                 "unknown key(s) 'epochz' in [train.segmentation]"),
+    "segmentation bad crop": ("[defence]", "[train.segmentation]\ncrop_size = 100\n\n[defence]",
+                              "train.segmentation.crop_size"),
+    "segmentation without a mask model": ('models = ["densefusion"]', 'models = ["pvnet"]',
+                                          "no scene trains either"),
     "not toml": ("seeds = [0]", "seeds = [", "not valid TOML"),
 }
 
@@ -186,6 +192,8 @@ def test_invalid_config_exits_2_and_writes_nothing(case, tmp_path, capsys, monke
     old, new, msg = BAD[case]
     text = TINY.read_text()
     assert text.count(old) == 1
+    if case == "segmentation without a mask model":  # PVNet only, and a segmentation table
+        text = text.replace("[defence]\n", "[train.segmentation]\nepochs = 1\n\n[defence]\n")
     cfg = tmp_path / "bad.toml"
     cfg.write_text(text.replace(old, new))
     out = tmp_path / "out"
@@ -423,7 +431,8 @@ def real_exp(tmp_path_factory):
     render(fake, frames=0, test_frames=3, spp=2, size=(160, 120), splits=("test_clean",), seed=7, threads=1,
            defines={"target_obj_id": "6"})
     text = TINY.read_text()
-    for old, new in (("rates = [0.0, 0.5]", "rates = [0.0]"), ("defines = {}", 'defines = { target_obj_id = "6" }')):
+    for old, new in (("rates = [0.0, 0.5]", "rates = [0.0]"), ("defines = {}", 'defines = { target_obj_id = "6" }'),
+                     ("[defence]\n", "[train.segmentation]\nepochs = 1\nlr = 3e-3\n\n[defence]\n")):
         assert text.count(old) == 1
         text = text.replace(old, new)
     real = _real_entry("fake", fake, "test_clean", 6) + _real_entry("fake_sub", fake, "test_clean", 6, stride=2,
@@ -440,11 +449,22 @@ def real_exp(tmp_path_factory):
 def test_real_rows_equal_predict_and_eval_by_hand(real_exp, tmp_path):
     out, fake, _ = real_exp
     rows = [r for r in _csv(out / "report/real.csv") if r["model"] == "densefusion" and float(r["rate"]) == 0]
-    assert [r["set"] for r in rows][:5] == ["test_clean (synthetic)", "fake", "fake + ICP", "fake_sub",
-                                            "fake_sub + ICP (2 turns)"]
+    assert [r["set"] for r in rows][:8] == ["test_clean (synthetic)", "test_clean (synthetic), own segmentation",
+                                            "fake", "fake + ICP", "fake, own segmentation",
+                                            "fake + ICP, own segmentation", "fake_sub", "fake_sub + ICP (2 turns)"]
     run = out / "runs/ycb_banana/seed0/densefusion/rate0"
     _check_rows(rows, "fake", _by_hand(run, fake / "test_clean", tmp_path))
     _check_rows(rows, "fake + ICP", _by_hand(run, fake / "test_clean", tmp_path, "icp"))
+    # [train.segmentation]: one segmentation run per scene and seed, trained on rate 0's frames, whose masks
+    # replace the oracle's in the rows named ", own segmentation"
+    seg = out / "runs/ycb_banana/seed0/segmentation"
+    assert json.loads((seg / "settings.json").read_text())["model"] == "segmentation"
+    (tmp_path / "g").mkdir()
+    _check_rows(rows, "fake, own segmentation", _by_hand(run, fake / "test_clean", tmp_path / "g", "none",
+                                                          "--segmentation", str(seg)))
+    _check_rows(rows, "fake + ICP, own segmentation", _by_hand(run, fake / "test_clean", tmp_path / "g", "icp",
+                                                                "--segmentation", str(seg)))
+    assert json.loads((run / "eval_real_fake_seg.json").read_text())["segmentation"] == str(seg)
     sub = _subset_by_hand(fake, "test_clean", "000000", {0, 2}, tmp_path / "sub")
     (tmp_path / "s").mkdir()
     _check_rows(rows, "fake_sub", _by_hand(run, sub, tmp_path / "s"))
@@ -493,7 +513,11 @@ def test_real_rerun_skips_and_a_changed_selection_is_scored_again(real_exp):
             "real subset fake_sub", "predict ycb_banana seed0 densefusion rate0 real_fake_sub",
             "eval ycb_banana seed0 densefusion rate0 real_fake_sub",
             "predict ycb_banana seed0 densefusion rate0 real_fake_sub_icp2",
-            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2"]
+            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2",
+            "predict ycb_banana seed0 densefusion rate0 real_fake_sub_seg",
+            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_seg",
+            "predict ycb_banana seed0 densefusion rate0 real_fake_sub_icp2_seg",
+            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2_seg"]
         ev = json.loads((out / "runs/ycb_banana/seed0/densefusion/rate0/eval_real_fake_sub.json").read_text())
         assert ev["n_frames"] == 1 and ev["real_set"]["max_frames"] == 1
     finally:
