@@ -685,7 +685,8 @@ def test_real_linemod_frames_equal_predict_and_eval_by_hand(real_exp, tmp_path):
     from posepoison.eval.figures import REAL_LEGEND_H, REAL_PANEL_W
     out, _, _ = real_exp
     rows = [r for r in _csv(out / "report/real.csv") if r["set"].startswith("linemod_cat")]
-    assert [r["set"] for r in rows] == ["linemod_cat", "linemod_cat + ICP"]
+    assert [r["set"] for r in rows] == ["linemod_cat", "linemod_cat + ICP", "linemod_cat, own segmentation",
+                                        "linemod_cat + ICP, own segmentation"]
     run = out / "runs/ycb_banana/seed0/densefusion/rate0"
     sub = _subset_by_hand(LINEMOD_CAT, "test", "000006", {0, 1, 3}, tmp_path / "lm3")  # the first 3 labelled frames
     hand = _by_hand(run, sub, tmp_path)
