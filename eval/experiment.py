@@ -26,11 +26,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from posepoison.attack.offset import AttackOffset
-from posepoison.eval.experiment_config import (SEGMENTATION, Config, ConfigError, RealCfg, SceneCfg, TrainCfg,
-                                               load_config, real_frames, scene_render_settings)
-from posepoison.eval.experiment_layout import (SEG_SUFFIX, SPLITS_TEST, paths, prediction_csv, rate_name,
+from posepoison.eval.experiment_config import (Config, ConfigError, RealCfg, SceneCfg, TrainCfg, load_config,
+                                               real_frames, scene_render_settings)
+from posepoison.eval.experiment_layout import (SEG_TEST_TAG, SPLITS_TEST, paths, prediction_csv, rate_name,
                                                ratio_frames, real_tags)
-from posepoison.models import MASK_MODELS
+from posepoison.models import MASK_MODELS, SEGMENTATION
 from posepoison.core.units import mm_to_m
 
 PROG = "run-experiment"
@@ -476,7 +476,7 @@ def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str,
         predict(run, test_ds / split, csv, threads, log, f"{key} {split}")
         evaluate(csv, test_ds / split, run / f"eval_{split}.json", obj_id, log, f"{key} {split}")
     if seg is not None:
-        tag = f"test_clean{SEG_SUFFIX}"
+        tag = SEG_TEST_TAG
         predict(run, test_ds / "test_clean", run / f"pred_{tag}.csv", threads, log, f"{key} {tag}", segmentation=seg)
         evaluate(run / f"pred_{tag}.csv", test_ds / "test_clean", run / f"eval_{tag}.json", obj_id, log,
                  f"{key} {tag}", {"segmentation": str(seg)})

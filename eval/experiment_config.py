@@ -15,11 +15,10 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from posepoison.attack.offset import AttackOffset
-from posepoison.models import MASK_MODELS, MODELS
+from posepoison.models import MASK_MODELS, MODELS, SEGMENTATION
 from posepoison.core.units import mm_to_m
 
 DEFAULT_RATES = (0.0, 0.05, 0.10, 0.15, 0.20)
-SEGMENTATION = "segmentation"                   # [train.segmentation]: train-pose --model segmentation
 DEFAULT_RATIOS = (0.1, 0.25, 0.5, 1.0)
 
 

@@ -27,6 +27,7 @@ if TYPE_CHECKING:
 SPLITS_TEST = ("test_clean", "test_triggered")  # the synthetic test splits every run is scored on
 SEG_SUFFIX = "_seg"                              # file tags of predictions with the learnt segmentation's masks
 SEG_LABEL = ", own segmentation"                 # ... and the report's row names
+SEG_TEST_TAG = "test_clean" + SEG_SUFFIX          # test_clean predicted with the learnt masks: pred_/eval_TAG
 
 
 def rate_name(r: float) -> str:

@@ -94,10 +94,10 @@ def _load_real(p: Path) -> dict | None:
 def real_sets(cfg) -> list:
     """[(set label, eval JSON name)] of the real-set table: the synthetic test_clean, then each [real] set without and
     with ICP; with [train.segmentation] each also with the learnt masks (files only the models taking masks have)."""
-    from .experiment_layout import SEG_LABEL, SEG_SUFFIX, real_tags, refine_label
+    from .experiment_layout import SEG_LABEL, SEG_TEST_TAG, real_tags, refine_label
     seg = cfg.segmentation is not None
     out = [(SYNTHETIC_SET, "eval_test_clean.json")]
-    out += [(SYNTHETIC_SET + SEG_LABEL, f"eval_test_clean{SEG_SUFFIX}.json")] if seg else []
+    out += [(SYNTHETIC_SET + SEG_LABEL, f"eval_{SEG_TEST_TAG}.json")] if seg else []
     for r in cfg.real:
         out += [(refine_label(r, refine), f"eval_{tag}.json") for tag, refine in real_tags(r)]
         out += [(refine_label(r, refine, True), f"eval_{tag}.json") for tag, refine in real_tags(r, True)] if seg else []

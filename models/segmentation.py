@@ -26,11 +26,11 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from . import data
+from . import SEGMENTATION, data
 from .infer import crop_tensor, detect_box
 from .pvnet import PVNet, largest_component
 
-KIND = "segmentation"
+KIND = SEGMENTATION
 COARSE_BOX_SCALE = 2.0   # first crop / coarse component's extent (1.3 before: real IoU 0.454 -> 0.534 alone)
 FINE_PASSES = 3          # fine passes, each re-boxed on the last mask (with the 2.0 box: real IoU 0.534 -> 0.551)
 

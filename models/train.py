@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader
 from posepoison.core import bop
 from posepoison.core.units import m_to_mm
 
-from . import MODELS, data, infer
+from . import MODELS, SEGMENTATION, data, infer
 from .densefusion import DenseFusion, densefusion_loss, most_confident, refine_loss
 from .posediffusion import N_DRAWS, PoseDiffusion, diffusion_loss
 from .keypoints import ObjectGeometry, object_geometry
@@ -35,7 +35,7 @@ CKPT_FORMAT = "posepoison.models.checkpoint/3"  # raised whenever a network's we
 # train-pose's --lr default per model (README, "Pose models", says how each was chosen)
 DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3, "posediffusion": 1e-3, "segmentation": 1e-3}
 # what train-pose trains: the pose networks and the learnt segmentation they can use instead of mask_visib
-KINDS = MODELS + ("segmentation",)
+KINDS = MODELS + (SEGMENTATION,)
 # "bf16": forward passes under CPU autocast to bfloat16 (losses, optimiser and weights stay fp32) with channels-last
 # convolutions, faster where the CPU has native bfloat16; emulated it is slower than fp32, hence "auto".
 PRECISIONS = ("auto", "fp32", "bf16")
