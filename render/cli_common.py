@@ -1,4 +1,4 @@
-"""What the eight commands share (README, "Command line"): the options every command spells alike (--quiet,
+"""What the nine commands share (README, "Command line"): the options every command spells alike (--quiet,
 --threads, --workers, --json, the attack offset) and old option spellings kept as deprecated aliases for one release.
 
 The convention: a job file is positional (render-poison SCENE.xml, run-experiment CONFIG.toml); a BOP split or dataset

@@ -1,4 +1,4 @@
-"""The eight commands follow one convention (README, "Command line"): help on every option, --quiet everywhere,
+"""The nine commands follow one convention (README, "Command line"): help on every option, --quiet everywhere,
 --out for the main output, --json for the summary, --threads/--workers with one meaning, old spellings as
 deprecated aliases that warn once. Parsers only: nothing is rendered or trained."""
 import argparse
@@ -12,6 +12,7 @@ from posepoison.render.cli_common import json_path_error, write_json
 def _builders():
     from posepoison.render.poison_bop_cli import build_parser as poison_bop
     from posepoison.eval.audit import build_parser as audit_labels
+    from posepoison.eval.shadow_audit import build_parser as audit_shadows
     from posepoison.eval.cli import build_parser as eval_pose
     from posepoison.eval.experiment import build_parser as run_experiment
     from posepoison.models.cli import build_predict_parser, build_train_parser
@@ -19,12 +20,13 @@ def _builders():
     from posepoison.eval.split_bop import build_parser as split_bop
     return {"render-poison": render_poison, "poison-bop": poison_bop, "train-pose": build_train_parser,
             "predict-pose": build_predict_parser, "eval-pose": eval_pose, "audit-labels": audit_labels,
+            "audit-shadows": audit_shadows,
             "run-experiment": run_experiment, "split-bop": split_bop}
 
 
 BUILDERS = _builders()
 WRITES_OUT = ("render-poison", "poison-bop", "train-pose", "predict-pose", "run-experiment", "split-bop")
-HAS_JSON = ("render-poison", "poison-bop", "eval-pose", "audit-labels", "split-bop")
+HAS_JSON = ("render-poison", "poison-bop", "eval-pose", "audit-labels", "audit-shadows", "split-bop")
 POISON = ["--trigger", "m.ply", "--poison-rate", "0.1"]
 
 
