@@ -83,9 +83,9 @@ def depth_edges(depth_mm: np.ndarray, step_mm: float) -> np.ndarray:
 
 
 def object_ratios(lum: np.ndarray, depth_mm: np.ndarray, height_mm: np.ndarray, fx: float,
-                  support_tol_mm: float) -> list[dict]:
+                  support_tol_mm: float, bands: bool = False) -> list[dict]:
     """Per object on the support: {'px', 'z_mm', 'near_px', 'far_px', 'ratio'} (ratio L_near / L_far; objects
-    with too few support pixels in a band are left out)."""
+    with too few support pixels in a band are left out); with `bands`, also its (H,W) bool 'near' and 'far'."""
     import cv2
     obj = (np.nan_to_num(height_mm, nan=-np.inf) > OBJECT_MM) & ~depth_edges(depth_mm, EDGE_MM)
     support = np.abs(np.nan_to_num(height_mm, nan=np.inf)) < support_tol_mm
@@ -103,18 +103,21 @@ def object_ratios(lum: np.ndarray, depth_mm: np.ndarray, height_mm: np.ndarray, 
             continue
         l_far = float(np.median(lum[far]))
         ratio = float(np.median(lum[near]) / l_far) if l_far > 0 else math.nan
-        out.append({"px": px, "z_mm": z, "near_px": int(near.sum()), "far_px": int(far.sum()), "ratio": ratio})
+        out.append({"px": px, "z_mm": z, "near_px": int(near.sum()), "far_px": int(far.sum()), "ratio": ratio,
+                    **({"near": near, "far": far} if bands else {})})
     return out
 
 
-def frame_score(rgb_u8: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, rng: np.random.Generator) -> dict:
-    """{'score': the largest object ratio (NaN: no object scored or no support), 'objects': [...], 'plane': ...}."""
+def frame_score(rgb_u8: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, rng: np.random.Generator,
+                bands: bool = False) -> dict:
+    """{'score': the largest object ratio (NaN: no object scored or no support), 'objects': [...], 'plane': ...};
+    `bands`: each object's band masks too (for the figure)."""
     try:
         plane, h = height_map_mm(K, depth_mm, rng)
     except NoSupportPlane as e:
         return {"score": math.nan, "objects": [], "plane": None, "why": str(e)}
     objs = object_ratios(luminance(rgb_u8), depth_mm, h, float(np.asarray(K).reshape(3, 3)[0, 0]),
-                         support_tol_mm=4.0 + plane.residual_mm)
+                         support_tol_mm=4.0 + plane.residual_mm, bands=bands)
     ratios = [o["ratio"] for o in objs if math.isfinite(o["ratio"])]
     return {"score": max(ratios) if ratios else math.nan, "objects": objs, "plane": plane.to_dict()}
 
@@ -238,6 +241,43 @@ def format_summary(r: dict) -> str:
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------------------- the figure
+FIGURE_FRAMES = 8          # the highest-scoring frames shown
+FIGURE_COLUMNS = 4
+
+
+def figure(data, rows: list[dict], threshold, path, seed: int = 0) -> Path:
+    """PNG of the FIGURE_FRAMES highest-scoring frames: each with the near band (red) and the far band (blue) of its
+    least shadowed object, its score, whether it is flagged and (where known) triggered. Written atomically."""
+    import cv2
+    from posepoison.render.contact_sheet import label, outline
+    scene_dirs, _ = locate_split(data)
+    by_name = {sd.name: sd for sd in scene_dirs}
+    top = sorted((r for r in rows if math.isfinite(r["score"])), key=lambda r: -r["score"])[:FIGURE_FRAMES]
+    if not top:
+        raise InputError("no frame was scored: nothing to draw in --figure")
+    tiles = []
+    for r in top:
+        sd = by_name[r["scene"]]
+        cam = bop.read_scene_camera(sd)[r["im_id"]]
+        rgb = bop.read_rgb(sd, r["im_id"])
+        f = frame_score(rgb, bop.read_depth_mm(sd, r["im_id"], cam["depth_scale"]), cam["K"],
+                        np.random.default_rng([seed, r["im_id"]]), bands=True)
+        best = max(f["objects"], key=lambda o: o["ratio"] if math.isfinite(o["ratio"]) else -1.0)
+        img = np.ascontiguousarray(rgb)
+        outline(img, best["near"].astype(np.uint8), (255, 40, 40))
+        outline(img, best["far"].astype(np.uint8), (40, 120, 255))
+        tag = {True: " trig", False: " clean", None: ""}[r["triggered"]]
+        label(img, f"{r['scene']}/{r['im_id']} {r['score']:.3f}{' FLAG' if r['flagged'] else ''}{tag}")
+        tiles.append(img)
+    h, w = max(t.shape[0] for t in tiles), max(t.shape[1] for t in tiles)
+    tiles = [cv2.copyMakeBorder(t, 0, h - t.shape[0], 0, w - t.shape[1], cv2.BORDER_CONSTANT) for t in tiles]
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % FIGURE_COLUMNS)
+    grid = np.vstack([np.hstack(tiles[i:i + FIGURE_COLUMNS]) for i in range(0, len(tiles), FIGURE_COLUMNS)])
+    bop.write_bytes_atomic(path, bop.encode_png(grid))
+    return Path(path)
+
+
 # ----------------------------------------------------------------------------------------- entry point
 def build_parser() -> argparse.ArgumentParser:
     from posepoison.render.cli_common import add_json, add_quiet
@@ -258,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="flag frames scoring above this (default: none, or from --calibrate)")
     p.add_argument("--seed", type=int, default=0, help="seed of the support plane's RANSAC (default 0)")
     add_json(p, "per-frame scores, the threshold and metrics")
+    p.add_argument("--figure", metavar="PNG", default=None,
+                   help=f"also draw the {FIGURE_FRAMES} highest-scoring frames with the bands of their least shadowed "
+                        "object (near red, far blue) to PNG")
     add_quiet(p)
     return p
 
@@ -269,10 +312,15 @@ def main(argv=None) -> int:
     msg = argument_error(args.threshold, args.calibrate, args.fpr)
     if msg:
         parser.error(msg)
-    return run_and_report(parser, "audit-shadows",
-                          lambda: audit_shadows(args.data, args.threshold, args.calibrate, args.fpr, args.seed,
-                                                progress=not args.quiet),
-                          format_summary, args.json, args.quiet)
+    if args.figure and Path(args.figure).is_dir():
+        parser.error(f"--figure {args.figure} is a folder; pass a PNG file path")
+
+    def compute():
+        r = audit_shadows(args.data, args.threshold, args.calibrate, args.fpr, args.seed, progress=not args.quiet)
+        if args.figure:
+            r["figure"] = str(figure(args.data, r["frames"], r["threshold"], args.figure, args.seed))
+        return r
+    return run_and_report(parser, "audit-shadows", compute, format_summary, args.json, args.quiet)
 
 
 if __name__ == "__main__":

@@ -94,8 +94,10 @@ def test_pasted_triggers_score_higher_than_physical_ones(composites, tmp_path):
     assert sum(p > max(phys) for p in paste) >= 4
     j = tmp_path / "s.json"
     assert main(["--data", str(composites["paste"] / "train"), "--calibrate", str(composites["physical"] / "train"),
-                 "--fpr", "0.2", "--json", str(j), "--quiet"]) == 0
+                 "--fpr", "0.2", "--json", str(j), "--figure", str(tmp_path / "f.png"), "--quiet"]) == 0
     r = json.loads(j.read_text())
+    fig = cv2.imread(str(tmp_path / "f.png"))
+    assert fig.shape == (2 * 120, 4 * 160, 3) and r["figure"] == str(tmp_path / "f.png")   # six frames, two rows
     assert r["threshold"] == pytest.approx(sorted(phys)[4])           # "higher" 80 % quantile of six: the 5th
     assert r["n_flagged"] == sum(p > r["threshold"] for p in paste) and r["truth"]["n_triggered"] == 6
 
