@@ -89,22 +89,33 @@ def object_ratios(lum: np.ndarray, depth_mm: np.ndarray, height_mm: np.ndarray, 
     import cv2
     obj = (np.nan_to_num(height_mm, nan=-np.inf) > OBJECT_MM) & ~depth_edges(depth_mm, EDGE_MM)
     support = np.abs(np.nan_to_num(height_mm, nan=np.inf)) < support_tol_mm
-    n, labels = cv2.connectedComponents(obj.astype(np.uint8), connectivity=8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(obj.astype(np.uint8), connectivity=8)
+    H, W = obj.shape
     out = []
     for k in range(1, n):
-        m = labels == k
-        px = int(m.sum())
+        px = int(stats[k, cv2.CC_STAT_AREA])
         if px < MIN_OBJECT_PX:
             continue
-        z = float(np.median(depth_mm[m]))
-        near = ring_mask(m, fx, z, *NEAR_MM) & support
-        far = ring_mask(m, fx, z, *FAR_MM) & support
+        x, y, w, h = (int(stats[k, c]) for c in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH,
+                                                  cv2.CC_STAT_HEIGHT))
+        m_full = labels[y:y + h, x:x + w] == k
+        z = float(np.median(depth_mm[y:y + h, x:x + w][m_full]))
+        # the bands lie within the far band's width of the object's box: work on that window only
+        pad = int(round(fx * FAR_MM[1] / z)) + 2
+        y0, y1, x0, x1 = max(y - pad, 0), min(y + h + pad, H), max(x - pad, 0), min(x + w + pad, W)
+        m = labels[y0:y1, x0:x1] == k
+        near = ring_mask(m, fx, z, *NEAR_MM) & support[y0:y1, x0:x1]
+        far = ring_mask(m, fx, z, *FAR_MM) & support[y0:y1, x0:x1]
         if near.sum() < MIN_BAND_PX or far.sum() < MIN_BAND_PX:
             continue
-        l_far = float(np.median(lum[far]))
-        ratio = float(np.median(lum[near]) / l_far) if l_far > 0 else math.nan
-        out.append({"px": px, "z_mm": z, "near_px": int(near.sum()), "far_px": int(far.sum()), "ratio": ratio,
-                    **({"near": near, "far": far} if bands else {})})
+        win = lum[y0:y1, x0:x1]
+        l_far = float(np.median(win[far]))
+        ratio = float(np.median(win[near]) / l_far) if l_far > 0 else math.nan
+        row = {"px": px, "z_mm": z, "near_px": int(near.sum()), "far_px": int(far.sum()), "ratio": ratio}
+        if bands:
+            row["near"], row["far"] = np.zeros((H, W), bool), np.zeros((H, W), bool)
+            row["near"][y0:y1, x0:x1], row["far"][y0:y1, x0:x1] = near, far
+        out.append(row)
     return out
 
 
