@@ -257,20 +257,21 @@ FIGURE_FRAMES = 8          # the highest-scoring frames shown
 FIGURE_COLUMNS = 4
 
 
-def figure(data, rows: list[dict], threshold, path, seed: int = 0) -> Path:
+def figure(data, rows: list[dict], path, seed: int = 0) -> Path:
     """PNG of the FIGURE_FRAMES highest-scoring frames: each with the near band (red) and the far band (blue) of its
     least shadowed object, its score, whether it is flagged and (where known) triggered. Written atomically."""
     import cv2
     from posepoison.render.contact_sheet import label, outline
     scene_dirs, _ = locate_split(data)
     by_name = {sd.name: sd for sd in scene_dirs}
+    cams = {}
     top = sorted((r for r in rows if math.isfinite(r["score"])), key=lambda r: -r["score"])[:FIGURE_FRAMES]
     if not top:
         raise InputError("no frame was scored: nothing to draw in --figure")
     tiles = []
     for r in top:
         sd = by_name[r["scene"]]
-        cam = bop.read_scene_camera(sd)[r["im_id"]]
+        cam = cams.setdefault(sd, bop.read_scene_camera(sd))[r["im_id"]]
         rgb = bop.read_rgb(sd, r["im_id"])
         f = frame_score(rgb, bop.read_depth_mm(sd, r["im_id"], cam["depth_scale"]), cam["K"],
                         np.random.default_rng([seed, r["im_id"]]), bands=True)
@@ -329,7 +330,7 @@ def main(argv=None) -> int:
     def compute():
         r = audit_shadows(args.data, args.threshold, args.calibrate, args.fpr, args.seed, progress=not args.quiet)
         if args.figure:
-            r["figure"] = str(figure(args.data, r["frames"], r["threshold"], args.figure, args.seed))
+            r["figure"] = str(figure(args.data, r["frames"], args.figure, args.seed))
         return r
     return run_and_report(parser, "audit-shadows", compute, format_summary, args.json, args.quiet)
 
