@@ -26,6 +26,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .threads import thread_map
+
 DEPTH_SCALE_MM = 0.1  # uint16 depth * 0.1 = mm: exact to 0.1 mm, up to 6.5535 m
 TRIGGER_MASK_SUFFIX = "trigger"  # trigger masks: mask/IIIIII_trigger.png, kept out of scene_gt.json's gt indices
 _FRAMES = ".frames"
@@ -97,14 +99,23 @@ def write_json_atomic(path, obj) -> str:
     return write_bytes_atomic(path, dumps_json(obj).encode("utf-8"))
 
 
+# zlib levels. Colour images at 1: a path-traced frame at low spp is mostly noise, which level 3 packs 5 % smaller
+# at twice the time (640 x 480 at 8 spp: 410 against 432 kB, 52 against 28 ms); depth and masks compress 20 to 30 %
+# better at 3 and take 5 to 12 ms there. Levels change the file bytes, never the pixels.
+PNG_LEVEL_COLOUR = 1
+PNG_LEVEL = 3
+
+
 def encode_png(img: np.ndarray) -> bytes:
     """PNG bytes of a (H,W) uint8/uint16/bool or (H,W,3) RGB uint8 image (RGB order, not BGR)."""
     img = np.asarray(img)
     if img.dtype == bool:
         img = img.astype(np.uint8) * 255
+    level = PNG_LEVEL
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+        level = PNG_LEVEL_COLOUR
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, level])
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()
@@ -278,28 +289,23 @@ class SceneWriter:
     def write_frame(self, fr: FrameRecord) -> None:
         d, i = self.dir, fr.im_id
         depth_u16 = depth_mm_to_uint16(fr.depth_mm, self.depth_scale_mm)
-        files = {}
-
-        def put(rel: str, data: bytes):
-            files[rel] = write_bytes_atomic(d / rel, data)
-
-        put(rgb_name(i), encode_png(fr.rgb))
-        if self.write_exr and fr.rgb_linear is not None:
-            write_exr_rgb(d / rgb_name(i, "exr"), fr.rgb_linear)
-            files[rgb_name(i, "exr")] = sha256_bytes((d / rgb_name(i, "exr")).read_bytes())
-        put(depth_name(i), encode_png(depth_u16))
+        pngs = [(rgb_name(i), fr.rgb), (depth_name(i), depth_u16)]  # (relative path, image), in writing order
         depth_valid = depth_u16 > 0
         gt, info = [], []
         for k, ob in enumerate(fr.objects):
-            put(mask_name(i, k, False), encode_png(ob.mask))
-            put(mask_name(i, k, True), encode_png(ob.mask_visib))
+            pngs += [(mask_name(i, k, False), ob.mask), (mask_name(i, k, True), ob.mask_visib)]
             gt.append(pose_entry(ob.R, ob.t_mm, ob.obj_id))
             info.append(gt_info_entry(ob.mask, ob.mask_visib, depth_valid, ob.bbox_obj, ob.px_count_all))
-        for folder, img in fr.extra_images.items():
-            put(f"{folder}/{i:06d}.png", encode_png(img))
+        pngs += [(f"{folder}/{i:06d}.png", img) for folder, img in fr.extra_images.items()]
         for label, (m, mv) in fr.extra_masks.items():
-            put(mask_name(i, label, False), encode_png(m))
-            put(mask_name(i, label, True), encode_png(mv))
+            pngs += [(mask_name(i, label, False), m), (mask_name(i, label, True), mv)]
+        encoded = thread_map(encode_png, [img for _, img in pngs])  # zlib releases the GIL: one PNG per core
+        files = {}
+        for (rel, _), data in zip(pngs, encoded):
+            files[rel] = write_bytes_atomic(d / rel, data)
+        if self.write_exr and fr.rgb_linear is not None:
+            write_exr_rgb(d / rgb_name(i, "exr"), fr.rgb_linear)
+            files[rgb_name(i, "exr")] = sha256_bytes((d / rgb_name(i, "exr")).read_bytes())
         record = {"gt": gt, "gt_info": info,
                   "camera": camera_entry(fr.K, self.depth_scale_mm, fr.R_w2c, fr.t_w2c_mm), "files": files}
         if fr.attack is not None:

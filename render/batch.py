@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from posepoison.core import bop
+from posepoison.core.threads import cpu_cores
 from .dataset_job import Job, RenderSettings
 from .manifest import (ShardLock, finalize_shard, folder_sha256, merge_manifest, pending_frames, repair_shard,
                        verify_dataset, wait_for_shard)
@@ -34,14 +35,6 @@ from .pipeline import (claim_new_output, discard_failed_output, finish_run, prep
 from .progress import Progress
 
 STAGES = ("scene_update", "geometry", "render", "encode_write", "other")
-
-
-def cpu_cores() -> int:
-    """Cores this process may run on (the affinity mask, which batch schedulers set), else os.cpu_count()."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:
-        return os.cpu_count() or 1
 
 
 @dataclass

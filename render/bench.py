@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     print(f"scene build {t_build:.2f} s; first frame (kernel compile) {first:.2f} s")
     total_cpu = sum(np.mean(v) for v in cpu.values())
     print(f"  {'stage':13s} {'wall ms':>8s} {'share':>7s} {'CPU ms':>8s} {'share':>7s}  (stages run one after the "
-          f"other here; render-poison writes a frame while the next renders)")
+          f"other, as render-poison runs them)")
     for k, v in stages.items():
         print(f"  {k:13s} {np.mean(v) * 1000:8.1f} {100 * np.mean(v) / total:6.1f}% {np.mean(cpu[k]) * 1000:8.1f} "
               f"{100 * np.mean(cpu[k]) / total_cpu:6.1f}%")
