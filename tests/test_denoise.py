@@ -19,10 +19,11 @@ needs_pyoidn = pytest.mark.skipif(not HAS_PYOIDN, reason="pyoidn not installed (
 TINY = dict(frames=2, test_frames=0, spp=4, size=(64, 48), threads=1)
 
 # sha256 of the tiny render's files (TINY, seed 0, scenes/ycb_banana.xml, llvm_ad_rgb, Mitsuba 3.9.1) from the code
-# before --denoise existed
+# before --denoise existed; the two RGB hashes since RGB PNGs are written at zlib level 1 (the same pixels: they
+# re-encode at level 3 to the bytes recorded before)
 GOLDEN_LLVM = {
-    "rgb/000000.png": "04f890e1d6e2d4417dfe6f22ec61f5b62dc12ad976341917edb44ad255f92eba",
-    "rgb/000001.png": "be4bc55bcebb3153a644fbf2a6c884808fe622a90e7c6829358075316861f9c6",
+    "rgb/000000.png": "e6c45ca61c1d455862973ba6072873c29770a9e673aaa81312529b553f870db2",
+    "rgb/000001.png": "ea37398875a1c5fd0f40bcb3904d4799d9cedf1df8a8379e948db97a72b2b8e6",
     "depth/000000.png": "8967012f6ea87b226d0fef28e0443e74c2ec38a6f4c0297b71155ddb462ad205",
     "depth/000001.png": "1e261b8096d26efaf9d7fdf8c141fca1b651d8dd7b1ae4cb4ab17695e71febce",
     "mask/000000_000000.png": "1e13dfcfddf0900deea392fd652cdc7306491b57236465bf1603d152dd6b71f9",
