@@ -271,7 +271,9 @@ def figure(data, rows: list[dict], path, seed: int = 0) -> Path:
     tiles = []
     for r in top:
         sd = by_name[r["scene"]]
-        cam = cams.setdefault(sd, bop.read_scene_camera(sd))[r["im_id"]]
+        if sd not in cams:  # not setdefault: its default argument would read the file every time
+            cams[sd] = bop.read_scene_camera(sd)
+        cam = cams[sd][r["im_id"]]
         rgb = bop.read_rgb(sd, r["im_id"])
         f = frame_score(rgb, bop.read_depth_mm(sd, r["im_id"], cam["depth_scale"]), cam["K"],
                         np.random.default_rng([seed, r["im_id"]]), bands=True)
