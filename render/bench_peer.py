@@ -128,16 +128,16 @@ def scene_desc(ms, xml_text: str, scene_path) -> tuple[dict, dict]:
                 raise ValueError(f"shape {sid}: emitter type {em.get('type')!r} is not translated; use an area light")
             d["radiance"] = _floats(_named(em, "radiance").get("value"))
         if sid in ms.roles:
-            faces = np.array(ms.params[f"{sid}.faces"], dtype=np.int64).reshape(-1, 3)
+            faces = ms.mesh_buffer(sid, "faces").astype(np.int64).reshape(-1, 3)  # full size, hidden or not
             arrays[f"{sid}.v"], arrays[f"{sid}.f"] = ms.base_v[sid], faces
             if ms.base_n[sid] is not None:
                 arrays[f"{sid}.n"] = ms.base_n[sid]
-            key_uv = f"{sid}.vertex_texcoords"
-            if key_uv in ms.params and np.array(ms.params[key_uv]).size:
-                arrays[f"{sid}.uv"] = np.array(ms.params[key_uv], dtype=np.float64).reshape(-1, 2)
+            uv = ms.mesh_buffer(sid, "vertex_texcoords")
+            if uv is not None:
+                arrays[f"{sid}.uv"] = uv.astype(np.float64).reshape(-1, 2)
             attr = d["material"].get("attribute")
             if attr is not None:
-                arrays[f"{sid}.color"] = np.array(ms.params[f"{sid}.{attr}"], dtype=np.float64).reshape(-1, 3)
+                arrays[f"{sid}.color"] = ms.mesh_buffer(sid, attr).astype(np.float64).reshape(-1, 3)
             d.update(posed=True, to_world=np.eye(4).tolist())
         elif sh.get("type") == "rectangle":
             arrays[f"{sid}.v"], arrays[f"{sid}.f"] = RECTANGLE_V, RECTANGLE_F
@@ -546,7 +546,8 @@ def main(argv=None) -> int:
     from .dataset_job import Job, RenderSettings
     from .denoise import OidnDenoiser, oidn_version
     from .sampling import render_seed
-    from .scene_spec import SceneError, parse_define
+    from .cli import defines_from_args
+    from .scene_spec import SceneError
     say = (lambda *x: None) if a.quiet else (lambda msg: print(msg, file=sys.stderr, flush=True))
     try:
         spps = sorted({int(x) for x in a.spp.split(",") if x.strip()})
@@ -557,7 +558,7 @@ def main(argv=None) -> int:
             raise ValueError(f"--out {out} is a file; give a folder")
         out.mkdir(parents=True, exist_ok=True)
         s = RenderSettings(scene=a.scene, out=str(out / "dataset"), spp=spps[0], size=parse_size_arg(a.size),
-                           variant=a.variant, threads=a.threads, defines=dict(parse_define(d) for d in a.defines))
+                           variant=a.variant, threads=a.threads, defines=defines_from_args(a.defines, a.scene))
         job = Job(s)
         fr = job.renderer
         lights = record_lights(fr.ms)

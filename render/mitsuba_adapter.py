@@ -23,8 +23,10 @@ from .meshes import convert_to_ply, linear_color_ply, ply_has_vertex_colors, rea
 from posepoison.core.pose import transform_points
 from .scene_spec import CONVERTIBLE, SceneSpec
 
-# A hidden object collapses to this point: zero-area triangles are never hit. Not a far-away point: that changed the
-# scene's bounds and, through them, a few RGB pixels of later frames (measured: frames depended on render history).
+# A hidden object shrinks to one zero-area triangle at this point: never hit, and outside the BVH's work (its full
+# mesh collapsed to a point cost as much as drawing it: measured, distractor pool at 8 spp render 0.63 -> 1.0 s).
+# Not a far-away point: that changed the scene's bounds and, through them, a few RGB pixels of later frames
+# (measured: frames depended on render history).
 HIDDEN_POINT_M = (0.0, 0.0, 0.0)
 PEEL_EPS_M = 1e-5
 MAX_PEEL_LAYERS = 64
@@ -32,13 +34,13 @@ MI_FROM_CV = np.diag([-1.0, -1.0, 1.0, 1.0])  # Mitsuba camera axes: x left, y u
 AUX_AOVS = "albedo:albedo,nn:sh_normal"  # the channels of render_rgb_aux's second pass: albedo RGB, normal XYZ
 
 
-def aligned_f32(a: np.ndarray, align: int = 64) -> np.ndarray:
-    """A float32 copy of a 1-D array starting on a 64-byte boundary.
+def aligned_array(a, dtype=np.float32, align: int = 64) -> np.ndarray:
+    """A flat `dtype` (4-byte: float32, uint32) copy of an array starting on a 64-byte boundary.
 
     drjit reads numpy memory in place and compiles loads for its alignment: an unaligned buffer gives a different
     kernel, so geometry casts recompiled about 6 kernels per frame (77 ms) depending on where numpy allocated."""
-    a = np.asarray(a, dtype=np.float32).reshape(-1)
-    buf = np.empty(a.size + align // 4, dtype=np.float32)
+    a = np.asarray(a, dtype=dtype).reshape(-1)
+    buf = np.empty(a.size + align // 4, dtype=dtype)
     off = (-buf.ctypes.data % align) // 4
     out = buf[off:off + a.size]
     out[:] = a
@@ -215,7 +217,27 @@ def build_scene_xml(spec: SceneSpec, cache_dir: Path, rand=None, distractors=(),
     for k, (mesh, scale) in enumerate(distractors):
         sh = ET.SubElement(root, "shape", type="ply", id=f"distractor_{k}")
         _prepare_mesh_shape(sh, Path(mesh), scale, False, cache_dir)
+    _share_distractor_bsdfs(root)
     return ET.tostring(root, encoding="unicode")
+
+
+def _share_distractor_bsdfs(root: ET.Element) -> None:
+    """Distractors with the same material (vertex colours, a plain colour) reference one BSDF: each BSDF in a scene
+    costs every path vertex time, hit or not (measured: 24 distractor slots, 8 spp, render 0.72 -> 0.58 s with the
+    pool's vertex-colour materials shared, 0.53 s without the pool); same pixels."""
+    first = {}
+    for sh in list(root.iter("shape")):
+        b = sh.find("bsdf")
+        if not (sh.get("id") or "").startswith("distractor_") or b is None:
+            continue
+        key = ET.tostring(b)
+        if key not in first:
+            first[key] = f"dr_bsdf_{len(first)}"
+            shared = copy.deepcopy(b)
+            shared.set("id", first[key])
+            root.insert(list(root).index(sh), shared)
+        sh.remove(b)
+        ET.SubElement(sh, "ref", id=first[key])
 
 
 class MitsubaScene:
@@ -253,6 +275,9 @@ class MitsubaScene:
             key_n = f"{r}.vertex_normals"
             self.base_n[r] = (np.array(self.params[key_n], dtype=np.float64).reshape(-1, 3)
                               if key_n in self.params and dr.width(self.params[key_n]) > 0 else None)
+        # a role's faces and other per-vertex buffers (uv, vertex colours) at full size, put back when it is shown
+        self._full = {k: aligned_array(self.params[k], np.array(self.params[k]).dtype)
+                      for r in self.roles for k in self._shape_buffer_keys(r)}
         self.shape_key = {}
         for s in self.scene.shapes():
             self.shape_key[s.id()] = self._ptr_key(s)
@@ -303,26 +328,62 @@ class MitsubaScene:
             self.sensor.set_camera(self.T_c2w, (i.fx, i.fy, i.cx, i.cy))
 
     # ---- objects
+    def _shape_buffer_keys(self, role: str) -> list:
+        """Parameter keys of a role's faces and per-vertex buffers other than positions and normals (non-empty)."""
+        keep = lambda k: k == f"{role}.faces" or (k.startswith(f"{role}.vertex_") and k not in (
+            f"{role}.vertex_positions", f"{role}.vertex_normals"))
+        return [k for k in self.params.keys() if keep(k) and dr.width(self.params[k]) > 0]
+
+    def mesh_buffer(self, role: str, name: str) -> np.ndarray | None:
+        """A role's full-size flat buffer `name` ('faces', 'vertex_texcoords', 'vertex_color', ...), hidden or not;
+        None when its mesh has none."""
+        key = f"{role}.{name}"
+        return self._full[key].copy() if key in self._full else None
+
     def set_object_pose(self, role: str, T_m2w: np.ndarray | None) -> None:
-        """Place an object of interest (model frame to world, metres), or hide it with None (a no-op when it is
-        hidden already: its buffers would be the same bytes, and a changed buffer makes update() rebuild the BVH)."""
+        """Place an object of interest (model frame to world, metres), or hide it with None: one zero-area triangle
+        at HIDDEN_POINT_M (a no-op when it is hidden already: its buffers would be the same bytes, and a changed
+        buffer makes update() rebuild the BVH)."""
         v0, n0 = self.base_v[role], self.base_n[role]
         if T_m2w is None and role in self._hidden:
             return
+        was_hidden = role in self._hidden
         (self._hidden.add if T_m2w is None else self._hidden.discard)(role)
+        keys = [k for k in self._full if k.startswith(f"{role}.")]
         if T_m2w is None:
-            v = np.tile(np.array(HIDDEN_POINT_M), (len(v0), 1))
-            n = None if n0 is None else np.tile([0.0, 0.0, 1.0], (len(n0), 1))
+            v = np.tile(np.array(HIDDEN_POINT_M), (3, 1))
+            n = None if n0 is None else np.tile([0.0, 0.0, 1.0], (3, 1))
+            for k in keys:  # faces -> one triangle; per-vertex buffers -> 3 vertices of zeros, same stride
+                self._assign(k, aligned_array([0, 1, 2], np.uint32) if k.endswith(".faces") else
+                             aligned_array(np.zeros(3 * (self._full[k].size // len(v0)))))
         else:
             v = transform_points(T_m2w, v0)
             n = None if n0 is None else n0 @ np.asarray(T_m2w)[:3, :3].T
+            if was_hidden:
+                for k in keys:
+                    self._assign(k, self._full[k])
         self._set_buffer(f"{role}.vertex_positions", v)
         if n is not None:
             self._set_buffer(f"{role}.vertex_normals", n)
 
     def _set_buffer(self, key: str, values: np.ndarray) -> None:
         """Assign a flat float buffer parameter in the variant's own array type."""
-        self.params[key] = type(self.params[key])(aligned_f32(values))
+        self._assign(key, aligned_array(values))
+
+    def _assign(self, key: str, flat: np.ndarray) -> None:
+        """params[key] = flat (an aligned numpy buffer) in the parameter's own array type, also where its length
+        changes: SceneParameters' no-op check compares element-wise first, which raises on a length change in the
+        scalar variant (Mitsuba 3.9.1), so that case marks the key dirty and sets it as __setitem__ would."""
+        value = type(self.params[key])(flat)
+        if dr.width(self.params[key]) == dr.width(value):
+            self.params[key] = value
+            return
+        cur, value_type, node, _ = self.params.properties[key]
+        self.params.set_dirty(key)
+        if value_type is None:
+            self.params.set_property(cur, value)
+        else:
+            self.params.set_property(cur, value_type, value)
 
     # ---- lights
     def _init_lights(self):
@@ -391,10 +452,12 @@ class MitsubaScene:
             if key not in self.params:
                 continue
             if key not in self._tint_base:
-                self._tint_base[key] = np.array(self.params[key])
+                self._tint_base[key] = self._full[key] if key in self._full else np.array(self.params[key])
             base = self._tint_base[key]
-            if key.endswith("vertex_color"):
-                self._set_buffer(key, base.reshape(-1, 3) * tint)
+            if key.endswith("vertex_color"):  # a hidden role takes its colours when it is shown again
+                self._full[key] = aligned_array(base.reshape(-1, 3) * tint)
+                if role not in self._hidden:
+                    self._set_buffer(key, self._full[key])
             else:
                 hi = 255.0 if base.dtype == np.uint8 else np.inf
                 new = np.clip(base.astype(np.float64) * tint[: base.shape[-1]], 0, hi).astype(base.dtype)
@@ -443,7 +506,7 @@ class MitsubaScene:
         (t (N,) metres, hit key (N,) or -1)."""
         origins = np.asarray(origins, dtype=np.float64)
         if self.vectorized:
-            col = lambda a, j: mi.Float(aligned_f32(a[:, j]))
+            col = lambda a, j: mi.Float(aligned_array(a[:, j]))
             o = (mi.Point3f(*[float(x) for x in origins]) if origins.ndim == 1 else
                  mi.Point3f(*[col(origins, j) for j in range(3)]))
             d = mi.Vector3f(*[col(dirs, j) for j in range(3)])

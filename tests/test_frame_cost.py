@@ -1,6 +1,7 @@
 """The fixed per-frame work, made cheaper without changing a byte: exact geometry traces its rays once and the stable
-resting poses of a mesh are computed once per content and read back bit for bit; a failed write still fails the
-run; the bare renderer bench-overhead compares with draws the pipeline's frames."""
+resting poses of a mesh are computed once per content and read back bit for bit; a hidden object leaves one
+zero-area triangle in the scene and comes back bit for bit; distractors of one material share a BSDF; a failed
+write still fails the run; the bare renderer bench-overhead compares with draws the pipeline's frames."""
 from __future__ import annotations
 
 import json
@@ -56,6 +57,51 @@ def test_geometry_traces_each_ray_batch_once(tmp_path):
         dr.set_flag(dr.JitFlag.KernelHistory, False)
     assert len(launched) == 1, [k.get("operation_count") for k in launched]
     assert depth.shape == (48, 64) and visible["target"].any() and set(visible) >= {"target", "trigger"}
+
+
+def test_hidden_object_is_one_triangle_and_comes_back_bit_for_bit(tmp_path):
+    """A hidden distractor slot keeps one zero-area triangle (its whole mesh collapsed to a point cost the BVH and
+    every ray as much as drawing it); shown again, its faces, colours and the rendered pixels are those of a scene that
+    never hid it, and a tint set while it was hidden is what it shows with."""
+    import drjit as dr
+    from posepoison.render.dataset_job import Job, RenderSettings
+    from posepoison.render.randomize import RandomizationConfig
+    s = RenderSettings(scene=str(DEFAULT_SCENE), out=str(tmp_path / "ds"), spp=2, size=(64, 48),
+                       randomization=RandomizationConfig(distractors=(1, 2), distractor_dir="builtin"))
+    from posepoison.render.bench import pose_frame
+    fr = Job(s).renderer
+    ms = fr.ms                # the pool is hidden from the start; mesh_buffer holds its buffers as loaded
+    T_target = pose_frame(fr, s, 0)[1]
+    role = "distractor_0"
+    faces0, colour0 = ms.mesh_buffer(role, "faces"), ms.mesh_buffer(role, "vertex_color")
+    assert faces0.size > 3 and colour0.size == 3 * len(ms.base_v[role])
+    # the builtin pool's vertex-colour materials are one BSDF, the objects of interest keep their own
+    bsdfs = {sh.id(): sh.bsdf() for sh in ms.scene.shapes()}
+    pool = [k for k in bsdfs if k.startswith("distractor_")]
+    assert len(pool) > 3 and len({id(bsdfs[k]) for k in pool}) == 1 and bsdfs["target"] is not bsdfs[pool[0]]
+    T = T_target.copy()
+    T[:3, 3] += (0.0, 0.0, 0.12)   # above the target, in view
+    ms.set_object_pose(role, T)
+    ms.update()
+    img_fresh = ms.render_rgb(7)
+    assert np.array_equal(np.array(ms.params[f"{role}.faces"]), faces0)
+    ms.set_object_pose(role, None)
+    ms.update()
+    assert dr.width(ms.params[f"{role}.faces"]) == 3 and dr.width(ms.params[f"{role}.vertex_positions"]) == 9
+    assert dr.width(ms.params[f"{role}.vertex_color"]) == 9
+    assert not np.array_equal(ms.render_rgb(7), img_fresh)
+    ms.set_object_pose(role, T)
+    ms.update()
+    assert np.array_equal(np.array(ms.params[f"{role}.faces"]), faces0)
+    assert np.array_equal(np.array(ms.params[f"{role}.vertex_color"]), colour0)
+    assert np.array_equal(ms.render_rgb(7), img_fresh)
+    ms.set_object_pose(role, None)
+    ms.set_object_tint(role, (0.5, 1.0, 2.0))
+    assert dr.width(ms.params[f"{role}.vertex_color"]) == 9  # a hidden slot takes the tint when shown
+    ms.set_object_pose(role, T)
+    ms.update()
+    got = np.array(ms.params[f"{role}.vertex_color"]).reshape(-1, 3)
+    assert np.allclose(got, colour0.reshape(-1, 3) * (0.5, 1.0, 2.0), rtol=1e-6)
 
 
 def test_write_error_fails_the_run_and_finished_frames_stay(tmp_path, monkeypatch):
