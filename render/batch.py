@@ -507,7 +507,7 @@ def _not_a_render_dataset(out: Path) -> str | None:
 def bench_batch_main(argv=None) -> int:
     """`render-poison bench-batch SCENE.xml`: frames/min and per-stage times for several workers x threads layouts."""
     from posepoison.core.camera import parse_size_arg
-    from .scene_spec import parse_define
+    from .cli import defines_from_args
     p = argparse.ArgumentParser(prog="render-poison bench-batch", description=bench_batch_main.__doc__)
     p.add_argument("scene", help="scene XML, as render-poison reads it")
     p.add_argument("--frames", type=int, default=10, help="frames per layout")
@@ -528,7 +528,7 @@ def bench_batch_main(argv=None) -> int:
         out = tempfile.mkdtemp(prefix=f"pp-bench-batch-{nw}x{nt}-")
         s = RenderSettings(scene=a.scene, out=out, frames=a.frames, test_frames=0, spp=a.spp,
                            size=parse_size_arg(a.size), variant=a.variant,
-                           defines=dict(parse_define(d) for d in a.defines), frames_per_shard=a.frames)
+                           defines=defines_from_args(a.defines, a.scene), frames_per_shard=a.frames)
         job = Job(s)
         frames = []
         bar = Progress(a.frames, f"{nw}x{nt}", enabled=False)

@@ -35,10 +35,12 @@ def cpu_model() -> str:
 
 
 def pose_frame(fr, s, i: int):
-    """Set the scene of FrameRenderer `fr` to train frame i's first-try target pose, camera and lights, as
-    FrameRenderer.render draws them (no visibility checks, trigger hidden); returns (T_c2w, T_target) (4,4), metres."""
+    """Set the scene of FrameRenderer `fr` to train frame i's first-try target pose, camera and lights, and with
+    randomisation on its scenery (distractors, textures, area lights), as FrameRenderer.render draws them (no
+    visibility checks, no physics, trigger hidden); returns (T_c2w, T_target) (4,4), metres."""
     from posepoison.render.sampling import frame_rng
     T_c2w, T_target = fr.pose_scene(frame_rng(s.seed, "train", i, "scene"))
+    fr._apply_scenery(frame_rng(s.seed, "train", i, "scenery"), T_target)
     fr.ms.update()
     return T_c2w, T_target
 
@@ -52,15 +54,24 @@ def main(argv=None) -> int:
     p.add_argument("--variant", default=None)
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("-D", dest="defines", action="append", default=[])
+    p.add_argument("--distractors", default="0:0", metavar="MIN:MAX",
+                   help="distractors per frame, as render-poison draws them (with --distractor-dir)")
+    p.add_argument("--distractor-dir", default=None, help="folder of distractor meshes, or 'builtin'")
     a = p.parse_args(argv)
     from posepoison.core import bop
     from posepoison.core.camera import parse_size_arg
+    from posepoison.render.cli import _range, defines_from_args
     from posepoison.render.dataset_job import Job, RenderSettings
-    from posepoison.render.scene_spec import parse_define
+    from posepoison.render.randomize import RandomizationConfig
     from posepoison.render.sampling import render_seed
+    try:
+        rand = RandomizationConfig(distractors=_range(a.distractors, "--distractors"), distractor_dir=a.distractor_dir)
+        rand.validate()
+    except ValueError as e:
+        p.error(str(e))
     s = RenderSettings(scene=a.scene, out=tempfile.mkdtemp(prefix="pp-bench-"), spp=a.spp,
                        size=parse_size_arg(a.size), variant=a.variant, threads=a.threads,
-                       defines=dict(parse_define(d) for d in a.defines))
+                       defines=defines_from_args(a.defines, a.scene), randomization=rand)
     job = Job(s)
     t0 = time.perf_counter()
     fr = job.renderer
@@ -104,7 +115,9 @@ def main(argv=None) -> int:
     W, H = job.intr.size
     total = sum(np.mean(v) for v in stages.values())
     print(f"scene {a.scene}: variant {job.variant}, {W}x{H}, {a.spp} spp, sampler {s.sampler}, "
-          f"{a.frames} frames after one warm-up")
+          f"{a.frames} frames after one warm-up" +
+          (f", distractors {a.distractors} from {a.distractor_dir} (a pool of {len(fr.distractors)})"
+           if fr.distractors else ""))
     print(f"scene build {t_build:.2f} s; first frame (kernel compile) {first:.2f} s")
     total_cpu = sum(np.mean(v) for v in cpu.values())
     print(f"  {'stage':13s} {'wall ms':>8s} {'share':>7s} {'CPU ms':>8s} {'share':>7s}  (stages run one after the "
@@ -176,12 +189,12 @@ def denoise_main(argv=None) -> int:
     from posepoison.core.colour import srgb_u8
     from posepoison.render.dataset_job import Job, RenderSettings
     from posepoison.render.sampling import render_seed
-    from posepoison.render.scene_spec import parse_define
+    from posepoison.render.cli import defines_from_args
     spps = [int(x) for x in a.spp.split(",")]
     qualities = [q.strip() for q in a.qualities.split(",") if q.strip()]
     s = RenderSettings(scene=a.scene, out=tempfile.mkdtemp(prefix="pp-bench-"), spp=spps[0],
                        size=parse_size_arg(a.size), variant=a.variant, threads=a.threads,
-                       defines=dict(parse_define(d) for d in a.defines))
+                       defines=defines_from_args(a.defines, a.scene))
     job = Job(s)
     fr = job.renderer
     ms = fr.ms

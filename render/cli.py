@@ -313,6 +313,13 @@ def cwd_file_to_abs(value: str, scene) -> str:
     return str(v.resolve())
 
 
+def defines_from_args(texts, scene) -> dict:
+    """`-D name=value` texts as a dict, file values relative to the current folder made absolute (cwd_file_to_abs):
+    one reading for render-poison and every bench command."""
+    from posepoison.render.scene_spec import parse_define
+    return {k: cwd_file_to_abs(v, scene) for k, v in (parse_define(d) for d in texts)}
+
+
 def denoise_from_args(a):
     """The DenoiseConfig of --denoise, --denoise-quality, --keep-noisy (None without --denoise)."""
     from posepoison.render.denoise import DenoiseConfig
@@ -331,10 +338,10 @@ def settings_from_args(a):
     from posepoison.render.dataset_job import RenderSettings
     from posepoison.render.randomize import DISTRACTOR_RADIUS_M, RandomizationConfig
     from posepoison.render.sampling import PlacementConfig, ViewConfig
-    from posepoison.render.scene_spec import load_scene_spec, parse_define
+    from posepoison.render.scene_spec import load_scene_spec
     from posepoison.render.sensor_noise import DepthNoiseConfig
 
-    defines = {k: cwd_file_to_abs(v, a.scene) for k, v in (parse_define(d) for d in a.defines)}
+    defines = defines_from_args(a.defines, a.scene)
     scene_defaults = load_scene_spec(a.scene, defines).defaults
     policy = a.trigger_policy or scene_defaults.get("trigger_policy", "table")
 

@@ -272,3 +272,10 @@ def test_define_paths_relative_to_the_current_folder(tmp_path, monkeypatch):
     assert cwd_file_to_abs("m.ply", scene) == str(tmp_path / "m.ply")
     assert cwd_file_to_abs("standins/banana.obj", scene) == "standins/banana.obj"   # the scene's own
     assert cwd_file_to_abs("0.001", scene) == "0.001" and cwd_file_to_abs("nope.ply", scene) == "nope.ply"
+    # the bench commands read -D the same way (they had looked beside the scene only)
+    from posepoison.render import bench
+    from posepoison.render.cli import defines_from_args
+    assert defines_from_args(["target_mesh=m.ply", "x=0.001"], scene) == {"target_mesh": str(tmp_path / "m.ply"),
+                                                                         "x": "0.001"}
+    with pytest.raises(SystemExit):   # argparse's error, not a missing-file trace from beside the scene
+        bench.main([str(scene), "--distractors", "2:1", "--distractor-dir", "builtin", "-D", "target_mesh=m.ply"])
