@@ -44,8 +44,12 @@ def depth_vis(depth_mm: np.ndarray) -> np.ndarray:
 
 def label(img, text):
     """Write a tile's title in its top-left corner, in place: white over a black stroke, legible on any background."""
-    # two draws of one title: the thick black one is the stroke under the thin white one, not a duplicate
-    cv2.putText(img, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 3, cv2.LINE_AA)
+    # the stroke is the thin title drawn black at the 8 one-pixel offsets: a thicker draw advances wider per glyph,
+    # so its letters drifted right of the white ones along a long title
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            if dx or dy:
+                cv2.putText(img, text, (8 + dx, 22 + dy), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
 
 
