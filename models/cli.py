@@ -118,6 +118,9 @@ def build_predict_parser() -> argparse.ArgumentParser:
     p.add_argument("--segmentation", metavar="SEG_RUN",
                    help="run folder (last.pt) or checkpoint of train-pose --model segmentation: its masks (and their "
                         "boxes) replace the frames' oracle mask_visib, for the network and for --refine icp")
+    p.add_argument("--locate-passes", type=int, default=0, metavar="N",
+                   help="PVNet: N segmentation passes, each re-boxed on the last mask (the first on a box 2 x the "
+                        "coarse pass's component), before the keypoint pass; 0: the keypoints on the coarse pass's box")
     add_threads(p, 0, "torch threads (0: torch's default)")
     add_quiet(p, "the counts stay in the CSV's .predict.json")
     return p
@@ -130,7 +133,7 @@ def predict_main(argv=None):
     try:
         axis = _floats(a.icp_axis, "--icp-axis")
         write_predictions(a.ckpt, a.data, a.out, refine=a.refine, segmentation=a.segmentation, best=a.best,
-                          threads=a.threads, icp_turns=a.icp_turns, icp_axis=axis,
+                          threads=a.threads, icp_turns=a.icp_turns, icp_axis=axis, locate_passes=a.locate_passes,
                           **({"say": _silent} if a.quiet else {}))
     except PredictError as e:
         _fail(p.prog, str(e))

@@ -25,6 +25,8 @@ from .pvnet import largest_component, pose_from_keypoints, vote_keypoints
 from .refine import icp_multistart
 
 N_ICP_POINTS = 2000  # observed depth points used by the ICP refinement
+COARSE_BOX_SCALE = 2.0   # re-boxed location: first crop / coarse component's extent (segmentation: real IoU 0.454 ->
+                         # 0.534 against 1.3)
 
 
 def uses_oracle_mask(kind: str) -> bool:
@@ -57,10 +59,35 @@ def detect_box(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_S
 
 
 @torch.no_grad()
+def locate(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE, passes: int = 0,
+           coarse_scale: float = COARSE_BOX_SCALE):
+    """(mask, box) of the target in an (H,W,3) uint8 image from a network whose first output is 2-class segmentation
+    logits. passes 0: the coarse pass alone (detect_box at crop_scale; mask None). passes >= 1: the coarse component
+    boxed at coarse_scale, then `passes` fine passes, each on the crop_scale box of the last mask; the mask is the
+    last non-empty one (a later pass that loses it stops), the box the crop_scale box of it. (None, None) when the
+    coarse pass finds nothing."""
+    if passes <= 0:
+        return None, detect_box(model, rgb, size, crop_scale)
+    h, w = rgb.shape[:2]
+    mask, box = None, detect_box(model, rgb, size, coarse_scale)
+    for _ in range(passes):
+        if box is None:
+            break
+        prob_c = torch.softmax(model(crop_tensor(rgb, box, size))[0][0].float(), 0)[1].numpy()
+        full = data.paste_crop(np.ascontiguousarray(prob_c, np.float32), box, (h, w)) > 0.5
+        if not full.any():
+            break
+        mask = largest_component(full)
+        box = data.box_from_mask(mask, crop_scale)
+    return mask, (None if mask is None else data.box_from_mask(mask, crop_scale))
+
+
+@torch.no_grad()
 def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, generator: torch.Generator,
-                  crop_scale: float = data.BOX_SCALE):
-    """(R (3,3), t (3,) mm, score) from the image alone, or None when nothing is segmented."""
-    box2 = detect_box(model, frame.rgb, size, crop_scale)
+                  crop_scale: float = data.BOX_SCALE, passes: int = 0):
+    """(R (3,3), t (3,) mm, score) from the image alone, or None when nothing is segmented. The keypoint pass runs on
+    the box `locate` finds with `passes` re-boxed segmentation passes (0: on the coarse pass's box)."""
+    box2 = locate(model, frame.rgb, size, crop_scale, passes)[1]
     if box2 is None:
         return None
     seg2, vec2 = model(crop_tensor(frame.rgb, box2, size))
@@ -101,15 +128,16 @@ def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: Ob
 
 def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
                   n_points: int, seed: int, refine_points_mm=None, crop_scale: float = data.BOX_SCALE,
-                  icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0)):
+                  icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0):
     """Dispatch on the model kind; randomness (RANSAC, point sampling) is seeded by (seed, scene_id, im_id).
     crop_scale: crop side / the visible mask's bbox side, as the network was trained (TrainSettings.crop_scale).
+    locate_passes: PVNet's re-boxed segmentation passes before its keypoint pass (`locate`; 0: the coarse pass's box).
 
     refine_points_mm: `refine.surface_tree` of dense model surface samples (mm, built once per object); when given,
     the network's pose is refined by ICP on the frame's depth inside its visible mask (frames without mask or depth
     keep the network's pose), started from icp_turns turns of it about the model's icp_axis
     (`refine.icp_multistart`; 1: from the network's pose alone)."""
-    res = _predict_network(kind, model, ref, frame, geom, size, n_points, seed, crop_scale)
+    res = _predict_network(kind, model, ref, frame, geom, size, n_points, seed, crop_scale, locate_passes)
     if res is None or refine_points_mm is None or frame.mask is None:
         return res
     from posepoison.core.camera import depth_to_points
@@ -122,11 +150,11 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
 
 
 def _predict_network(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
-                     n_points: int, seed: int, crop_scale: float):
+                     n_points: int, seed: int, crop_scale: float, locate_passes: int = 0):
     if kind in ("pvnet", "posediffusion"):
         g = torch.Generator().manual_seed(int(np.random.default_rng([seed, ref.scene_id, ref.im_id]).integers(1 << 62)))
         if kind == "posediffusion":
             return predict_posediffusion(model, ref, frame, geom, size, g, crop_scale)
-        return predict_pvnet(model, frame, ref.K, geom, size, g, crop_scale)
+        return predict_pvnet(model, frame, ref.K, geom, size, g, crop_scale, locate_passes)
     return predict_densefusion(model, ref, frame, geom, size, n_points,
                                np.random.default_rng([seed, ref.scene_id, ref.im_id]), crop_scale)

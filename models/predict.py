@@ -39,6 +39,7 @@ class Predictor:
     seg: tuple | None = None
     icp_turns: int = 1                  # ICP starts: the estimate turned 360/icp_turns degrees at a time about icp_axis
     icp_axis: tuple = (0.0, 0.0, 1.0)   # model frame
+    locate_passes: int = 0              # PVNet: re-boxed segmentation passes before the keypoint pass (infer.locate)
 
     @property
     def mask_source(self) -> str:
@@ -56,7 +57,7 @@ def checkpoint_path(run, best: bool = False) -> Path:
 
 
 def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool = False, icp_turns: int = 1,
-                   icp_axis=(0.0, 0.0, 1.0)) -> Predictor:
+                   icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0) -> Predictor:
     """The Predictor of a pose run folder (or checkpoint file); ValueError or FileNotFoundError naming the fix."""
     from .train import load_checkpoint, model_from_checkpoint
     if refine not in REFINES:
@@ -68,8 +69,13 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
     icp_axis = tuple(float(x) for x in icp_axis)
     if len(icp_axis) != 3 or not np.isfinite(icp_axis).all() or np.linalg.norm(icp_axis) == 0:
         raise ValueError(f"--icp-axis must be a non-zero model-frame direction x,y,z, got {icp_axis}")
+    if int(locate_passes) != locate_passes or locate_passes < 0:
+        raise ValueError(f"--locate-passes must be a whole number >= 0, got {locate_passes}")
     ck_path = checkpoint_path(run, best)
     kind, model, s, geom = model_from_checkpoint(load_checkpoint(ck_path), where=ck_path)
+    if locate_passes and kind != "pvnet":
+        raise ValueError(f"--locate-passes: {kind} takes its box from a mask (oracle or --segmentation); only PVNet "
+                         "finds the object itself; drop --locate-passes")
     if kind == "segmentation":
         raise ValueError(f"--ckpt {ck_path} is a segmentation run; pass a pose run as --ckpt and this one as "
                          "--segmentation")
@@ -84,7 +90,7 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
         except (ValueError, FileNotFoundError) as e:
             raise ValueError(f"--segmentation: {e}") from None
     return Predictor(ck_path, kind, model, s, geom, refine, None if segmentation is None else str(segmentation), seg,
-                     int(icp_turns), icp_axis)
+                     int(icp_turns), icp_axis, int(locate_passes))
 
 
 def icp_surface(p: Predictor, refs: list):
@@ -123,7 +129,7 @@ def predict_refs(p: Predictor, refs: list, dense=None) -> tuple:
             frame = replace(frame, mask=pred)
         res = infer.predict_frame(p.kind, p.model, ref, frame, p.geom, s.crop_size, s.n_points, s.seed,
                                   refine_points_mm=dense, crop_scale=s.crop_scale, icp_turns=p.icp_turns,
-                                  icp_axis=p.icp_axis)
+                                  icp_axis=p.icp_axis, locate_passes=p.locate_passes)
         dt = time.perf_counter() - t0
         if res is None:
             n_fail += 1
@@ -138,7 +144,7 @@ def predict_refs(p: Predictor, refs: list, dense=None) -> tuple:
 
 
 def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, best: bool = False,
-            threads: int = 0, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0)) -> list:
+            threads: int = 0, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0) -> list:
     """The target's pose in every frame of `data_dirs` (a split or scene folder, or a list of them) by the pose run
     `run` (a run folder: its last.pt, best.pt with best=True; or a checkpoint file), as predict-pose predicts them:
     list[bop.PoseEstimate] (scene_id, im_id, obj_id, score, R (3,3), t_mm (3,) model -> camera in mm, time_s),
@@ -147,11 +153,12 @@ def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, bes
     refine: None or "none", or "icp" (refine each pose by ICP on the frame's depth inside its mask); segmentation:
     a segmentation run (folder or checkpoint) whose masks replace the frames' mask_visib; threads: torch CPU threads
     (0: torch's default); icp_turns, icp_axis: ICP also started from the estimate turned about that model-frame axis
-    (models/refine.icp_multistart). ValueError or FileNotFoundError naming the fix."""
+    (models/refine.icp_multistart); locate_passes: PVNet's re-boxed segmentation passes before its keypoint pass
+    (infer.locate; 0: the coarse pass's box). ValueError or FileNotFoundError naming the fix."""
     if threads > 0:
         torch.set_num_threads(threads)
     p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
-                       icp_axis=icp_axis)
+                       icp_axis=icp_axis, locate_passes=locate_passes)
     refs = data.index_frames(_dirs(data_dirs), labelled=False)
     return predict_refs(p, refs, icp_surface(p, refs))[0]
 
@@ -161,7 +168,8 @@ def _stderr(msg: str) -> None:
 
 
 def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, segmentation=None, best: bool = False,
-                      threads: int = 0, say=_stderr, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0)) -> Path:
+                      threads: int = 0, say=_stderr, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0),
+                      locate_passes: int = 0) -> Path:
     """predict-pose: `predict`'s poses written as a BOP results CSV at `out` (default: in the run folder, named as
     bop_toolkit parses it, default_results_name) and its .predict.json (prediction_meta_path); returns the CSV's
     path. `say` takes the progress lines (default: stderr). PredictError naming the fix, before predicting where
@@ -171,7 +179,7 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
         torch.set_num_threads(threads)
     try:
         p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
-                           icp_axis=icp_axis)
+                           icp_axis=icp_axis, locate_passes=locate_passes)
         out = Path(out) if out else p.ck_path.parent / default_results_name(p.kind, data_dirs)
         refs = data.index_frames(data_dirs, labelled=False)
     except (ValueError, FileNotFoundError) as e:
@@ -185,7 +193,8 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
     est, counts, ious = predict_refs(p, refs, dense)
     bop.write_results_csv(out, est)
     meta = {"ckpt": str(p.ck_path), "data": [str(d) for d in data_dirs], "refine": p.refine, "mask": p.mask_source,
-            **({"icp_turns": p.icp_turns, "icp_axis": list(p.icp_axis)} if p.icp_turns > 1 else {}), **counts}
+            **({"icp_turns": p.icp_turns, "icp_axis": list(p.icp_axis)} if p.icp_turns > 1 else {}),
+            **({"locate_passes": p.locate_passes} if p.locate_passes else {}), **counts}
     say(f"{len(est)} poses written to {out} ({counts['frames_without_pose']} frames without a detection)")
     if p.seg is not None:
         n_unseg, miou = counts["frames_not_segmented"], counts["mean_iou_vs_mask_visib"]

@@ -27,11 +27,10 @@ import torch
 from torch.nn import functional as F
 
 from . import SEGMENTATION, data
-from .infer import crop_tensor, detect_box
-from .pvnet import PVNet, largest_component
+from .infer import COARSE_BOX_SCALE, locate
+from .pvnet import PVNet
 
 KIND = SEGMENTATION
-COARSE_BOX_SCALE = 2.0   # first crop / coarse component's extent (1.3 before: real IoU 0.454 -> 0.534 alone)
 FINE_PASSES = 3          # fine passes, each re-boxed on the last mask (with the 2.0 box: real IoU 0.534 -> 0.551)
 
 
@@ -52,19 +51,8 @@ def predict_mask(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX
     """(H,W) bool mask of the target in an (H,W,3) uint8 image: the coarse pass, then `passes` fine passes, the first
     on a box `coarse_scale` x the coarse component, each next one on a box `crop_scale` x the last mask (module
     docstring); all False when the coarse pass finds nothing, the last non-empty mask when a later pass loses it."""
-    h, w = rgb.shape[:2]
-    mask = np.zeros((h, w), bool)
-    box = detect_box(model, rgb, size, coarse_scale)
-    for _ in range(passes):
-        if box is None:
-            break
-        prob_c = torch.softmax(model(crop_tensor(rgb, box, size))[0][0].float(), 0)[1].numpy()
-        full = data.paste_crop(np.ascontiguousarray(prob_c, np.float32), box, (h, w)) > 0.5
-        if not full.any():
-            break
-        mask = largest_component(full)
-        box = data.box_from_mask(mask, crop_scale)
-    return mask
+    mask = locate(model, rgb, size, crop_scale, passes, coarse_scale)[0]
+    return np.zeros(rgb.shape[:2], bool) if mask is None else mask
 
 
 def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:

@@ -118,6 +118,9 @@ def test_bad_segmentation_runs_exit_2(dataset, seg_run, df_run, tmp_path, capsys
     _exit_2(cli.predict_main, ["--ckpt", run, "--data", dataset / "train", "--out", tmp_path / "p.csv"], capsys,
             "is a segmentation run; pass a pose run as --ckpt")
     _exit_2(S.main, ["--ckpt", df_run, "--data", dataset / "train"], capsys, "not a segmentation run")
+    base = ["--ckpt", df_run, "--data", dataset / "train", "--out", tmp_path / "p.csv", "--locate-passes"]
+    _exit_2(cli.predict_main, base + ["2"], capsys, "--locate-passes: densefusion takes its box from a mask")
+    _exit_2(cli.predict_main, base + ["-1"], capsys, "--locate-passes must be a whole number >= 0")
     assert not (tmp_path / "p.csv").exists() and not (tmp_path / "p.predict.json").exists()
 
 
@@ -162,3 +165,19 @@ def test_a_wider_first_box_and_re_boxing_recover_an_object_the_coarse_pass_sees_
     assert S.mask_iou(full, true) > 0.99 and m.calls == 1 + S.FINE_PASSES  # 1.0; one pass of 1.3: 0.54
     # nothing found by the coarse pass: an empty mask, no fine pass
     assert not S.predict_mask(_PartFirstSegmenter(), np.full_like(rgb, 90), 128).any()
+
+
+def test_pvnet_locates_its_keypoint_crop_by_the_same_re_boxed_passes():
+    """predict-pose --locate-passes N: PVNet's keypoint crop is the box the re-boxed passes find (the segmentation's
+    code); 0 keeps the coarse pass's box, which here holds only part of the object."""
+    from posepoison.models import data as D
+    from posepoison.models.infer import locate
+    rgb = np.full((480, 640, 3), 90, np.uint8)
+    rgb[200:280, 300:380] = (220, 30, 30)
+    mask0, box0 = locate(_PartFirstSegmenter(), rgb, 128, 1.3, passes=0)
+    mask3, box3 = locate(_PartFirstSegmenter(), rgb, 128, 1.3, passes=3)
+    assert mask0 is None and mask3.sum() == 80 * 80
+    np.testing.assert_allclose(box3, D.box_from_bbox(300, 200, 80, 80, 1.3), atol=1e-6)   # centred, 1.3 x the square
+    cover = lambda b: b[0] <= 300 and b[1] <= 200 and b[0] + b[2] >= 380 and b[1] + b[2] >= 280
+    assert cover(box3) and not cover(box0)
+    assert locate(_PartFirstSegmenter(), np.full_like(rgb, 90), 128, 1.3, passes=3) == (None, None)
