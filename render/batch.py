@@ -18,7 +18,6 @@ import os
 import pickle
 import signal
 import sys
-import tempfile
 import time
 import traceback
 from collections import deque
@@ -507,6 +506,7 @@ def _not_a_render_dataset(out: Path) -> str | None:
 def bench_batch_main(argv=None) -> int:
     """`render-poison bench-batch SCENE.xml`: frames/min and per-stage times for several workers x threads layouts."""
     from posepoison.core.camera import parse_size_arg
+    from .bench import scratch_dir
     from .cli import defines_from_args
     p = argparse.ArgumentParser(prog="render-poison bench-batch", description=bench_batch_main.__doc__)
     p.add_argument("scene", help="scene XML, as render-poison reads it")
@@ -525,7 +525,7 @@ def bench_batch_main(argv=None) -> int:
           f"each layout in fresh spawned worker processes (scene build and kernel compile included in wall)")
     hashes = {}
     for nw, nt in layouts:
-        out = tempfile.mkdtemp(prefix=f"pp-bench-batch-{nw}x{nt}-")
+        out = scratch_dir(f"pp-bench-batch-{nw}x{nt}-")
         s = RenderSettings(scene=a.scene, out=out, frames=a.frames, test_frames=0, spp=a.spp,
                            size=parse_size_arg(a.size), variant=a.variant,
                            defines=defines_from_args(a.defines, a.scene), frames_per_shard=a.frames)

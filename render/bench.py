@@ -24,6 +24,16 @@ def rss_mb() -> float:
     return float("nan")
 
 
+def scratch_dir(prefix: str = "pp-bench-") -> str:
+    """A temporary folder for a bench's frames, removed when the process exits (each bench run had left 5 MB in
+    /tmp)."""
+    import atexit
+    import shutil
+    d = tempfile.mkdtemp(prefix=prefix)
+    atexit.register(shutil.rmtree, d, ignore_errors=True)
+    return d
+
+
 def cpu_model() -> str:
     """The CPU's model name from /proc/cpuinfo (Linux), else platform's processor or machine type."""
     import platform
@@ -69,7 +79,7 @@ def main(argv=None) -> int:
         rand.validate()
     except ValueError as e:
         p.error(str(e))
-    s = RenderSettings(scene=a.scene, out=tempfile.mkdtemp(prefix="pp-bench-"), spp=a.spp,
+    s = RenderSettings(scene=a.scene, out=scratch_dir(), spp=a.spp,
                        size=parse_size_arg(a.size), variant=a.variant, threads=a.threads,
                        defines=defines_from_args(a.defines, a.scene), randomization=rand)
     job = Job(s)
@@ -192,7 +202,7 @@ def denoise_main(argv=None) -> int:
     from posepoison.render.cli import defines_from_args
     spps = [int(x) for x in a.spp.split(",")]
     qualities = [q.strip() for q in a.qualities.split(",") if q.strip()]
-    s = RenderSettings(scene=a.scene, out=tempfile.mkdtemp(prefix="pp-bench-"), spp=spps[0],
+    s = RenderSettings(scene=a.scene, out=scratch_dir(), spp=spps[0],
                        size=parse_size_arg(a.size), variant=a.variant, threads=a.threads,
                        defines=defines_from_args(a.defines, a.scene))
     job = Job(s)

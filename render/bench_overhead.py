@@ -18,7 +18,6 @@ import resource
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -122,7 +121,8 @@ def main(argv=None) -> int:
         p.error("need 0 < --short < --frames")
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     threads = [] if a.threads is None else ["--threads", str(a.threads)]
-    work = Path(tempfile.mkdtemp(prefix="pp-bench-overhead-"))
+    from .bench import scratch_dir
+    work = Path(scratch_dir("pp-bench-overhead-"))
     runs = {}  # (kind, frames) -> [(wall, cpu)]
     # a first, untimed pair fills drjit's on-disk kernel cache (~/.drjit), which every later process then reads
     plan = [(-1, 1)] + [(rep, n) for rep in range(a.repeats) for n in (a.short, a.frames)]

@@ -148,3 +148,16 @@ def test_bench_overhead_bare_renderer_repeats_the_pipelines_frames(tmp_path):
         pipe = cv2.imread(str(tmp_path / "pipe" / "train" / "000000" / "rgb" / f"{i:06d}.png")).astype(np.float64)
         blur = lambda x: cv2.GaussianBlur(x, (9, 9), 3)
         assert np.abs(blur(bare) - blur(pipe)).mean() < 2.0  # another view or pose differs by tens of levels
+
+
+def test_bench_leaves_no_scratch_folder(tmp_path):
+    """render-poison bench writes its frames into a scratch folder that goes when it exits (runs had left 5 MB each
+    in /tmp)."""
+    import os
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, "-m", "posepoison.render.cli", "bench", str(DEFAULT_SCENE), "--frames", "1",
+                        "--spp", "1", "--size", "64x48"], capture_output=True, text=True, timeout=600,
+                       env={**os.environ, "TMPDIR": str(tmp_path)})
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "frames/min" in r.stdout and list(tmp_path.iterdir()) == []
