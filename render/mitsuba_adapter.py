@@ -2,7 +2,7 @@
 per-pixel geometry (depth, object ids, amodal masks) from rays through pixel centres. Every camera-convention
 conversion (OpenCV <-> Mitsuba) lives here too.
 
-A scene is built once per process and then only updated (vertex positions, camera, emitters), so drjit compiles
+A scene is built once per process and then only updated (mesh buffers, camera, emitters), so drjit compiles
 its kernels on the first frame only. Import this module after `posepoison.render.variant.select_variant()`.
 """
 from __future__ import annotations
