@@ -79,7 +79,7 @@ def locate(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE
             break
         mask = largest_component(full)
         box = data.box_from_mask(mask, crop_scale)
-    return mask, (None if mask is None else data.box_from_mask(mask, crop_scale))
+    return mask, (None if mask is None else box)   # box: the crop_scale box of the last mask, made in the loop
 
 
 @torch.no_grad()
