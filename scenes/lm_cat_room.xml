@@ -40,6 +40,7 @@
     <default name="cam_K" value="572.4114,573.57043,325.2611,242.04899"/>
     <default name="light_radiance" value="16"/>
     <default name="env_radiance" value="0.4"/>
+    <default name="env_sampling_weight" value="0"/>
 
     <integrator type="path">
         <integer name="max_depth" value="10"/>
@@ -98,8 +99,13 @@
         <emitter type="area"><rgb name="radiance" value="$light_radiance"/></emitter>
     </shape>
 
+    <!-- A dim constant environment, lit by BSDF samples alone by default (env_sampling_weight 0): over mostly diffuse
+         surfaces the cosine-weighted BSDF samples already importance-sample a constant environment, and a light
+         sample spent on it (uniform over the sphere) is mostly wasted: 0 reached the error of the earlier 0.1 in a
+         half to a seventh of the time (README "Against Blender Cycles"); an equal share made noise tenfold worse
+         (../shared/notes/mitsuba-cpu.md). -->
     <emitter type="constant">
         <rgb name="radiance" value="$env_radiance"/>
-        <float name="sampling_weight" value="0.1"/>
+        <float name="sampling_weight" value="$env_sampling_weight"/>
     </emitter>
 </scene>

@@ -20,10 +20,11 @@ TINY = dict(frames=2, test_frames=0, spp=4, size=(64, 48), threads=1)
 
 # sha256 of the tiny render's files (TINY, seed 0, scenes/ycb_banana.xml, llvm_ad_rgb, Mitsuba 3.9.1) from the code
 # before --denoise existed; the two RGB hashes since RGB PNGs are written at zlib level 1 (the same pixels: they
-# re-encode at level 3 to the bytes recorded before)
+# re-encode at level 3 to the bytes recorded before), and again since the scene's environment has no light samples
+# (env_sampling_weight 0; tests/test_render_hashes.py checks that 0.1 gives the images of before)
 GOLDEN_LLVM = {
-    "rgb/000000.png": "e6c45ca61c1d455862973ba6072873c29770a9e673aaa81312529b553f870db2",
-    "rgb/000001.png": "ea37398875a1c5fd0f40bcb3904d4799d9cedf1df8a8379e948db97a72b2b8e6",
+    "rgb/000000.png": "9071d65d0b5997d79929660a3b6c32a2328fb0cebc48a59660b66f176aba717e",
+    "rgb/000001.png": "1f47ec705cf7f1a32debfe37697f6d264ee951b2a8f4acd5a266229ab5cd0c10",
     "depth/000000.png": "8967012f6ea87b226d0fef28e0443e74c2ec38a6f4c0297b71155ddb462ad205",
     "depth/000001.png": "1e261b8096d26efaf9d7fdf8c141fca1b651d8dd7b1ae4cb4ab17695e71febce",
     "mask/000000_000000.png": "1e13dfcfddf0900deea392fd652cdc7306491b57236465bf1603d152dd6b71f9",

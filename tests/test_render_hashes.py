@@ -37,18 +37,26 @@ EXPECTED = {
     "train/000000/mask_visib/000000_000000.png": "9a1649382345548d5aa4a466ab3f23f0f884cf8f0e228350c528a903a5b85292",
     "train/000000/mask_visib/000000_trigger.png": "901a284ff32aae3dd481e81ee3146691a33a52f07c6f8340ea8eed9a45fd57ab",
     "train/000000/mask_visib/000001_000000.png": "de8fec027077cc337270f46b7f5c5519724106ae17db1f6d20c2874b94564110",
-    "train/000000/rgb/000000.png": "fe190493b4ca4c6bf48c5a333ee4f4f3be4ef9c87c6ef964eb45691761f1e295",
-    "train/000000/rgb/000001.png": "4167aa154b17bb5d9c08459dbebd3208b988607984f174911f4a21ca86de0729",
+    "train/000000/rgb/000000.png": "a56439f0a86287a582a6c4d47ab1dd20140dc7847028f495de80694d963602ff",
+    "train/000000/rgb/000001.png": "28b8e0b4cea7bf6284e938dda93a8455da14265ed153317f4ec237a88a9d6739",
     "train/000000/scene_gt_info.json": "007e430c5e3a0f2801669ec608c5caf14e3b57544fabe39cbeddfb020d602ed9",
 }
+
+
+# the images before the scenes' environment lost its light samples (env_sampling_weight 0.1, then the only value)
+RGB_ENV_WEIGHT_0_1 = {
+    "train/000000/rgb/000000.png": "fe190493b4ca4c6bf48c5a333ee4f4f3be4ef9c87c6ef964eb45691761f1e295",
+    "train/000000/rgb/000001.png": "4167aa154b17bb5d9c08459dbebd3208b988607984f174911f4a21ca86de0729",
+}
+TINY = dict(frames=2, test_frames=0, poison_rate=0.5, seed=3, spp=1, size=(64, 48), variant="scalar_rgb", threads=1,
+            placement=PlacementConfig(min_px=20), trigger_policy=PlacementPolicy(min_trigger_px=10))
 
 
 @pytest.fixture(scope="module")
 def tiny_dataset(tmp_path_factory) -> Path:
     """Two 64x48 train frames at 1 spp, frame 0 triggered; thresholds lowered so the tiny image can place both."""
     out = tmp_path_factory.mktemp("hashes") / "ds"
-    render(out, frames=2, test_frames=0, poison_rate=0.5, seed=3, spp=1, size=(64, 48), variant="scalar_rgb",
-           threads=1, placement=PlacementConfig(min_px=20), trigger_policy=PlacementPolicy(min_trigger_px=10))
+    render(out, **TINY)
     return out
 
 
@@ -87,6 +95,15 @@ def test_tiny_dataset_bytes_unchanged(tiny_dataset):
     want = json.loads(EXPECTED_JSON.read_text())
     diffs = [d for n in POSE_JSONS for d in json_differences(json.loads((tiny_dataset / sd / n).read_text()), want[n], n)]
     assert diffs == []
+
+
+def test_old_env_sampling_weight_gives_the_earlier_images(tiny_dataset, tmp_path):
+    """-D env_sampling_weight=0.1 renders the images of before the default became 0, and only the images differ."""
+    render(tmp_path / "ds", defines={"env_sampling_weight": "0.1"}, **TINY)
+    digest = lambda root, n: hashlib.sha256((root / n).read_bytes()).hexdigest()
+    assert {n: digest(tmp_path / "ds", n) for n in RGB_ENV_WEIGHT_0_1} == RGB_ENV_WEIGHT_0_1
+    others = [n for n in EXPECTED if n not in RGB_ENV_WEIGHT_0_1 and not n.startswith("models/")]
+    assert {n: digest(tmp_path / "ds", n) for n in others} == {n: EXPECTED[n] for n in others}
 
 
 def test_json_differences_sees_a_changed_pose_and_structure():
