@@ -97,7 +97,7 @@ def test_tiny_dataset_bytes_unchanged(tiny_dataset):
     assert diffs == []
 
 
-def test_old_env_sampling_weight_gives_the_earlier_images(tiny_dataset, tmp_path):
+def test_old_env_sampling_weight_gives_the_earlier_images(tmp_path):
     """-D env_sampling_weight=0.1 renders the images of before the default became 0, and only the images differ."""
     render(tmp_path / "ds", defines={"env_sampling_weight": "0.1"}, **TINY)
     digest = lambda root, n: hashlib.sha256((root / n).read_bytes()).hexdigest()
