@@ -192,10 +192,16 @@ def denoise_main(argv=None) -> int:
                         "with --threads 1)")
     p.add_argument("--variant", default=None)
     p.add_argument("--threads", type=int, default=None, help="render and denoiser threads (default: all cores)")
+    p.add_argument("--sampler", default="multijitter",
+                   help="Mitsuba sampler of the timed rows (the references' too; a converged reference does not "
+                        "depend on it, so --ref-cache serves every sampler)")
     p.add_argument("-D", dest="defines", action="append", default=[])
     a = p.parse_args(argv)
     from posepoison.core.camera import parse_size_arg
     from posepoison.render.denoise import OidnDenoiser, oidn_version
+    from posepoison.render.sampling import SAMPLERS, effective_spp
+    if a.sampler not in SAMPLERS:
+        p.error(f"unknown --sampler {a.sampler!r}; choose one of {', '.join(SAMPLERS)}")
     from posepoison.core.colour import srgb_u8
     from posepoison.render.dataset_job import Job, RenderSettings
     from posepoison.render.sampling import render_seed
@@ -204,7 +210,7 @@ def denoise_main(argv=None) -> int:
     qualities = [q.strip() for q in a.qualities.split(",") if q.strip()]
     s = RenderSettings(scene=a.scene, out=scratch_dir(), spp=spps[0],
                        size=parse_size_arg(a.size), variant=a.variant, threads=a.threads,
-                       defines=defines_from_args(a.defines, a.scene))
+                       defines=defines_from_args(a.defines, a.scene), sampler=a.sampler)
     job = Job(s)
     fr = job.renderer
     ms = fr.ms
@@ -261,13 +267,14 @@ def denoise_main(argv=None) -> int:
         rows += [(spp, m, np.mean(v[0], axis=0), float(np.mean(v[1])), float(np.mean(v[2]))) for m, v in acc.items()]
     k = 0 if a.clock == "wall" else 1
     plain = [r for r in rows if r[1] == "none"]
-    sp, rm = np.array([r[0] for r in plain], float), np.array([r[3] for r in plain])
+    sp = np.array([effective_spp(a.sampler, r[0]) for r in plain], float)  # samples really taken
+    rm = np.array([r[3] for r in plain])
     t_plain = np.array([r[2][k] for r in plain])
-    print(f"{'spp':>5s} {'denoiser':13s} {'wall ms':>8s} {'CPU ms':>8s} {'RMSE lin':>9s} {'RMSE 8bit':>9s} "
+    print(f"{'spp':>5s} {'taken':>5s} {'denoiser':13s} {'wall ms':>8s} {'CPU ms':>8s} {'RMSE lin':>9s} {'RMSE 8bit':>9s} "
           f"{'1/(MSE s)':>10s} {'plain spp, same RMSE':>21s} {'speed-up':>8s}")
     for spp, m, t, e, e8 in rows:
         n_eq = equal_error_spp(sp, rm, e)
-        print(f"{spp:5d} {m:13s} {t[0] * 1000:8.1f} {t[1] * 1000:8.1f} {e:9.5f} {e8:9.3f} {efficiency(e, t[k]):10.0f} "
+        print(f"{spp:5d} {effective_spp(a.sampler, spp):5d} {m:13s} {t[0] * 1000:8.1f} {t[1] * 1000:8.1f} {e:9.5f} {e8:9.3f} {efficiency(e, t[k]):10.0f} "
               f"{n_eq:21.1f} {plain_seconds(sp, t_plain, n_eq) / t[k]:7.2f}x")
     floor = rm[-1] * np.sqrt(sp[-1] / a.ref_spp)
     print(f"the reference's own RMSE is about {floor:.5f} (the {int(sp[-1])}-spp row's x sqrt({int(sp[-1])} / "

@@ -279,3 +279,12 @@ def test_define_paths_relative_to_the_current_folder(tmp_path, monkeypatch):
                                                                          "x": "0.001"}
     with pytest.raises(SystemExit):   # argparse's error, not a missing-file trace from beside the scene
         bench.main([str(scene), "--distractors", "2:1", "--distractor-dir", "builtin", "-D", "target_mesh=m.ply"])
+
+
+def test_bench_denoise_refuses_an_unknown_sampler_before_rendering(capsys):
+    from posepoison.render import bench
+    with pytest.raises(SystemExit) as e:
+        bench.denoise_main([str(REPO / "scenes" / "ycb_banana.xml"), "--sampler", "sobol"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown --sampler 'sobol'" in err and "multijitter" in err
