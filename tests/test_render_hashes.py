@@ -127,3 +127,16 @@ def test_rendered_scene_attack_round_trips_byte_for_byte(tiny_dataset, tmp_path)
     assert recs[0].triggered and recs[0].trigger is not None and not recs[1].triggered
     bop.write_scene_attack(tmp_path, recs)
     assert (tmp_path / bop.ATTACK_FILE).read_bytes() == (sd / bop.ATTACK_FILE).read_bytes()
+
+
+def test_env_sampling_weight_changes_no_byte_under_an_envmap(tmp_path):
+    """--envmap replaces the scene's constant environment, weight included: the room recipe's renders (sky map)
+    are the same whatever env_sampling_weight says."""
+    from posepoison.render.randomize import RandomizationConfig
+    digests = []
+    for w in ("0", "0.1"):
+        out = tmp_path / w
+        render(out, defines={"env_sampling_weight": w}, randomization=RandomizationConfig(envmap="sky"), **TINY)
+        digests.append({n: hashlib.sha256((out / n).read_bytes()).hexdigest() for n in rendered_files(out)
+                        if "/rgb/" in n})
+    assert len(digests[0]) == 2 and digests[0] == digests[1]   # without the map they differ (test above)
