@@ -199,19 +199,19 @@ def denoise_main(argv=None) -> int:
     a = p.parse_args(argv)
     from posepoison.core.camera import parse_size_arg
     from posepoison.render.denoise import OidnDenoiser, oidn_version
-    from posepoison.render.sampling import SAMPLERS, effective_spp
-    if a.sampler not in SAMPLERS:
-        p.error(f"unknown --sampler {a.sampler!r}; choose one of {', '.join(SAMPLERS)}")
     from posepoison.core.colour import srgb_u8
     from posepoison.render.dataset_job import Job, RenderSettings
-    from posepoison.render.sampling import render_seed
+    from posepoison.render.sampling import effective_spp, render_seed
     from posepoison.render.cli import defines_from_args
     spps = [int(x) for x in a.spp.split(",")]
     qualities = [q.strip() for q in a.qualities.split(",") if q.strip()]
     s = RenderSettings(scene=a.scene, out=scratch_dir(), spp=spps[0],
                        size=parse_size_arg(a.size), variant=a.variant, threads=a.threads,
                        defines=defines_from_args(a.defines, a.scene), sampler=a.sampler)
-    job = Job(s)
+    try:
+        job = Job(s)   # validates the settings first (render-poison's checks, --sampler among them)
+    except ValueError as e:
+        p.error(str(e))
     fr = job.renderer
     ms = fr.ms
     denoisers = {q: OidnDenoiser(q, a.threads) for q in qualities}
@@ -270,12 +270,12 @@ def denoise_main(argv=None) -> int:
     sp = np.array([effective_spp(a.sampler, r[0]) for r in plain], float)  # samples really taken
     rm = np.array([r[3] for r in plain])
     t_plain = np.array([r[2][k] for r in plain])
-    print(f"{'spp':>5s} {'taken':>5s} {'denoiser':13s} {'wall ms':>8s} {'CPU ms':>8s} {'RMSE lin':>9s} {'RMSE 8bit':>9s} "
-          f"{'1/(MSE s)':>10s} {'plain spp, same RMSE':>21s} {'speed-up':>8s}")
+    print(f"{'spp':>5s} {'taken':>5s} {'denoiser':13s} {'wall ms':>8s} {'CPU ms':>8s} {'RMSE lin':>9s} "
+          f"{'RMSE 8bit':>9s} {'1/(MSE s)':>10s} {'plain spp, same RMSE':>21s} {'speed-up':>8s}")
     for spp, m, t, e, e8 in rows:
         n_eq = equal_error_spp(sp, rm, e)
-        print(f"{spp:5d} {effective_spp(a.sampler, spp):5d} {m:13s} {t[0] * 1000:8.1f} {t[1] * 1000:8.1f} {e:9.5f} {e8:9.3f} {efficiency(e, t[k]):10.0f} "
-              f"{n_eq:21.1f} {plain_seconds(sp, t_plain, n_eq) / t[k]:7.2f}x")
+        print(f"{spp:5d} {effective_spp(a.sampler, spp):5d} {m:13s} {t[0] * 1000:8.1f} {t[1] * 1000:8.1f} {e:9.5f} "
+              f"{e8:9.3f} {efficiency(e, t[k]):10.0f} {n_eq:21.1f} {plain_seconds(sp, t_plain, n_eq) / t[k]:7.2f}x")
     floor = rm[-1] * np.sqrt(sp[-1] / a.ref_spp)
     print(f"the reference's own RMSE is about {floor:.5f} (the {int(sp[-1])}-spp row's x sqrt({int(sp[-1])} / "
           f"{a.ref_spp})); 'plain spp, same RMSE' interpolates the plain rows, beyond {int(sp[-1])} spp as "

@@ -106,7 +106,7 @@ def validate_settings(s: RenderSettings) -> None:
     s.placement.validate()
     validate_rate(s.poison_rate)
     if s.sampler not in SAMPLERS:
-        raise ValueError(f"unknown sampler {s.sampler!r}; choose one of {', '.join(SAMPLERS)}")
+        raise ValueError(f"unknown --sampler {s.sampler!r}; choose one of {', '.join(SAMPLERS)}")
 
 
 def split_sizes(s: RenderSettings, has_trigger: bool) -> dict:
