@@ -289,9 +289,9 @@ def check_finetune_source(run: Path, source_run: Path) -> None:
 
 # ----------------------------------------------------------------------------------------- prediction and evaluation
 def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str, refine: str = "none",
-            icp_turns: int = 1, segmentation: Path | None = None) -> None:
-    """predict-pose of the run on the split into csv (with `segmentation`: that run's masks instead of the oracle's);
-    skipped when csv exists. RuntimeError on unusable input."""
+            icp_turns: int = 1, segmentation: Path | None = None, seg_candidates: int = 1) -> None:
+    """predict-pose of the run on the split into csv (with `segmentation`: that run's masks instead of the oracle's,
+    seg_candidates of them per frame); skipped when csv exists. RuntimeError on unusable input."""
     from posepoison.models.predict import PredictError, write_predictions
     if csv.exists():
         log.step("predict", key, True)
@@ -299,7 +299,7 @@ def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: 
     t0 = time.perf_counter()
     try:
         write_predictions(run, split_dir, csv, refine=refine, threads=threads, icp_turns=icp_turns,
-                          segmentation=segmentation)
+                          segmentation=segmentation, seg_candidates=seg_candidates)
     except PredictError as e:
         raise RuntimeError(f"predict {key}: {e}") from None
     log.step("predict", key, False, time.perf_counter() - t0)
@@ -457,10 +457,12 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Pat
         if not out_json.exists():
             csv.unlink(missing_ok=True)  # a prediction is trusted only with its evaluation's record of the frames
         turns = rs.cfg.icp_turns if refine == "icp" else 1
-        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns, seg_run)
+        cands = rs.cfg.seg_candidates if refine == "icp" and seg_run is not None else 1
+        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns, seg_run, cands)
         evaluate(csv, rs.data, out_json, obj_id, log, f"{key} {tag}",
                  {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": refine,
                   **({"icp_turns": turns} if turns > 1 else {}),
+                  **({"seg_candidates": cands} if cands > 1 else {}),
                   **({"segmentation": str(seg_run)} if seg_run is not None else {})})
 
 

@@ -100,6 +100,7 @@ class RealCfg:
     stride: int = 1                    # every stride-th labelled frame, in (scene, image) order
     icp: bool = True                   # also score predict-pose --refine icp
     icp_turns: int = 1                 # its --icp-turns (ICP also started from the estimate turned about model z)
+    seg_candidates: int = 1            # with a learnt segmentation, its ICP rows' --seg-candidates
 
     @property
     def split_dir(self) -> Path:
@@ -344,11 +345,12 @@ def real_frames(r: RealCfg, where: str) -> list:
     return frames[:r.max_frames] if r.max_frames is not None else frames
 
 
-REAL_KEYS = ("name", "path", "split", "obj_id", "max_frames", "stride", "icp", "icp_turns")
+REAL_KEYS = ("name", "path", "split", "obj_id", "max_frames", "stride", "icp", "icp_turns", "seg_candidates")
 
 
-def _parse_real(v, scenes: list) -> tuple:
-    """[real] (one table) or [[real]] (a list of them) as RealCfg, each checked against its BOP folder."""
+def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
+    """[real] (one table) or [[real]] (a list of them) as RealCfg, each checked against its BOP folder;
+    segmentation: whether the config trains a learnt segmentation (seg_candidates needs one)."""
     from posepoison.render.scene_spec import load_scene_spec
     entries = [v] if isinstance(v, dict) else v
     if not isinstance(entries, list):
@@ -363,7 +365,7 @@ def _parse_real(v, scenes: list) -> tuple:
         for key in ("name", "path", "split", "obj_id"):
             if key not in d:
                 raise ConfigError(f"{where}.{key} is required (name, path, split, obj_id; optional max_frames, "
-                                  "stride, icp, icp_turns)")
+                                  "stride, icp, icp_turns, seg_candidates)")
         name = d["name"]
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) \
                 or name in [r.name for r in out]:
@@ -376,9 +378,16 @@ def _parse_real(v, scenes: list) -> tuple:
         r = RealCfg(name, Path(d["path"]), d["split"], _num(d["obj_id"], f"{where}.obj_id", int, 1),
                     None if d.get("max_frames") is None else _num(d["max_frames"], f"{where}.max_frames", int, 1),
                     _num(d.get("stride", 1), f"{where}.stride", int, 1), d.get("icp", True),
-                    _num(d.get("icp_turns", 1), f"{where}.icp_turns", int, 1))
+                    _num(d.get("icp_turns", 1), f"{where}.icp_turns", int, 1),
+                    _num(d.get("seg_candidates", 1), f"{where}.seg_candidates", int, 1))
         if r.icp_turns > 1 and not r.icp:
             raise ConfigError(f"{where}.icp_turns {r.icp_turns} sets where ICP starts; set icp = true or drop it")
+        if r.seg_candidates > 1 and not r.icp:
+            raise ConfigError(f"{where}.seg_candidates {r.seg_candidates} picks among learnt masks by the depth "
+                              "their ICP poses explain; set icp = true or drop it")
+        if r.seg_candidates > 1 and not segmentation:
+            raise ConfigError(f"{where}.seg_candidates {r.seg_candidates} picks among a learnt segmentation's "
+                              "masks; add a [train.segmentation] table or drop it")
         other = {n: o for n, o in targets.items() if o != r.obj_id}
         if other:
             raise ConfigError(f"{where}.obj_id {r.obj_id} is not the target the models learn (scene(s) "
@@ -496,7 +505,7 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
     randomize = _parse_randomize(raw.get("randomize", {}))
     for k, sc in enumerate(scenes):
         _check_randomize(sc, randomize, f"scenes[{k}] ({sc.xml})")
-    real = _parse_real(raw.get("real", []), scenes)
+    real = _parse_real(raw.get("real", []), scenes, segmentation is not None)
     return Config(Path(output), scenes, models, rates, seeds, render, attack, train, defence, fig, source,
                   randomize, real, segmentation)
 

@@ -57,14 +57,19 @@ def prediction_csv(run: Path, split: str) -> Path:
 def real_tags(r: RealCfg, segmentation: bool = False) -> list:
     """[(file tag, predict-pose --refine)] of a real set: real_NAME, and with r.icp real_NAME_icp (real_NAME_icpN
     with r.icp_turns N > 1, so that a changed setting predicts anew); with segmentation the same tags + SEG_SUFFIX
-    (predicted with the learnt segmentation's masks instead of the oracle's)."""
+    (predicted with the learnt segmentation's masks instead of the oracle's), the ICP one with _cK before it for
+    r.seg_candidates K > 1."""
     icp = f"real_{r.name}_icp" + (str(r.icp_turns) if r.icp_turns > 1 else "")
     tags = [(f"real_{r.name}", "none")] + ([(icp, "icp")] if r.icp else [])
-    return [(t + SEG_SUFFIX, refine) for t, refine in tags] if segmentation else tags
+    if not segmentation:
+        return tags
+    cand = lambda refine: f"_c{r.seg_candidates}" if refine == "icp" and r.seg_candidates > 1 else ""
+    return [(t + cand(refine) + SEG_SUFFIX, refine) for t, refine in tags]
 
 
 def refine_label(r: RealCfg, refine: str, segmentation: bool = False) -> str:
     """The report's name of a real set's row: NAME, NAME + ICP, NAME + ICP (N turns), each + SEG_LABEL with the
-    learnt segmentation's masks."""
+    learnt segmentation's masks (+ " (K candidates)" on its ICP row with r.seg_candidates K > 1)."""
     label = r.name if refine != "icp" else r.name + " + ICP" + (f" ({r.icp_turns} turns)" if r.icp_turns > 1 else "")
-    return label + (SEG_LABEL if segmentation else "")
+    cand = f" ({r.seg_candidates} candidates)" if segmentation and refine == "icp" and r.seg_candidates > 1 else ""
+    return label + (SEG_LABEL + cand if segmentation else "")

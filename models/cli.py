@@ -121,6 +121,11 @@ def build_predict_parser() -> argparse.ArgumentParser:
     p.add_argument("--locate-passes", type=int, default=0, metavar="N",
                    help="PVNet: N segmentation passes, each re-boxed on the last mask (the first on a box 2 x the "
                         "coarse pass's component), before the keypoint pass; 0: the keypoints on the coarse pass's box")
+    p.add_argument("--seg-candidates", type=int, default=1, metavar="K",
+                   help="with --segmentation and --refine icp: segment from each of the coarse pass's K largest "
+                        "components, predict and refine a pose from each mask and keep the pose that best explains "
+                        "the depth (on real photographs the coarse pass often takes another object for the target); "
+                        "1: the largest component alone")
     add_threads(p, 0, "torch threads (0: torch's default)")
     add_quiet(p, "the counts stay in the CSV's .predict.json")
     return p
@@ -134,6 +139,7 @@ def predict_main(argv=None):
         axis = _floats(a.icp_axis, "--icp-axis")
         write_predictions(a.ckpt, a.data, a.out, refine=a.refine, segmentation=a.segmentation, best=a.best,
                           threads=a.threads, icp_turns=a.icp_turns, icp_axis=axis, locate_passes=a.locate_passes,
+                          seg_candidates=a.seg_candidates,
                           **({"say": _silent} if a.quiet else {}))
     except PredictError as e:
         _fail(p.prog, str(e))

@@ -14,6 +14,8 @@ samples the pose with seeded DDIM chains (models/posediffusion.py).
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import torch
 
@@ -45,41 +47,68 @@ def _to_batch(sample: dict) -> dict:
 
 
 @torch.no_grad()
-def detect_box(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE):
+def coarse_boxes(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE, k: int = 1) -> list:
     """Coarse pass of a network whose first output is 2-class segmentation logits: the whole (H,W,3) image letterboxed
-    and downscaled to `size`, the largest predicted component -> square box (x0, y0, side) in original pixels,
-    `crop_scale` times its extent; None when fewer than 3 pixels are segmented."""
+    and downscaled to `size`; for its k largest predicted 8-connected components (largest first, ties in label
+    order), a square box (x0, y0, side) in original pixels `crop_scale` times the component's extent. Components of
+    fewer than 3 pixels are left out, so the list may be shorter than k, or empty."""
+    import cv2
     h, w = rgb.shape[:2]
     box1 = data.full_box(w, h)
-    seg1 = model(crop_tensor(rgb, box1, size))[0]
-    m1 = largest_component(seg1[0].argmax(0).numpy() == 1)
-    if m1.sum() < 3:
-        return None
-    return data.box_from_crop_mask(m1, box1, crop_scale)
+    fg = model(crop_tensor(rgb, box1, size))[0][0].argmax(0).numpy() == 1
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    order = 1 + np.argsort(-areas, kind="stable")
+    return [data.box_from_crop_mask(lab == c, box1, crop_scale) for c in order[:k] if areas[c - 1] >= 3]
+
+
+def detect_box(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE):
+    """The box of the coarse pass's largest component (`coarse_boxes`), None when fewer than 3 pixels are segmented."""
+    boxes = coarse_boxes(model, rgb, size, crop_scale, 1)
+    return boxes[0] if boxes else None
 
 
 @torch.no_grad()
-def locate(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE, passes: int = 0,
-           coarse_scale: float = COARSE_BOX_SCALE):
-    """(mask, box) of the target in an (H,W,3) uint8 image from a network whose first output is 2-class segmentation
-    logits. passes 0: the coarse pass alone (detect_box at crop_scale; mask None). passes >= 1: the coarse component
-    boxed at coarse_scale, then `passes` fine passes, each on the crop_scale box of the last mask; the mask is the
-    last non-empty one (a later pass that loses it stops), the box the crop_scale box of it. (None, None) when the
-    coarse pass finds nothing."""
-    if passes <= 0:
-        return None, detect_box(model, rgb, size, crop_scale)
+def refine_location(model, rgb: np.ndarray, size: int, box, crop_scale: float, passes: int):
+    """(mask, box): `passes` fine passes from `box`, each on the crop_scale box of the last mask (the largest component
+    of the crop's foreground probability > 0.5 pasted back to full resolution); the mask is the last non-empty one (a
+    later pass that loses it stops), the box the crop_scale box of it. (None, None) when the first pass finds nothing."""
     h, w = rgb.shape[:2]
-    mask, box = None, detect_box(model, rgb, size, coarse_scale)
+    mask = None
     for _ in range(passes):
-        if box is None:
-            break
         prob_c = torch.softmax(model(crop_tensor(rgb, box, size))[0][0].float(), 0)[1].numpy()
         full = data.paste_crop(np.ascontiguousarray(prob_c, np.float32), box, (h, w)) > 0.5
         if not full.any():
             break
         mask = largest_component(full)
         box = data.box_from_mask(mask, crop_scale)
-    return mask, (None if mask is None else box)   # box: the crop_scale box of the last mask, made in the loop
+    return mask, (None if mask is None else box)
+
+
+def locate(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE, passes: int = 0,
+           coarse_scale: float = COARSE_BOX_SCALE):
+    """(mask, box) of the target in an (H,W,3) uint8 image from a network whose first output is 2-class segmentation
+    logits. passes 0: the coarse pass alone (detect_box at crop_scale; mask None). passes >= 1: the coarse component
+    boxed at coarse_scale, then `refine_location`'s fine passes. (None, None) when the coarse pass finds nothing."""
+    if passes <= 0:
+        return None, detect_box(model, rgb, size, crop_scale)
+    box = detect_box(model, rgb, size, coarse_scale)
+    return (None, None) if box is None else refine_location(model, rgb, size, box, crop_scale, passes)
+
+
+def locate_candidates(model, rgb: np.ndarray, size: int, crop_scale: float, passes: int, k: int,
+                      coarse_scale: float = COARSE_BOX_SCALE, same_iou: float = 0.5) -> list:
+    """Up to k (H,W) bool masks: `locate` (passes >= 1) started from each of the coarse pass's k largest components
+    instead of the largest alone, in that order (the first is `locate`'s mask); a mask overlapping an earlier one by
+    IoU > same_iou is the same find and left out. Why: on real photographs the coarse pass often takes another object
+    for the target and finds the target as a smaller component; a later check (infer.predict_frame_candidates) picks."""
+    from .segmentation import mask_iou
+    masks = []
+    for box in coarse_boxes(model, rgb, size, coarse_scale, k):
+        m = refine_location(model, rgb, size, box, crop_scale, max(1, passes))[0]
+        if m is not None and all(mask_iou(m, q) <= same_iou for q in masks):
+            masks.append(m)
+    return masks
 
 
 @torch.no_grad()
@@ -147,6 +176,29 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
     R, t = icp_multistart(res[0], res[1], pts, refine_points_mm, np.asarray(ref.K, np.float64),
                           np.asarray(frame.depth_mm, np.float64), geom.diameter_mm, icp_turns, icp_axis)
     return R, t, res[2]
+
+
+def predict_frame_candidates(kind: str, model, ref: data.FrameRef, frame: data.Frame, masks: list,
+                             geom: ObjectGeometry, size: int, n_points: int, seed: int, refine_points_mm,
+                             crop_scale: float = data.BOX_SCALE, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0)):
+    """(R, t mm, score, index) of the candidate mask (list of (H,W) bool, e.g. `locate_candidates`) whose refined pose
+    best explains the frame's depth (`refine.view_fit_score`: inliers within 2 % of the diameter, model surface more
+    than 5 % of it in front of the observed depth), each candidate predicted as `predict_frame` with that mask and
+    refine_points_mm (needed: the check is on depth); None when no candidate gives a pose."""
+    from .refine import view_fit_score
+    best, best_fit = None, -np.inf
+    K = np.asarray(ref.K, np.float64)
+    depth = np.asarray(frame.depth_mm, np.float64)
+    for i, m in enumerate(masks):
+        res = predict_frame(kind, model, ref, replace(frame, mask=m), geom, size, n_points, seed, refine_points_mm,
+                            crop_scale, icp_turns, icp_axis)
+        if res is None:
+            continue
+        fit = view_fit_score(res[0], res[1], refine_points_mm, K, depth, 0.02 * geom.diameter_mm,
+                             0.05 * geom.diameter_mm)
+        if fit > best_fit:
+            best, best_fit = (*res, i), fit
+    return best
 
 
 def _predict_network(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,

@@ -40,6 +40,7 @@ class Predictor:
     icp_turns: int = 1                  # ICP starts: the estimate turned 360/icp_turns degrees at a time about icp_axis
     icp_axis: tuple = (0.0, 0.0, 1.0)   # model frame
     locate_passes: int = 0              # PVNet: re-boxed segmentation passes before the keypoint pass (infer.locate)
+    seg_candidates: int = 1             # learnt masks tried per frame, the best depth fit kept (infer.predict_frame_candidates)
 
     @property
     def mask_source(self) -> str:
@@ -57,7 +58,7 @@ def checkpoint_path(run, best: bool = False) -> Path:
 
 
 def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool = False, icp_turns: int = 1,
-                   icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0) -> Predictor:
+                   icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0, seg_candidates: int = 1) -> Predictor:
     """The Predictor of a pose run folder (or checkpoint file); ValueError or FileNotFoundError naming the fix."""
     from .train import load_checkpoint, model_from_checkpoint
     if refine not in REFINES:
@@ -71,6 +72,11 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
         raise ValueError(f"--icp-axis must be a non-zero model-frame direction x,y,z, got {icp_axis}")
     if int(locate_passes) != locate_passes or locate_passes < 0:
         raise ValueError(f"--locate-passes must be a whole number >= 0, got {locate_passes}")
+    if int(seg_candidates) != seg_candidates or seg_candidates < 1:
+        raise ValueError(f"--seg-candidates must be a whole number >= 1, got {seg_candidates}")
+    if seg_candidates > 1 and (segmentation is None or refine != "icp"):
+        raise ValueError(f"--seg-candidates {seg_candidates} picks among learnt masks by how well each one's refined "
+                         "pose explains the depth; add --segmentation SEG_RUN and --refine icp")
     ck_path = checkpoint_path(run, best)
     kind, model, s, geom = model_from_checkpoint(load_checkpoint(ck_path), where=ck_path)
     if locate_passes and kind != "pvnet":
@@ -90,7 +96,7 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
         except (ValueError, FileNotFoundError) as e:
             raise ValueError(f"--segmentation: {e}") from None
     return Predictor(ck_path, kind, model, s, geom, refine, None if segmentation is None else str(segmentation), seg,
-                     int(icp_turns), icp_axis, int(locate_passes))
+                     int(icp_turns), icp_axis, int(locate_passes), int(seg_candidates))
 
 
 def icp_surface(p: Predictor, refs: list):
@@ -120,16 +126,21 @@ def predict_refs(p: Predictor, refs: list, dense=None) -> tuple:
         except FileNotFoundError as e:
             raise PredictError(f"{e} ({p.kind if infer.uses_oracle_mask(p.kind) else '--refine icp'} needs masks, "
                                "or pass --segmentation") from None
+        if p.seg_candidates > 1:
+            res, pred = _predict_candidates(p, ref, frame, dense)
+        else:
+            if p.seg is not None:
+                from .segmentation import predict_mask
+                pred = predict_mask(p.seg[0], frame.rgb, p.seg[1].crop_size, p.seg[1].crop_scale)
+            res = infer.predict_frame(p.kind, p.model, ref, frame if p.seg is None else replace(frame, mask=pred),
+                                      p.geom, s.crop_size, s.n_points, s.seed, refine_points_mm=dense,
+                                      crop_scale=s.crop_scale, icp_turns=p.icp_turns, icp_axis=p.icp_axis,
+                                      locate_passes=p.locate_passes)
         if p.seg is not None:
-            from .segmentation import mask_iou, predict_mask
-            pred = predict_mask(p.seg[0], frame.rgb, p.seg[1].crop_size, p.seg[1].crop_scale)
+            from .segmentation import mask_iou
             if frame.mask is not None:
                 ious.append(mask_iou(pred, frame.mask))
             n_unseg += int(not pred.any())
-            frame = replace(frame, mask=pred)
-        res = infer.predict_frame(p.kind, p.model, ref, frame, p.geom, s.crop_size, s.n_points, s.seed,
-                                  refine_points_mm=dense, crop_scale=s.crop_scale, icp_turns=p.icp_turns,
-                                  icp_axis=p.icp_axis, locate_passes=p.locate_passes)
         dt = time.perf_counter() - t0
         if res is None:
             n_fail += 1
@@ -143,8 +154,21 @@ def predict_refs(p: Predictor, refs: list, dense=None) -> tuple:
     return est, counts, ious
 
 
+def _predict_candidates(p: Predictor, ref, frame, dense) -> tuple:
+    """(predict_frame's result or None, the chosen (H,W) bool mask) with p.seg_candidates learnt masks tried."""
+    from .segmentation import predict_masks
+    s = p.settings
+    masks = predict_masks(p.seg[0], frame.rgb, p.seg[1].crop_size, p.seg[1].crop_scale, p.seg_candidates)
+    res = infer.predict_frame_candidates(p.kind, p.model, ref, frame, masks, p.geom, s.crop_size, s.n_points, s.seed,
+                                         dense, s.crop_scale, p.icp_turns, p.icp_axis)
+    if res is None:
+        return None, (masks[0] if masks else np.zeros(frame.rgb.shape[:2], bool))
+    return res[:3], masks[res[3]]
+
+
 def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, best: bool = False,
-            threads: int = 0, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0) -> list:
+            threads: int = 0, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0,
+            seg_candidates: int = 1) -> list:
     """The target's pose in every frame of `data_dirs` (a split or scene folder, or a list of them) by the pose run
     `run` (a run folder: its last.pt, best.pt with best=True; or a checkpoint file), as predict-pose predicts them:
     list[bop.PoseEstimate] (scene_id, im_id, obj_id, score, R (3,3), t_mm (3,) model -> camera in mm, time_s),
@@ -154,11 +178,13 @@ def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, bes
     a segmentation run (folder or checkpoint) whose masks replace the frames' mask_visib; threads: torch CPU threads
     (0: torch's default); icp_turns, icp_axis: ICP also started from the estimate turned about that model-frame axis
     (models/refine.icp_multistart); locate_passes: PVNet's re-boxed segmentation passes before its keypoint pass
-    (infer.locate; 0: the coarse pass's box). ValueError or FileNotFoundError naming the fix."""
+    (infer.locate; 0: the coarse pass's box); seg_candidates: learnt masks tried per frame, from the segmentation's
+    largest coarse components, keeping the refined pose that best explains the depth (needs segmentation and refine
+    "icp"). ValueError or FileNotFoundError naming the fix."""
     if threads > 0:
         torch.set_num_threads(threads)
     p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
-                       icp_axis=icp_axis, locate_passes=locate_passes)
+                       icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates)
     refs = data.index_frames(_dirs(data_dirs), labelled=False)
     return predict_refs(p, refs, icp_surface(p, refs))[0]
 
@@ -169,7 +195,7 @@ def _stderr(msg: str) -> None:
 
 def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, segmentation=None, best: bool = False,
                       threads: int = 0, say=_stderr, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0),
-                      locate_passes: int = 0) -> Path:
+                      locate_passes: int = 0, seg_candidates: int = 1) -> Path:
     """predict-pose: `predict`'s poses written as a BOP results CSV at `out` (default: in the run folder, named as
     bop_toolkit parses it, default_results_name) and its .predict.json (prediction_meta_path); returns the CSV's
     path. `say` takes the progress lines (default: stderr). PredictError naming the fix, before predicting where
@@ -179,7 +205,7 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
         torch.set_num_threads(threads)
     try:
         p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
-                           icp_axis=icp_axis, locate_passes=locate_passes)
+                           icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates)
         out = Path(out) if out else p.ck_path.parent / default_results_name(p.kind, data_dirs)
         refs = data.index_frames(data_dirs, labelled=False)
     except (ValueError, FileNotFoundError) as e:
@@ -194,7 +220,8 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
     bop.write_results_csv(out, est)
     meta = {"ckpt": str(p.ck_path), "data": [str(d) for d in data_dirs], "refine": p.refine, "mask": p.mask_source,
             **({"icp_turns": p.icp_turns, "icp_axis": list(p.icp_axis)} if p.icp_turns > 1 else {}),
-            **({"locate_passes": p.locate_passes} if p.locate_passes else {}), **counts}
+            **({"locate_passes": p.locate_passes} if p.locate_passes else {}),
+            **({"seg_candidates": p.seg_candidates} if p.seg_candidates > 1 else {}), **counts}
     say(f"{len(est)} poses written to {out} ({counts['frames_without_pose']} frames without a detection)")
     if p.seg is not None:
         n_unseg, miou = counts["frames_not_segmented"], counts["mean_iou_vs_mask_visib"]

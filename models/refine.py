@@ -81,6 +81,34 @@ def depth_fit_score(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, tree
     return inliers - in_front
 
 
+def view_fit_score(R: np.ndarray, t_mm: np.ndarray, tree: cKDTree, K: np.ndarray, depth_mm: np.ndarray,
+                   inlier_mm: float, free_mm: float, cell_px: int = 2) -> float:
+    """How well the model posed at (R, t mm) explains the frame's depth where it would be seen, in [-1, 1], needing no
+    mask: of the model samples on the posed model's front surface (within inlier_mm of the nearest sample in their
+    cell_px x cell_px pixel cell) with a depth reading, the share within inlier_mm of it, minus the share more than
+    free_mm in front of it (the sensor saw through them). Samples behind a nearer reading (an occluder) count as
+    neither. Unlike `depth_fit_score` it does not depend on which points a mask chose, so poses found from different
+    masks of one frame compare fairly (`infer.predict_frame_candidates`)."""
+    X = tree.data @ np.asarray(R, np.float64).T + np.asarray(t_mm, np.float64)
+    X = X[X[:, 2] > 1.0]
+    u, v = np.round(project(K, X)).astype(np.int64).T
+    h, w = depth_mm.shape
+    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    X, u, v = X[ok], u[ok], v[ok]
+    if not len(X):
+        return -1.0
+    cell = (v // cell_px) * (w // cell_px + 1) + u // cell_px
+    zbuf = np.full(cell.max() + 1, np.inf)
+    np.minimum.at(zbuf, cell, X[:, 2])
+    front = X[:, 2] <= zbuf[cell] + inlier_mm
+    z, z_obs = X[front, 2], depth_mm[v[front], u[front]]
+    seen = z_obs > 0
+    if not seen.any():
+        return -1.0
+    z, z_obs = z[seen], z_obs[seen]
+    return float(np.mean(np.abs(z_obs - z) <= inlier_mm) - np.mean(z < z_obs - free_mm))
+
+
 def icp_multistart(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, tree: cKDTree, K: np.ndarray,
                    depth_mm: np.ndarray, diameter_mm: float, turns: int = 1, axis=(0.0, 0.0, 1.0)):
     """`icp_refine` started from the pose and from it turned by 360/turns-degree steps about the model-frame `axis`

@@ -27,7 +27,7 @@ import torch
 from torch.nn import functional as F
 
 from . import SEGMENTATION, data
-from .infer import COARSE_BOX_SCALE, locate
+from .infer import COARSE_BOX_SCALE, locate, locate_candidates
 from .pvnet import PVNet
 
 KIND = SEGMENTATION
@@ -53,6 +53,14 @@ def predict_mask(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX
     docstring); all False when the coarse pass finds nothing, the last non-empty mask when a later pass loses it."""
     mask = locate(model, rgb, size, crop_scale, passes, coarse_scale)[0]
     return np.zeros(rgb.shape[:2], bool) if mask is None else mask
+
+
+def predict_masks(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE, k: int = 1,
+                  coarse_scale: float = COARSE_BOX_SCALE, passes: int = FINE_PASSES) -> list:
+    """Up to k candidate (H,W) bool masks of the target: `predict_mask`'s fine passes started from each of the coarse
+    pass's k largest components (`infer.locate_candidates`, repeats of one find dropped); the first is
+    `predict_mask`'s mask where that is not empty. Empty list when nothing is found."""
+    return locate_candidates(model, rgb, size, crop_scale, passes, k, coarse_scale)
 
 
 def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:

@@ -436,7 +436,7 @@ def real_exp(tmp_path_factory):
         assert text.count(old) == 1
         text = text.replace(old, new)
     real = _real_entry("fake", fake, "test_clean", 6) + _real_entry("fake_sub", fake, "test_clean", 6, stride=2,
-                                                                    icp=True, icp_turns=2)
+                                                                    icp=True, icp_turns=2, seg_candidates=2)
     if LINEMOD_CAT.is_dir():
         real += _real_entry("linemod_cat", "../shared/datasets/linemod_cat", "test", 6, max_frames=3)
     cfg = tmp / "real.toml"
@@ -470,6 +470,12 @@ def test_real_rows_equal_predict_and_eval_by_hand(real_exp, tmp_path):
     _check_rows(rows, "fake_sub", _by_hand(run, sub, tmp_path / "s"))
     _check_rows(rows, "fake_sub + ICP (2 turns)", _by_hand(run, sub, tmp_path / "s", "icp", "--icp-turns", "2"))
     assert json.loads((run / "eval_real_fake_sub_icp2.json").read_text())["icp_turns"] == 2
+    # seg_candidates: the own-segmentation ICP row is predict-pose --seg-candidates K, the others do not take it
+    _check_rows(rows, "fake_sub + ICP (2 turns), own segmentation (2 candidates)",
+                _by_hand(run, sub, tmp_path / "s", "icp", "--icp-turns", "2", "--segmentation", str(seg),
+                         "--seg-candidates", "2"))
+    assert json.loads((run / "eval_real_fake_sub_icp2_c2_seg.json").read_text())["seg_candidates"] == 2
+    assert "seg_candidates" not in json.loads((run / "eval_real_fake_sub_seg.json").read_text())
     ev = json.loads((run / "eval_test_clean.json").read_text())
     _check_rows(rows, "test_clean (synthetic)", ev)
     # the Markdown report holds the same table, one per model and rate
@@ -516,8 +522,8 @@ def test_real_rerun_skips_and_a_changed_selection_is_scored_again(real_exp):
             "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2",
             "predict ycb_banana seed0 densefusion rate0 real_fake_sub_seg",
             "eval ycb_banana seed0 densefusion rate0 real_fake_sub_seg",
-            "predict ycb_banana seed0 densefusion rate0 real_fake_sub_icp2_seg",
-            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2_seg"]
+            "predict ycb_banana seed0 densefusion rate0 real_fake_sub_icp2_c2_seg",
+            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2_c2_seg"]
         ev = json.loads((out / "runs/ycb_banana/seed0/densefusion/rate0/eval_real_fake_sub.json").read_text())
         assert ev["n_frames"] == 1 and ev["real_set"]["max_frames"] == 1
     finally:
@@ -554,6 +560,9 @@ BAD_REAL = {  # case: ([[real]] keys, words the message must hold); BOP stands f
     "icp not a boolean": (dict(icp='"yes"'), "real[0].icp must be true or false"),
     "icp_turns 0": (dict(icp_turns=0), "real[0].icp_turns must be >= 1"),
     "icp_turns without icp": (dict(icp="false", icp_turns=4), "real[0].icp_turns 4 sets where ICP starts; set icp = true"),
+    "seg_candidates 0": (dict(seg_candidates=0), "real[0].seg_candidates must be >= 1"),
+    "seg_candidates without icp": (dict(icp="false", seg_candidates=3), "real[0].seg_candidates 3 picks among learnt masks"),
+    "seg_candidates without a segmentation": (dict(seg_candidates=3), "add a [train.segmentation] table or drop it"),
     "name with a slash": (dict(name='"a/b"'), "real[0].name 'a/b' must be unique"),
 }
 

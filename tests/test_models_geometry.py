@@ -244,3 +244,57 @@ def test_icp_multistart_undoes_a_front_for_back_yaw_that_icp_alone_keeps():
     for k, T in enumerate(refine.turns_about_axis(8, (0, 0, 2))):
         assert np.allclose(T @ T.T, np.eye(3), atol=1e-12) and np.allclose(T @ [0, 0, 1], [0, 0, 1], atol=1e-12)
         assert abs(rotation_angle_deg(T, np.eye(3)) - min(45 * k, 360 - 45 * k)) < 1e-9
+
+
+def _block_with_nose(rng, n=20000):
+    import trimesh
+    mesh = trimesh.util.concatenate([trimesh.creation.box((160, 60, 100), trimesh.transformations.translation_matrix((0, 0, 50))),
+                                     trimesh.creation.box((60, 40, 40), trimesh.transformations.translation_matrix((110, 0, 70)))])
+    return keypoints.sample_surface_points(mesh.vertices, mesh.faces, n, rng)
+
+
+def test_view_fit_score_needs_no_mask_and_prefers_the_pose_that_explains_the_depth():
+    """refine.view_fit_score: near 1 at the true pose; lower with the model on another object of the same depth
+    image, or standing in front of what the camera saw; an occluder before the object lowers it without making it
+    negative."""
+    rng = np.random.default_rng(4)
+    model = _block_with_nose(rng)
+    tree = refine.surface_tree(model[::4])
+    R = Rotation.from_euler("xyz", [-110, 0, 10], degrees=True).as_matrix()
+    t = np.array([-150.0, 20.0, 800.0])
+    other = np.array([[x, y, 0.0] for x in np.linspace(-60, 60, 60) for y in np.linspace(-60, 60, 60)])  # a plate
+    other_cam = other @ Rotation.from_euler("x", -70, degrees=True).as_matrix().T + [200.0, 0.0, 800.0]
+    depth = _zbuffer_depth(np.concatenate([model @ R.T + t, other_cam]), K_LM)
+    score = lambda R_, t_, d=depth: refine.view_fit_score(R_, t_, tree, K_LM, d, 4.0, 9.0)
+    s_true = score(R, t)
+    s_other = score(R, np.array([200.0, 20.0, 800.0]))          # the model put where the plate is
+    s_front = score(R, t - [0.0, 0.0, 60.0])                     # 60 mm nearer the camera than the object
+    assert s_true > 0.8 and s_other < s_true - 0.4 and s_front < 0.0, (s_true, s_other, s_front)
+    occluded = depth.copy()
+    occluded[:, :240][occluded[:, :240] > 0] -= 200.0             # something 200 mm before the left of the frame
+    s_occ = score(R, t, occluded)
+    assert 0.0 <= s_occ < s_true, s_occ
+    assert score(R, t + [0.0, 0.0, -2000.0]) == -1.0              # behind the camera: nothing to compare
+
+
+def test_candidate_masks_are_told_apart_by_the_depth_their_pose_explains(monkeypatch):
+    """infer.predict_frame_candidates keeps the candidate whose pose best explains the depth, in either order."""
+    from posepoison.models import infer
+    rng = np.random.default_rng(6)
+    model = _block_with_nose(rng)
+    tree = refine.surface_tree(model[::4])
+    R = Rotation.from_euler("xyz", [-110, 0, 10], degrees=True).as_matrix()
+    t = np.array([0.0, 20.0, 700.0])
+    depth = _zbuffer_depth(model @ R.T + t, K_LM).astype(np.float32)
+    right, wrong = np.zeros((480, 640), bool), np.zeros((480, 640), bool)
+    right[depth > 0] = True
+    wrong[10:40, 10:40] = True
+    poses = {right.tobytes(): (R, t, 0.1), wrong.tobytes(): (R, t + [250.0, 0.0, 0.0], 0.9)}
+    monkeypatch.setattr(infer, "predict_frame", lambda kind, m, ref, frame, *a, **k: poses[frame.mask.tobytes()])
+    ref = data.FrameRef(None, 1, 0, 1, R, t, K_LM, 1.0)
+    frame = data.Frame(np.zeros((480, 640, 3), np.uint8), depth, None)
+    geom = keypoints.ObjectGeometry(1, np.zeros((9, 3)), model[:100], 186.0, False)
+    for masks, want in (([wrong, right], 1), ([right, wrong], 0)):
+        R1, t1, conf, i = infer.predict_frame_candidates("densefusion", None, ref, frame, masks, geom, 64, 100, 0, tree)
+        assert i == want and np.array_equal(t1, t) and conf == 0.1
+    assert infer.predict_frame_candidates("densefusion", None, ref, frame, [], geom, 64, 100, 0, tree) is None

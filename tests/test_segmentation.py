@@ -109,6 +109,57 @@ def test_predict_with_segmentation_differs_from_oracle_only_through_the_mask(dat
     assert meta["frames_not_segmented"] == 2 and meta["frames_without_pose"] == 2 and meta["mean_iou_vs_mask_visib"] == 14 / 16
 
 
+def test_seg_candidates_with_one_candidate_is_the_plain_path_and_records_itself(dataset, seg_run, df_run, tmp_path,
+                                                                              monkeypatch, capsys):
+    """predict-pose --seg-candidates K fed the oracle mask as its only candidate gives the oracle mask's ICP poses
+    exactly, counts the chosen mask's IoU, and says K in the .predict.json."""
+    run, _ = seg_run
+    split = dataset / "train"
+    oracle, fed = tmp_path / "oracle.csv", tmp_path / "fed.csv"
+    base = ["--ckpt", str(df_run), "--data", str(split), "--refine", "icp"]
+    assert cli.predict_main(base + ["--out", str(oracle)]) == 0
+    refs = data.index_frames([split])
+    masks = {_rgb_key(data.load_frame(r).rgb): data.load_frame(r).mask for r in refs}
+    monkeypatch.setattr(S, "predict_masks", lambda model, rgb, size, scale, k: [masks[_rgb_key(rgb)]])
+    assert cli.predict_main(base + ["--out", str(fed), "--segmentation", str(run), "--seg-candidates", "3"]) == 0
+    capsys.readouterr()
+    assert _rows(fed) == _rows(oracle)
+    meta = json.loads((tmp_path / "fed.predict.json").read_text())
+    assert meta["seg_candidates"] == 3 and meta["mean_iou_vs_mask_visib"] == 1.0 and meta["frames_not_segmented"] == 0
+
+
+class _RedSegmenter:
+    """Stand-in network: foreground = the red pixels of its crop."""
+
+    def __call__(self, x):
+        img = x[0].numpy().astype(np.int16)
+        fg = (img[0] > 150) & (img[1] < 80)
+        logits = torch.from_numpy(np.stack([np.zeros(fg.shape), np.where(fg, 10.0, -10.0)]).astype(np.float32))
+        return logits[None], torch.zeros(1, 0, *fg.shape)
+
+
+def test_candidates_start_from_each_coarse_component_largest_first():
+    """The learnt segmentation's candidate masks: one per coarse component, the largest first (so the first is
+    predict_mask's mask), repeats of one find dropped, none where nothing is red."""
+    from posepoison.models import infer
+    rgb = np.full((480, 640, 3), 90, np.uint8)
+    rgb[100:200, 60:160] = (220, 30, 30)     # 100 x 100 px: the larger component
+    rgb[300:360, 450:510] = (220, 30, 30)    # 60 x 60 px
+    big, small = np.zeros((480, 640), bool), np.zeros((480, 640), bool)
+    big[100:200, 60:160] = True
+    small[300:360, 450:510] = True
+    one = S.predict_masks(_RedSegmenter(), rgb, 128, 1.3, k=1)
+    three = S.predict_masks(_RedSegmenter(), rgb, 128, 1.3, k=3)
+    assert len(one) == 1 and np.array_equal(one[0], S.predict_mask(_RedSegmenter(), rgb, 128, 1.3))
+    assert len(three) == 2 and S.mask_iou(three[0], big) > 0.98 and S.mask_iou(three[1], small) > 0.98
+    boxes = infer.coarse_boxes(_RedSegmenter(), rgb, 128, 1.3, k=5)
+    assert len(boxes) == 2 and np.array_equal(boxes[0], infer.detect_box(_RedSegmenter(), rgb, 128, 1.3))
+    rgb1 = np.full_like(rgb, 90)
+    rgb1[100:200, 60:160] = (220, 30, 30)
+    assert len(S.predict_masks(_RedSegmenter(), rgb1, 128, 1.3, k=3)) == 1
+    assert S.predict_masks(_RedSegmenter(), np.full_like(rgb, 90), 128, 1.3, k=3) == []
+
+
 def test_bad_segmentation_runs_exit_2(dataset, seg_run, df_run, tmp_path, capsys):
     run, _ = seg_run
     argv = ["--ckpt", df_run, "--data", dataset / "train", "--out", tmp_path / "p.csv", "--segmentation"]
@@ -121,6 +172,12 @@ def test_bad_segmentation_runs_exit_2(dataset, seg_run, df_run, tmp_path, capsys
     base = ["--ckpt", df_run, "--data", dataset / "train", "--out", tmp_path / "p.csv", "--locate-passes"]
     _exit_2(cli.predict_main, base + ["2"], capsys, "--locate-passes: densefusion takes its box from a mask")
     _exit_2(cli.predict_main, base + ["-1"], capsys, "--locate-passes must be a whole number >= 0")
+    cand = ["--ckpt", df_run, "--data", dataset / "train", "--out", tmp_path / "p.csv", "--seg-candidates"]
+    _exit_2(cli.predict_main, cand + ["3"], capsys, "--seg-candidates 3 picks among learnt masks",
+            "add --segmentation SEG_RUN and --refine icp")
+    _exit_2(cli.predict_main, cand + ["3", "--segmentation", run], capsys, "add --segmentation SEG_RUN and --refine icp")
+    _exit_2(cli.predict_main, cand + ["0", "--segmentation", run, "--refine", "icp"], capsys,
+            "--seg-candidates must be a whole number >= 1")
     assert not (tmp_path / "p.csv").exists() and not (tmp_path / "p.predict.json").exists()
 
 
