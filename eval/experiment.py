@@ -658,7 +658,9 @@ def plan_text(cfg: Config) -> str:
             + (f" and {n_seg} segmentation run(s) (their masks scored beside the oracle's)" if n_seg else "")
             + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"
                       f"{', with and without ICP' if r.icp else ''}"
-                      f"{f' (ICP from {r.icp_turns} turns)' if r.icp and r.icp_turns > 1 else ''})" for r in cfg.real)
+                      f"{f' (ICP from {r.icp_turns} turns)' if r.icp and r.icp_turns > 1 else ''}"
+                      f"{f'; own segmentation + ICP from {r.seg_candidates} candidate masks' if r.seg_candidates > 1 else ''})"
+                      for r in cfg.real)
             + f" into {cfg.output}")
 
 
