@@ -96,21 +96,6 @@ def locate(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE
     return (None, None) if box is None else refine_location(model, rgb, size, box, crop_scale, passes)
 
 
-def locate_candidates(model, rgb: np.ndarray, size: int, crop_scale: float, passes: int, k: int,
-                      coarse_scale: float = COARSE_BOX_SCALE, same_iou: float = 0.5) -> list:
-    """Up to k (H,W) bool masks: `locate` (passes >= 1) started from each of the coarse pass's k largest components
-    instead of the largest alone, in that order (the first is `locate`'s mask); a mask overlapping an earlier one by
-    IoU > same_iou is the same find and left out. Why: on real photographs the coarse pass often takes another object
-    for the target and finds the target as a smaller component; a later check (infer.predict_frame_candidates) picks."""
-    from .segmentation import mask_iou
-    masks = []
-    for box in coarse_boxes(model, rgb, size, coarse_scale, k):
-        m = refine_location(model, rgb, size, box, crop_scale, max(1, passes))[0]
-        if m is not None and all(mask_iou(m, q) <= same_iou for q in masks):
-            masks.append(m)
-    return masks
-
-
 @torch.no_grad()
 def predict_pvnet(model, frame: data.Frame, K, geom: ObjectGeometry, size: int, generator: torch.Generator,
                   crop_scale: float = data.BOX_SCALE, passes: int = 0):
@@ -181,7 +166,7 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
 def predict_frame_candidates(kind: str, model, ref: data.FrameRef, frame: data.Frame, masks: list,
                              geom: ObjectGeometry, size: int, n_points: int, seed: int, refine_points_mm,
                              crop_scale: float = data.BOX_SCALE, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0)):
-    """(R, t mm, score, index) of the candidate mask (list of (H,W) bool, e.g. `locate_candidates`) whose refined pose
+    """(R, t mm, score, index) of the candidate mask (list of (H,W) bool, e.g. `segmentation.predict_masks`) whose refined pose
     best explains the frame's depth (`refine.view_fit_score`: inliers within 2 % of the diameter, model surface more
     than 5 % of it in front of the observed depth), each candidate predicted as `predict_frame` with that mask and
     refine_points_mm (needed: the check is on depth); None when no candidate gives a pose."""

@@ -70,15 +70,22 @@ def depth_fit_score(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, tree
     term is what tells a front-for-back turn from the true pose when both fit the visible points."""
     dist, _ = tree.query((np.asarray(points_mm, np.float64) - t_mm) @ R)
     inliers = float(np.mean(dist <= inlier_mm)) if len(dist) else 0.0
-    X = tree.data @ R.T + t_mm                                   # model samples in the camera frame (mm)
+    X, u, v = _posed_samples_in_image(R, t_mm, tree, K, depth_mm.shape)
+    z_obs = depth_mm[v, u]
+    seen = z_obs > 0
+    in_front = float(np.mean(X[seen, 2] < z_obs[seen] - free_mm)) if seen.any() else 0.0
+    return inliers - in_front
+
+
+def _posed_samples_in_image(R, t_mm, tree: cKDTree, K: np.ndarray, shape_hw: tuple):
+    """(X (N,3) camera-frame mm, u (N,), v (N,) int pixels) of the model samples posed at (R, t mm) that lie in front
+    of the camera and project into an image of shape_hw."""
+    X = tree.data @ np.asarray(R, np.float64).T + np.asarray(t_mm, np.float64)
     X = X[X[:, 2] > 1.0]
     u, v = np.round(project(K, X)).astype(np.int64).T
-    h, w = depth_mm.shape
+    h, w = shape_hw[:2]
     ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    z_obs = depth_mm[v[ok], u[ok]]
-    seen = z_obs > 0
-    in_front = float(np.mean(X[ok, 2][seen] < z_obs[seen] - free_mm)) if seen.any() else 0.0
-    return inliers - in_front
+    return X[ok], u[ok], v[ok]
 
 
 def view_fit_score(R: np.ndarray, t_mm: np.ndarray, tree: cKDTree, K: np.ndarray, depth_mm: np.ndarray,
@@ -89,15 +96,10 @@ def view_fit_score(R: np.ndarray, t_mm: np.ndarray, tree: cKDTree, K: np.ndarray
     free_mm in front of it (the sensor saw through them). Samples behind a nearer reading (an occluder) count as
     neither. Unlike `depth_fit_score` it does not depend on which points a mask chose, so poses found from different
     masks of one frame compare fairly (`infer.predict_frame_candidates`)."""
-    X = tree.data @ np.asarray(R, np.float64).T + np.asarray(t_mm, np.float64)
-    X = X[X[:, 2] > 1.0]
-    u, v = np.round(project(K, X)).astype(np.int64).T
-    h, w = depth_mm.shape
-    ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    X, u, v = X[ok], u[ok], v[ok]
+    X, u, v = _posed_samples_in_image(R, t_mm, tree, K, depth_mm.shape)
     if not len(X):
         return -1.0
-    cell = (v // cell_px) * (w // cell_px + 1) + u // cell_px
+    cell = (v // cell_px) * (depth_mm.shape[1] // cell_px + 1) + u // cell_px
     zbuf = np.full(cell.max() + 1, np.inf)
     np.minimum.at(zbuf, cell, X[:, 2])
     front = X[:, 2] <= zbuf[cell] + inlier_mm

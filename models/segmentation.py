@@ -27,7 +27,7 @@ import torch
 from torch.nn import functional as F
 
 from . import SEGMENTATION, data
-from .infer import COARSE_BOX_SCALE, locate, locate_candidates
+from .infer import COARSE_BOX_SCALE, coarse_boxes, locate, refine_location
 from .pvnet import PVNet
 
 KIND = SEGMENTATION
@@ -55,12 +55,20 @@ def predict_mask(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX
     return np.zeros(rgb.shape[:2], bool) if mask is None else mask
 
 
+@torch.no_grad()
 def predict_masks(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE, k: int = 1,
-                  coarse_scale: float = COARSE_BOX_SCALE, passes: int = FINE_PASSES) -> list:
+                  coarse_scale: float = COARSE_BOX_SCALE, passes: int = FINE_PASSES, same_iou: float = 0.5) -> list:
     """Up to k candidate (H,W) bool masks of the target: `predict_mask`'s fine passes started from each of the coarse
-    pass's k largest components (`infer.locate_candidates`, repeats of one find dropped); the first is
-    `predict_mask`'s mask where that is not empty. Empty list when nothing is found."""
-    return locate_candidates(model, rgb, size, crop_scale, passes, k, coarse_scale)
+    pass's k largest components instead of the largest alone, in that order (the first is `predict_mask`'s mask where
+    that is not empty); a mask overlapping an earlier one by IoU > same_iou is the same find and left out. Empty list
+    when nothing is found. Why: on real photographs the coarse pass often takes another object for the target and
+    finds the target as a smaller component; `infer.predict_frame_candidates` picks by the depth."""
+    masks = []
+    for box in coarse_boxes(model, rgb, size, coarse_scale, k):
+        m = refine_location(model, rgb, size, box, crop_scale, passes)[0]
+        if m is not None and all(mask_iou(m, q) <= same_iou for q in masks):
+            masks.append(m)
+    return masks
 
 
 def mask_iou(pred: np.ndarray, gt: np.ndarray) -> float:
