@@ -289,9 +289,11 @@ def check_finetune_source(run: Path, source_run: Path) -> None:
 
 # ----------------------------------------------------------------------------------------- prediction and evaluation
 def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str, refine: str = "none",
-            icp_turns: int = 1, segmentation: Path | None = None, seg_candidates: int = 1) -> None:
+            icp_turns: int = 1, segmentation: Path | None = None, seg_candidates: int = 1, seg_tiles: int = 0,
+            icp_reselect: int = 0) -> None:
     """predict-pose of the run on the split into csv (with `segmentation`: that run's masks instead of the oracle's,
-    seg_candidates of them per frame); skipped when csv exists. RuntimeError on unusable input."""
+    seg_candidates of them per frame, seg_tiles its --seg-tiles; icp_reselect: --icp-reselect); skipped when csv exists. RuntimeError on unusable
+    input."""
     from posepoison.models.predict import PredictError, write_predictions
     if csv.exists():
         log.step("predict", key, True)
@@ -299,7 +301,8 @@ def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: 
     t0 = time.perf_counter()
     try:
         write_predictions(run, split_dir, csv, refine=refine, threads=threads, icp_turns=icp_turns,
-                          segmentation=segmentation, seg_candidates=seg_candidates)
+                          segmentation=segmentation, seg_candidates=seg_candidates, seg_tiles=seg_tiles,
+                          icp_reselect=icp_reselect, progress=False)
     except PredictError as e:
         raise RuntimeError(f"predict {key}: {e}") from None
     log.step("predict", key, False, time.perf_counter() - t0)
@@ -458,11 +461,15 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Pat
             csv.unlink(missing_ok=True)  # a prediction is trusted only with its evaluation's record of the frames
         turns = rs.cfg.icp_turns if refine == "icp" else 1
         cands = rs.cfg.seg_candidates if refine == "icp" and seg_run is not None else 1
-        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns, seg_run, cands)
+        tiles = rs.cfg.seg_tiles if cands > 1 else 0
+        resel = rs.cfg.icp_reselect if refine == "icp" else 0
+        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns, seg_run, cands, tiles, resel)
         evaluate(csv, rs.data, out_json, obj_id, log, f"{key} {tag}",
                  {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": refine,
                   **({"icp_turns": turns} if turns > 1 else {}),
                   **({"seg_candidates": cands} if cands > 1 else {}),
+                  **({"seg_tiles": tiles} if tiles else {}),
+                  **({"icp_reselect": resel} if resel else {}),
                   **({"segmentation": str(seg_run)} if seg_run is not None else {})})
 
 
@@ -659,7 +666,9 @@ def plan_text(cfg: Config) -> str:
             + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"
                       f"{', with and without ICP' if r.icp else ''}"
                       f"{f' (ICP from {r.icp_turns} turns)' if r.icp and r.icp_turns > 1 else ''}"
-                      f"{f'; own segmentation + ICP from {r.seg_candidates} candidate masks' if r.seg_candidates > 1 else ''})"
+                      f"{f' ({r.icp_reselect} ICP reselections)' if r.icp_reselect else ''}"
+                      f"{f'; own segmentation + ICP from {r.seg_candidates} candidate masks' if r.seg_candidates > 1 else ''}"
+                      f"{f' (also from {r.seg_tiles}-px tiles)' if r.seg_tiles else ''})"
                       for r in cfg.real)
             + f" into {cfg.output}")
 

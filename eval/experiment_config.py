@@ -101,6 +101,8 @@ class RealCfg:
     icp: bool = True                   # also score predict-pose --refine icp
     icp_turns: int = 1                 # its --icp-turns (ICP also started from the estimate turned about model z)
     seg_candidates: int = 1            # with a learnt segmentation, its ICP rows' --seg-candidates
+    seg_tiles: int = 0                 # and their --seg-tiles (candidates also from a tiled coarse pass; px, 0: off)
+    icp_reselect: int = 0              # the ICP rows' --icp-reselect (ICP rounds on the points the pose explains)
 
     @property
     def split_dir(self) -> Path:
@@ -345,7 +347,8 @@ def real_frames(r: RealCfg, where: str) -> list:
     return frames[:r.max_frames] if r.max_frames is not None else frames
 
 
-REAL_KEYS = ("name", "path", "split", "obj_id", "max_frames", "stride", "icp", "icp_turns", "seg_candidates")
+REAL_KEYS = ("name", "path", "split", "obj_id", "max_frames", "stride", "icp", "icp_turns", "seg_candidates",
+             "seg_tiles", "icp_reselect")
 
 
 def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
@@ -365,7 +368,7 @@ def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
         for key in ("name", "path", "split", "obj_id"):
             if key not in d:
                 raise ConfigError(f"{where}.{key} is required (name, path, split, obj_id; optional max_frames, "
-                                  "stride, icp, icp_turns, seg_candidates)")
+                                  "stride, icp, icp_turns, icp_reselect, seg_candidates, seg_tiles)")
         name = d["name"]
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) \
                 or name in [r.name for r in out]:
@@ -379,15 +382,22 @@ def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
                     None if d.get("max_frames") is None else _num(d["max_frames"], f"{where}.max_frames", int, 1),
                     _num(d.get("stride", 1), f"{where}.stride", int, 1), d.get("icp", True),
                     _num(d.get("icp_turns", 1), f"{where}.icp_turns", int, 1),
-                    _num(d.get("seg_candidates", 1), f"{where}.seg_candidates", int, 1))
+                    _num(d.get("seg_candidates", 1), f"{where}.seg_candidates", int, 1),
+                    _num(d.get("seg_tiles", 0), f"{where}.seg_tiles", int, 0),
+                    _num(d.get("icp_reselect", 0), f"{where}.icp_reselect", int, 0))
         if r.icp_turns > 1 and not r.icp:
             raise ConfigError(f"{where}.icp_turns {r.icp_turns} sets where ICP starts; set icp = true or drop it")
+        if r.icp_reselect and not r.icp:
+            raise ConfigError(f"{where}.icp_reselect {r.icp_reselect} adds ICP rounds; set icp = true or drop it")
         if r.seg_candidates > 1 and not r.icp:
             raise ConfigError(f"{where}.seg_candidates {r.seg_candidates} picks among learnt masks by the depth "
                               "their ICP poses explain; set icp = true or drop it")
         if r.seg_candidates > 1 and not segmentation:
             raise ConfigError(f"{where}.seg_candidates {r.seg_candidates} picks among a learnt segmentation's "
                               "masks; add a [train.segmentation] table or drop it")
+        if r.seg_tiles and (r.seg_candidates < 2 or 0 < r.seg_tiles < 16):
+            raise ConfigError(f"{where}.seg_tiles {r.seg_tiles} is a tile side in pixels (>= 16) whose coarse pass "
+                              "adds candidates; it needs seg_candidates >= 2")
         other = {n: o for n, o in targets.items() if o != r.obj_id}
         if other:
             raise ConfigError(f"{where}.obj_id {r.obj_id} is not the target the models learn (scene(s) "

@@ -56,20 +56,26 @@ def prediction_csv(run: Path, split: str) -> Path:
 
 def real_tags(r: RealCfg, segmentation: bool = False) -> list:
     """[(file tag, predict-pose --refine)] of a real set: real_NAME, and with r.icp real_NAME_icp (real_NAME_icpN
-    with r.icp_turns N > 1, so that a changed setting predicts anew); with segmentation the same tags + SEG_SUFFIX
+    with r.icp_turns N > 1, + rM with r.icp_reselect M, so that a changed setting predicts anew); with segmentation the same tags + SEG_SUFFIX
     (predicted with the learnt segmentation's masks instead of the oracle's), the ICP one with _cK before it for
-    r.seg_candidates K > 1."""
-    icp = f"real_{r.name}_icp" + (str(r.icp_turns) if r.icp_turns > 1 else "")
+    r.seg_candidates K > 1 (_cKtT with r.seg_tiles T)."""
+    icp = f"real_{r.name}_icp" + (str(r.icp_turns) if r.icp_turns > 1 else "") \
+        + (f"r{r.icp_reselect}" if r.icp_reselect else "")
     tags = [(f"real_{r.name}", "none")] + ([(icp, "icp")] if r.icp else [])
     if not segmentation:
         return tags
-    cand = lambda refine: f"_c{r.seg_candidates}" if refine == "icp" and r.seg_candidates > 1 else ""
+    cand = lambda refine: (f"_c{r.seg_candidates}" + (f"t{r.seg_tiles}" if r.seg_tiles else "")
+                           if refine == "icp" and r.seg_candidates > 1 else "")
     return [(t + cand(refine) + SEG_SUFFIX, refine) for t, refine in tags]
 
 
 def refine_label(r: RealCfg, refine: str, segmentation: bool = False) -> str:
-    """The report's name of a real set's row: NAME, NAME + ICP, NAME + ICP (N turns), each + SEG_LABEL with the
-    learnt segmentation's masks (+ " (K candidates)" on its ICP row with r.seg_candidates K > 1)."""
-    label = r.name if refine != "icp" else r.name + " + ICP" + (f" ({r.icp_turns} turns)" if r.icp_turns > 1 else "")
-    cand = f" ({r.seg_candidates} candidates)" if segmentation and refine == "icp" and r.seg_candidates > 1 else ""
+    """The report's name of a real set's row: NAME, NAME + ICP, NAME + ICP (N turns[, M reselections]), each +
+    SEG_LABEL with the learnt segmentation's masks (+ " (K candidates)" on its ICP row with r.seg_candidates K > 1,
+    " (K candidates, T-px tiles)" with r.seg_tiles T)."""
+    how = ([f"{r.icp_turns} turns"] if r.icp_turns > 1 else []) \
+        + ([f"{r.icp_reselect} reselection" + ("s" if r.icp_reselect > 1 else "")] if r.icp_reselect else [])
+    label = r.name if refine != "icp" else r.name + " + ICP" + (f" ({', '.join(how)})" if how else "")
+    tiles = f", {r.seg_tiles}-px tiles" if r.seg_tiles else ""
+    cand = f" ({r.seg_candidates} candidates{tiles})" if segmentation and refine == "icp" and r.seg_candidates > 1 else ""
     return label + (SEG_LABEL + cand if segmentation else "")

@@ -115,6 +115,10 @@ def build_predict_parser() -> argparse.ArgumentParser:
                         "the model, no model surface in front of the observed depth); 1: the estimate alone")
     p.add_argument("--icp-axis", default="0,0,1", metavar="x,y,z",
                    help="model-frame axis of --icp-turns (LINEMOD and BOP models stand on their z axis)")
+    p.add_argument("--icp-reselect", type=int, default=0, metavar="N",
+                   help="with --refine icp: N ICP rounds more, each on the depth points the last pose explains "
+                        "(within 10 %% of the diameter of the posed model's surface) instead of the mask's; helps "
+                        "where a learnt mask covers part of the object or spills onto a neighbour; 0: off")
     p.add_argument("--segmentation", metavar="SEG_RUN",
                    help="run folder (last.pt) or checkpoint of train-pose --model segmentation: its masks (and their "
                         "boxes) replace the frames' oracle mask_visib, for the network and for --refine icp")
@@ -126,6 +130,10 @@ def build_predict_parser() -> argparse.ArgumentParser:
                         "components, predict and refine a pose from each mask and keep the pose that best explains "
                         "the depth (on real photographs the coarse pass often takes another object for the target); "
                         "1: the largest component alone")
+    p.add_argument("--seg-tiles", type=int, default=0, metavar="PX",
+                   help="with --seg-candidates K: also segment from the K largest components of a coarse pass on "
+                        "overlapping PX x PX tiles (half-tile stride), for targets too small in the whole "
+                        "downscaled image (320 for 640 x 480 photographs); 0: off")
     add_threads(p, 0, "torch threads (0: torch's default)")
     add_quiet(p, "the counts stay in the CSV's .predict.json")
     return p
@@ -139,8 +147,8 @@ def predict_main(argv=None):
         axis = _floats(a.icp_axis, "--icp-axis")
         write_predictions(a.ckpt, a.data, a.out, refine=a.refine, segmentation=a.segmentation, best=a.best,
                           threads=a.threads, icp_turns=a.icp_turns, icp_axis=axis, locate_passes=a.locate_passes,
-                          seg_candidates=a.seg_candidates,
-                          **({"say": _silent} if a.quiet else {}))
+                          seg_candidates=a.seg_candidates, seg_tiles=a.seg_tiles, icp_reselect=a.icp_reselect,
+                          progress=not a.quiet, **({"say": _silent} if a.quiet else {}))
     except PredictError as e:
         _fail(p.prog, str(e))
     return 0

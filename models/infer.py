@@ -24,9 +24,10 @@ from . import posediffusion
 from .densefusion import estimate
 from .keypoints import ObjectGeometry
 from .pvnet import largest_component, pose_from_keypoints, vote_keypoints
-from .refine import icp_multistart
+from .refine import icp_multistart, icp_refine, posed_model_mask
 
 N_ICP_POINTS = 2000  # observed depth points used by the ICP refinement
+RESELECT_TOL = 0.1   # ICP reselection: depth within this fraction of the diameter of the posed model's surface
 COARSE_BOX_SCALE = 2.0   # re-boxed location: first crop / coarse component's extent (segmentation: real IoU 0.454 ->
                          # 0.534 against 1.3)
 
@@ -60,6 +61,41 @@ def coarse_boxes(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX
     areas = stats[1:, cv2.CC_STAT_AREA]
     order = 1 + np.argsort(-areas, kind="stable")
     return [data.box_from_crop_mask(lab == c, box1, crop_scale) for c in order[:k] if areas[c - 1] >= 3]
+
+
+def tile_boxes(width: int, height: int, side_px: int) -> list:
+    """Square boxes (x0, y0, side_px) covering a (width, height) image at a stride of side_px / 2, row by row; the last
+    row and column lie flush with the far edges (one box per axis where the image is no larger than side_px)."""
+    side = int(side_px)
+    if side < 2:
+        raise ValueError(f"tile side must be >= 2 px, got {side_px}")
+    def starts(n):
+        return np.unique(np.r_[np.arange(0, max(n - side, 0) + 1, side // 2), max(n - side, 0)])
+    return [np.array([x, y, side], float) for y in starts(height) for x in starts(width)]
+
+
+@torch.no_grad()
+def tiled_coarse_boxes(model, rgb: np.ndarray, size: int, tile_px: int, crop_scale: float = COARSE_BOX_SCALE,
+                       k: int = 1, min_area_px: int = 30) -> list:
+    """`coarse_boxes` on overlapping tiles instead of the letterboxed image: each `tile_boxes` tile of side tile_px
+    segmented at `size`, the foreground probability pasted back at full resolution (the maximum where tiles
+    overlap), thresholded at 0.5; for its k largest 8-connected components of at least min_area_px pixels, the
+    square box `crop_scale` times the component's extent. Why: letterboxed to 160 px, a 640 x 480 photograph shows a
+    100-px object 25 px wide, and in clutter the coarse pass then often takes another object for it; a 320-px tile
+    shows it at twice that scale. Alone it finds the real cat less often (tiles without the target light up on other
+    objects), but in other frames than the letterboxed pass, so the two together give more candidates on the cat
+    (README, "Real photographs")."""
+    import cv2
+    h, w = rgb.shape[:2]
+    boxes = tile_boxes(w, h, tile_px)
+    prob = torch.softmax(model(torch.cat([crop_tensor(rgb, b, size) for b in boxes]))[0].float(), 1)[:, 1].numpy()
+    full = np.zeros((h, w), np.float32)
+    for b, p in zip(boxes, prob):
+        full = np.maximum(full, data.paste_crop(np.ascontiguousarray(p), b, (h, w)))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats((full > 0.5).astype(np.uint8), connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    order = 1 + np.argsort(-areas, kind="stable")
+    return [data.box_from_mask(lab == c, crop_scale) for c in order[:k] if areas[c - 1] >= min_area_px]
 
 
 def detect_box(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE):
@@ -142,7 +178,7 @@ def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: Ob
 
 def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
                   n_points: int, seed: int, refine_points_mm=None, crop_scale: float = data.BOX_SCALE,
-                  icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0):
+                  icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0, icp_reselect: int = 0):
     """Dispatch on the model kind; randomness (RANSAC, point sampling) is seeded by (seed, scene_id, im_id).
     crop_scale: crop side / the visible mask's bbox side, as the network was trained (TrainSettings.crop_scale).
     locate_passes: PVNet's re-boxed segmentation passes before its keypoint pass (`locate`; 0: the coarse pass's box).
@@ -150,22 +186,39 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
     refine_points_mm: `refine.surface_tree` of dense model surface samples (mm, built once per object); when given,
     the network's pose is refined by ICP on the frame's depth inside its visible mask (frames without mask or depth
     keep the network's pose), started from icp_turns turns of it about the model's icp_axis
-    (`refine.icp_multistart`; 1: from the network's pose alone)."""
+    (`refine.icp_multistart`; 1: from the network's pose alone). icp_reselect N: then N more ICP rounds, each on the
+    depth points the last pose explains (`refine.posed_model_mask`, within RESELECT_TOL x the diameter) instead of
+    the mask's. Why: a learnt mask that covers part of the object, or spills onto a neighbour, pulls ICP off; once
+    near, the posed model picks the object's own points (README, "Real photographs")."""
     res = _predict_network(kind, model, ref, frame, geom, size, n_points, seed, crop_scale, locate_passes)
     if res is None or refine_points_mm is None or frame.mask is None:
         return res
-    from posepoison.core.camera import depth_to_points
-    pts, _ = depth_to_points(ref.K, frame.depth_mm, frame.mask)
-    if len(pts) > N_ICP_POINTS:
-        pts = pts[np.random.default_rng([seed, ref.scene_id, ref.im_id, 1]).choice(len(pts), N_ICP_POINTS, replace=False)]
-    R, t = icp_multistart(res[0], res[1], pts, refine_points_mm, np.asarray(ref.K, np.float64),
-                          np.asarray(frame.depth_mm, np.float64), geom.diameter_mm, icp_turns, icp_axis)
+    K, depth = np.asarray(ref.K, np.float64), np.asarray(frame.depth_mm, np.float64)
+    R, t = icp_multistart(res[0], res[1], _icp_points(ref, depth, frame.mask, seed, 1), refine_points_mm, K, depth,
+                          geom.diameter_mm, icp_turns, icp_axis)
+    for k in range(icp_reselect):
+        pts = _icp_points(ref, depth, posed_model_mask(R, t, refine_points_mm, K, depth,
+                                                       RESELECT_TOL * geom.diameter_mm), seed, 2 + k)
+        if len(pts) < 10:
+            break
+        R, t = icp_refine(R, t, pts, refine_points_mm)
     return R, t, res[2]
+
+
+def _icp_points(ref: data.FrameRef, depth_mm: np.ndarray, mask: np.ndarray, seed: int, salt: int) -> np.ndarray:
+    """(N,3) camera-frame mm points of the depth inside mask, at most N_ICP_POINTS of them (a seeded draw)."""
+    from posepoison.core.camera import depth_to_points
+    pts, _ = depth_to_points(ref.K, depth_mm, mask)
+    if len(pts) > N_ICP_POINTS:
+        pts = pts[np.random.default_rng([seed, ref.scene_id, ref.im_id, salt]).choice(len(pts), N_ICP_POINTS,
+                                                                                       replace=False)]
+    return pts
 
 
 def predict_frame_candidates(kind: str, model, ref: data.FrameRef, frame: data.Frame, masks: list,
                              geom: ObjectGeometry, size: int, n_points: int, seed: int, refine_points_mm,
-                             crop_scale: float = data.BOX_SCALE, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0)):
+                             crop_scale: float = data.BOX_SCALE, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0),
+                             icp_reselect: int = 0):
     """(R, t mm, score, index) of the candidate mask (list of (H,W) bool, e.g. `segmentation.predict_masks`) whose refined pose
     best explains the frame's depth (`refine.view_fit_score`: inliers within 2 % of the diameter, model surface more
     than 5 % of it in front of the observed depth), each candidate predicted as `predict_frame` with that mask and
@@ -176,7 +229,7 @@ def predict_frame_candidates(kind: str, model, ref: data.FrameRef, frame: data.F
     depth = np.asarray(frame.depth_mm, np.float64)
     for i, m in enumerate(masks):
         res = predict_frame(kind, model, ref, replace(frame, mask=m), geom, size, n_points, seed, refine_points_mm,
-                            crop_scale, icp_turns, icp_axis)
+                            crop_scale, icp_turns, icp_axis, icp_reselect=icp_reselect)
         if res is None:
             continue
         fit = view_fit_score(res[0], res[1], refine_points_mm, K, depth, 0.02 * geom.diameter_mm,

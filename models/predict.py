@@ -41,6 +41,8 @@ class Predictor:
     icp_axis: tuple = (0.0, 0.0, 1.0)   # model frame
     locate_passes: int = 0              # PVNet: re-boxed segmentation passes before the keypoint pass (infer.locate)
     seg_candidates: int = 1             # learnt masks tried per frame, the best depth fit kept (infer.predict_frame_candidates)
+    seg_tiles: int = 0                  # > 0: candidates also from a coarse pass on tiles of this side, px (predict_masks)
+    icp_reselect: int = 0               # ICP rounds more on the depth points the last pose explains (infer.predict_frame)
 
     @property
     def mask_source(self) -> str:
@@ -58,7 +60,8 @@ def checkpoint_path(run, best: bool = False) -> Path:
 
 
 def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool = False, icp_turns: int = 1,
-                   icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0, seg_candidates: int = 1) -> Predictor:
+                   icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0, seg_candidates: int = 1,
+                   seg_tiles: int = 0, icp_reselect: int = 0) -> Predictor:
     """The Predictor of a pose run folder (or checkpoint file); ValueError or FileNotFoundError naming the fix."""
     from .train import load_checkpoint, model_from_checkpoint
     if refine not in REFINES:
@@ -77,6 +80,15 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
     if seg_candidates > 1 and (segmentation is None or refine != "icp"):
         raise ValueError(f"--seg-candidates {seg_candidates} picks among learnt masks by how well each one's refined "
                          "pose explains the depth; add --segmentation SEG_RUN and --refine icp")
+    if int(icp_reselect) != icp_reselect or icp_reselect < 0:
+        raise ValueError(f"--icp-reselect must be a whole number >= 0, got {icp_reselect}")
+    if icp_reselect and refine != "icp":
+        raise ValueError(f"--icp-reselect {icp_reselect} adds ICP rounds; add --refine icp")
+    if int(seg_tiles) != seg_tiles or seg_tiles < 0 or 0 < seg_tiles < 16:
+        raise ValueError(f"--seg-tiles is a tile side in pixels, >= 16 (0: off), got {seg_tiles}")
+    if seg_tiles and seg_candidates < 2:
+        raise ValueError(f"--seg-tiles {seg_tiles} adds candidate masks for the depth check to pick from; add "
+                         "--seg-candidates K (K >= 2)")
     ck_path = checkpoint_path(run, best)
     kind, model, s, geom = model_from_checkpoint(load_checkpoint(ck_path), where=ck_path)
     if locate_passes and kind != "pvnet":
@@ -96,7 +108,8 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
         except (ValueError, FileNotFoundError) as e:
             raise ValueError(f"--segmentation: {e}") from None
     return Predictor(ck_path, kind, model, s, geom, refine, None if segmentation is None else str(segmentation), seg,
-                     int(icp_turns), icp_axis, int(locate_passes), int(seg_candidates))
+                     int(icp_turns), icp_axis, int(locate_passes), int(seg_candidates), int(seg_tiles),
+                     int(icp_reselect))
 
 
 def icp_surface(p: Predictor, refs: list):
@@ -111,11 +124,13 @@ def icp_surface(p: Predictor, refs: list):
         raise PredictError(f"--refine icp needs the object's model in the dataset's models/: {e}") from None
 
 
-def predict_refs(p: Predictor, refs: list, dense=None) -> tuple:
+def predict_refs(p: Predictor, refs: list, dense=None, progress: bool = False) -> tuple:
     """(poses, counts, ious) over the frames `refs`: a bop.PoseEstimate per frame with a pose (time_s: load and
     inference seconds), {"frames", "poses", "frames_without_pose"} (+ "frames_not_segmented",
     "mean_iou_vs_mask_visib" with a learnt segmentation), and the learnt masks' IoUs against mask_visib.
-    PredictError when a frame lacks the mask it needs."""
+    PredictError when a frame lacks the mask it needs. progress: frames done, rate and ETA on stderr."""
+    from posepoison.render.progress import Progress
+    bar = Progress(len(refs), "predict-pose", enabled=progress)
     need_mask = p.mask_source.startswith("oracle")
     s = p.settings
     est, n_fail, n_unseg, ious = [], 0, 0, []
@@ -135,18 +150,20 @@ def predict_refs(p: Predictor, refs: list, dense=None) -> tuple:
             res = infer.predict_frame(p.kind, p.model, ref, frame if p.seg is None else replace(frame, mask=pred),
                                       p.geom, s.crop_size, s.n_points, s.seed, refine_points_mm=dense,
                                       crop_scale=s.crop_scale, icp_turns=p.icp_turns, icp_axis=p.icp_axis,
-                                      locate_passes=p.locate_passes)
+                                      locate_passes=p.locate_passes, icp_reselect=p.icp_reselect)
         if p.seg is not None:
             from .segmentation import mask_iou
             if frame.mask is not None:
                 ious.append(mask_iou(pred, frame.mask))
             n_unseg += int(not pred.any())
         dt = time.perf_counter() - t0
+        bar.update()
         if res is None:
             n_fail += 1
             continue
         R, t, score = res
         est.append(bop.PoseEstimate(ref.scene_id, ref.im_id, p.geom.obj_id, score, R, t, dt))
+    bar.close()
     counts = {"frames": len(refs), "poses": len(est), "frames_without_pose": n_fail}
     if p.seg is not None:
         counts["frames_not_segmented"] = n_unseg
@@ -158,9 +175,10 @@ def _predict_candidates(p: Predictor, ref, frame, dense) -> tuple:
     """(predict_frame's result or None, the chosen (H,W) bool mask) with p.seg_candidates learnt masks tried."""
     from .segmentation import predict_masks
     s = p.settings
-    masks = predict_masks(p.seg[0], frame.rgb, p.seg[1].crop_size, p.seg[1].crop_scale, p.seg_candidates)
+    masks = predict_masks(p.seg[0], frame.rgb, p.seg[1].crop_size, p.seg[1].crop_scale, p.seg_candidates,
+                          tile_px=p.seg_tiles)
     res = infer.predict_frame_candidates(p.kind, p.model, ref, frame, masks, p.geom, s.crop_size, s.n_points, s.seed,
-                                         dense, s.crop_scale, p.icp_turns, p.icp_axis)
+                                         dense, s.crop_scale, p.icp_turns, p.icp_axis, p.icp_reselect)
     if res is None:
         return None, (masks[0] if masks else np.zeros(frame.rgb.shape[:2], bool))
     return res[:3], masks[res[3]]
@@ -168,7 +186,7 @@ def _predict_candidates(p: Predictor, ref, frame, dense) -> tuple:
 
 def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, best: bool = False,
             threads: int = 0, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0,
-            seg_candidates: int = 1) -> list:
+            seg_candidates: int = 1, seg_tiles: int = 0, icp_reselect: int = 0) -> list:
     """The target's pose in every frame of `data_dirs` (a split or scene folder, or a list of them) by the pose run
     `run` (a run folder: its last.pt, best.pt with best=True; or a checkpoint file), as predict-pose predicts them:
     list[bop.PoseEstimate] (scene_id, im_id, obj_id, score, R (3,3), t_mm (3,) model -> camera in mm, time_s),
@@ -180,11 +198,14 @@ def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, bes
     (models/refine.icp_multistart); locate_passes: PVNet's re-boxed segmentation passes before its keypoint pass
     (infer.locate; 0: the coarse pass's box); seg_candidates: learnt masks tried per frame, from the segmentation's
     largest coarse components, keeping the refined pose that best explains the depth (needs segmentation and refine
-    "icp"). ValueError or FileNotFoundError naming the fix."""
+    "icp"); seg_tiles: > 0, those candidates also from a coarse pass on tiles of that side in pixels (needs
+    seg_candidates >= 2); icp_reselect: ICP rounds more, each on the depth points the last pose explains (needs
+    refine "icp"). ValueError or FileNotFoundError naming the fix."""
     if threads > 0:
         torch.set_num_threads(threads)
     p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
-                       icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates)
+                       icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates,
+                       seg_tiles=seg_tiles, icp_reselect=icp_reselect)
     refs = data.index_frames(_dirs(data_dirs), labelled=False)
     return predict_refs(p, refs, icp_surface(p, refs))[0]
 
@@ -195,17 +216,20 @@ def _stderr(msg: str) -> None:
 
 def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, segmentation=None, best: bool = False,
                       threads: int = 0, say=_stderr, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0),
-                      locate_passes: int = 0, seg_candidates: int = 1) -> Path:
+                      locate_passes: int = 0, seg_candidates: int = 1, seg_tiles: int = 0,
+                      icp_reselect: int = 0, progress: bool = True) -> Path:
     """predict-pose: `predict`'s poses written as a BOP results CSV at `out` (default: in the run folder, named as
     bop_toolkit parses it, default_results_name) and its .predict.json (prediction_meta_path); returns the CSV's
-    path. `say` takes the progress lines (default: stderr). PredictError naming the fix, before predicting where
+    path. `say` takes the summary lines (default: stderr); progress: frames done, rate and ETA on stderr while it
+    predicts. PredictError naming the fix, before predicting where
     the input allows."""
     data_dirs = _dirs(data_dirs)
     if threads > 0:
         torch.set_num_threads(threads)
     try:
         p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
-                           icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates)
+                           icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates,
+                           seg_tiles=seg_tiles, icp_reselect=icp_reselect)
         out = Path(out) if out else p.ck_path.parent / default_results_name(p.kind, data_dirs)
         refs = data.index_frames(data_dirs, labelled=False)
     except (ValueError, FileNotFoundError) as e:
@@ -216,12 +240,14 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
     dense = icp_surface(p, refs)
     if p.mask_source != "none":
         say(f"mask: {p.mask_source}")
-    est, counts, ious = predict_refs(p, refs, dense)
+    est, counts, ious = predict_refs(p, refs, dense, progress)
     bop.write_results_csv(out, est)
     meta = {"ckpt": str(p.ck_path), "data": [str(d) for d in data_dirs], "refine": p.refine, "mask": p.mask_source,
             **({"icp_turns": p.icp_turns, "icp_axis": list(p.icp_axis)} if p.icp_turns > 1 else {}),
             **({"locate_passes": p.locate_passes} if p.locate_passes else {}),
-            **({"seg_candidates": p.seg_candidates} if p.seg_candidates > 1 else {}), **counts}
+            **({"seg_candidates": p.seg_candidates} if p.seg_candidates > 1 else {}),
+            **({"seg_tiles": p.seg_tiles} if p.seg_tiles else {}),
+            **({"icp_reselect": p.icp_reselect} if p.icp_reselect else {}), **counts}
     say(f"{len(est)} poses written to {out} ({counts['frames_without_pose']} frames without a detection)")
     if p.seg is not None:
         n_unseg, miou = counts["frames_not_segmented"], counts["mean_iou_vs_mask_visib"]

@@ -77,6 +77,22 @@ def depth_fit_score(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, tree
     return inliers - in_front
 
 
+def posed_model_mask(R: np.ndarray, t_mm: np.ndarray, tree: cKDTree, K: np.ndarray, depth_mm: np.ndarray,
+                     tol_mm: float, spread_px: int = 5) -> np.ndarray:
+    """(H,W) bool: the pixels whose depth reading lies within tol_mm of the front surface of the model posed at
+    (R, t mm) (the nearest projected model sample per pixel, spread over a spread_px x spread_px neighbourhood by a
+    minimum filter, since the samples are sparser than the pixels; they must lie closer than spread_px pixels, or
+    the far side shows through). The depth points a pose says are the object's, for `infer`'s ICP reselection."""
+    import cv2
+    X, u, v = _posed_samples_in_image(R, t_mm, tree, K, depth_mm.shape)
+    far = np.float32(1e9)
+    zbuf = np.full(depth_mm.shape[:2], far, np.float32)
+    np.minimum.at(zbuf, (v, u), X[:, 2].astype(np.float32))
+    zbuf = cv2.erode(zbuf, np.ones((spread_px, spread_px), np.uint8))
+    d = np.asarray(depth_mm, np.float64)
+    return (zbuf < far) & (d > 0) & (np.abs(d - zbuf) < tol_mm)
+
+
 def _posed_samples_in_image(R, t_mm, tree: cKDTree, K: np.ndarray, shape_hw: tuple):
     """(X (N,3) camera-frame mm, u (N,), v (N,) int pixels) of the model samples posed at (R, t mm) that lie in front
     of the camera and project into an image of shape_hw."""

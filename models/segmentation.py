@@ -27,7 +27,7 @@ import torch
 from torch.nn import functional as F
 
 from . import SEGMENTATION, data
-from .infer import COARSE_BOX_SCALE, coarse_boxes, locate, refine_location
+from .infer import COARSE_BOX_SCALE, coarse_boxes, locate, refine_location, tiled_coarse_boxes
 from .pvnet import PVNet
 
 KIND = SEGMENTATION
@@ -57,14 +57,20 @@ def predict_mask(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX
 
 @torch.no_grad()
 def predict_masks(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE, k: int = 1,
-                  coarse_scale: float = COARSE_BOX_SCALE, passes: int = FINE_PASSES, same_iou: float = 0.5) -> list:
+                  coarse_scale: float = COARSE_BOX_SCALE, passes: int = FINE_PASSES, same_iou: float = 0.5,
+                  tile_px: int = 0) -> list:
     """Up to k candidate (H,W) bool masks of the target: `predict_mask`'s fine passes started from each of the coarse
     pass's k largest components instead of the largest alone, in that order (the first is `predict_mask`'s mask where
     that is not empty); a mask overlapping an earlier one by IoU > same_iou is the same find and left out. Empty list
     when nothing is found. Why: on real photographs the coarse pass often takes another object for the target and
-    finds the target as a smaller component; `infer.predict_frame_candidates` picks by the depth."""
+    finds the target as a smaller component; `infer.predict_frame_candidates` picks by the depth.
+    tile_px > 0: then also from the k largest components of the coarse pass on tiles of that side
+    (`infer.tiled_coarse_boxes`), after the letterboxed pass's, for targets that pass misses."""
+    boxes = coarse_boxes(model, rgb, size, coarse_scale, k)
+    if tile_px:
+        boxes += tiled_coarse_boxes(model, rgb, size, tile_px, coarse_scale, k)
     masks = []
-    for box in coarse_boxes(model, rgb, size, coarse_scale, k):
+    for box in boxes:
         m = refine_location(model, rgb, size, box, crop_scale, passes)[0]
         if m is not None and all(mask_iou(m, q) <= same_iou for q in masks):
             masks.append(m)

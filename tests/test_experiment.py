@@ -436,7 +436,8 @@ def real_exp(tmp_path_factory):
         assert text.count(old) == 1
         text = text.replace(old, new)
     real = _real_entry("fake", fake, "test_clean", 6) + _real_entry("fake_sub", fake, "test_clean", 6, stride=2,
-                                                                    icp=True, icp_turns=2, seg_candidates=2)
+                                                                    icp=True, icp_turns=2, seg_candidates=2, seg_tiles=64,
+                                                                    icp_reselect=1)
     if LINEMOD_CAT.is_dir():
         real += _real_entry("linemod_cat", "../shared/datasets/linemod_cat", "test", 6, max_frames=3)
     cfg = tmp / "real.toml"
@@ -451,7 +452,8 @@ def test_real_rows_equal_predict_and_eval_by_hand(real_exp, tmp_path):
     rows = [r for r in _csv(out / "report/real.csv") if r["model"] == "densefusion" and float(r["rate"]) == 0]
     assert [r["set"] for r in rows][:8] == ["test_clean (synthetic)", "test_clean (synthetic), own segmentation",
                                             "fake", "fake + ICP", "fake, own segmentation",
-                                            "fake + ICP, own segmentation", "fake_sub", "fake_sub + ICP (2 turns)"]
+                                            "fake + ICP, own segmentation", "fake_sub",
+                                            "fake_sub + ICP (2 turns, 1 reselection)"]
     run = out / "runs/ycb_banana/seed0/densefusion/rate0"
     _check_rows(rows, "fake", _by_hand(run, fake / "test_clean", tmp_path))
     _check_rows(rows, "fake + ICP", _by_hand(run, fake / "test_clean", tmp_path, "icp"))
@@ -468,13 +470,17 @@ def test_real_rows_equal_predict_and_eval_by_hand(real_exp, tmp_path):
     sub = _subset_by_hand(fake, "test_clean", "000000", {0, 2}, tmp_path / "sub")
     (tmp_path / "s").mkdir()
     _check_rows(rows, "fake_sub", _by_hand(run, sub, tmp_path / "s"))
-    _check_rows(rows, "fake_sub + ICP (2 turns)", _by_hand(run, sub, tmp_path / "s", "icp", "--icp-turns", "2"))
-    assert json.loads((run / "eval_real_fake_sub_icp2.json").read_text())["icp_turns"] == 2
-    # seg_candidates: the own-segmentation ICP row is predict-pose --seg-candidates K, the others do not take it
-    _check_rows(rows, "fake_sub + ICP (2 turns), own segmentation (2 candidates)",
-                _by_hand(run, sub, tmp_path / "s", "icp", "--icp-turns", "2", "--segmentation", str(seg),
-                         "--seg-candidates", "2"))
-    assert json.loads((run / "eval_real_fake_sub_icp2_c2_seg.json").read_text())["seg_candidates"] == 2
+    _check_rows(rows, "fake_sub + ICP (2 turns, 1 reselection)",
+                _by_hand(run, sub, tmp_path / "s", "icp", "--icp-turns", "2", "--icp-reselect", "1"))
+    ev_r = json.loads((run / "eval_real_fake_sub_icp2r1.json").read_text())
+    assert ev_r["icp_turns"] == 2 and ev_r["icp_reselect"] == 1
+    # seg_candidates, seg_tiles: the own-segmentation ICP row is predict-pose --seg-candidates K --seg-tiles T, the
+    # others do not take them
+    _check_rows(rows, "fake_sub + ICP (2 turns, 1 reselection), own segmentation (2 candidates, 64-px tiles)",
+                _by_hand(run, sub, tmp_path / "s", "icp", "--icp-turns", "2", "--icp-reselect", "1",
+                         "--segmentation", str(seg), "--seg-candidates", "2", "--seg-tiles", "64"))
+    ev_c = json.loads((run / "eval_real_fake_sub_icp2r1_c2t64_seg.json").read_text())
+    assert ev_c["seg_candidates"] == 2 and ev_c["seg_tiles"] == 64
     assert "seg_candidates" not in json.loads((run / "eval_real_fake_sub_seg.json").read_text())
     ev = json.loads((run / "eval_test_clean.json").read_text())
     _check_rows(rows, "test_clean (synthetic)", ev)
@@ -518,12 +524,12 @@ def test_real_rerun_skips_and_a_changed_selection_is_scored_again(real_exp):
         assert [d for d in done if not d.startswith("report")] == [
             "real subset fake_sub", "predict ycb_banana seed0 densefusion rate0 real_fake_sub",
             "eval ycb_banana seed0 densefusion rate0 real_fake_sub",
-            "predict ycb_banana seed0 densefusion rate0 real_fake_sub_icp2",
-            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2",
+            "predict ycb_banana seed0 densefusion rate0 real_fake_sub_icp2r1",
+            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2r1",
             "predict ycb_banana seed0 densefusion rate0 real_fake_sub_seg",
             "eval ycb_banana seed0 densefusion rate0 real_fake_sub_seg",
-            "predict ycb_banana seed0 densefusion rate0 real_fake_sub_icp2_c2_seg",
-            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2_c2_seg"]
+            "predict ycb_banana seed0 densefusion rate0 real_fake_sub_icp2r1_c2t64_seg",
+            "eval ycb_banana seed0 densefusion rate0 real_fake_sub_icp2r1_c2t64_seg"]
         ev = json.loads((out / "runs/ycb_banana/seed0/densefusion/rate0/eval_real_fake_sub.json").read_text())
         assert ev["n_frames"] == 1 and ev["real_set"]["max_frames"] == 1
     finally:
@@ -563,6 +569,9 @@ BAD_REAL = {  # case: ([[real]] keys, words the message must hold); BOP stands f
     "seg_candidates 0": (dict(seg_candidates=0), "real[0].seg_candidates must be >= 1"),
     "seg_candidates without icp": (dict(icp="false", seg_candidates=3), "real[0].seg_candidates 3 picks among learnt masks"),
     "seg_candidates without a segmentation": (dict(seg_candidates=3), "add a [train.segmentation] table or drop it"),
+    "seg_tiles negative": (dict(seg_tiles=-1), "real[0].seg_tiles must be >= 0"),
+    "icp_reselect without icp": (dict(icp="false", icp_reselect=2), "real[0].icp_reselect 2 adds ICP rounds"),
+    "seg_tiles without candidates": (dict(seg_tiles=320), "real[0].seg_tiles 320 is a tile side in pixels"),
     "name with a slash": (dict(name='"a/b"'), "real[0].name 'a/b' must be unique"),
 }
 
@@ -684,7 +693,8 @@ def test_real_cat_config_reads_and_plans(capsys, monkeypatch):
     assert ("models pvnet, densefusion, posediffusion, rates [0.0], 500+40+40 frames at 8 spp, 3 training runs "
             "(defence included) and 1 segmentation run(s) (their masks scored beside the oracle's), scored on real "
             "set linemod_cat (../shared/datasets/linemod_cat/test, obj_id 6, with and without ICP (ICP from 4 "
-            "turns); own segmentation + ICP from 3 candidate masks)") in out, out
+            "turns) (2 ICP reselections); own segmentation + ICP from 3 candidate masks (also from 320-px tiles))") \
+        in out, out
 
 
 @pytest.mark.skipif(not LINEMOD_CAT.is_dir(), reason=f"{LINEMOD_CAT} absent")

@@ -298,3 +298,57 @@ def test_candidate_masks_are_told_apart_by_the_depth_their_pose_explains(monkeyp
         R1, t1, conf, i = infer.predict_frame_candidates("densefusion", None, ref, frame, masks, geom, 64, 100, 0, tree)
         assert i == want and np.array_equal(t1, t) and conf == 0.1
     assert infer.predict_frame_candidates("densefusion", None, ref, frame, [], geom, 64, 100, 0, tree) is None
+
+
+def _block_beside_a_plate(rng):
+    """(model (N,3) mm, tree, R, t, depth (480,640) mm, model_px (480,640) bool): the block with a nose posed 700 mm
+    away, and a 100 x 100 mm plate facing the camera just right of it at the same depth (a neighbour a learnt mask
+    spills onto)."""
+    model = _block_with_nose(rng)
+    tree = refine.surface_tree(model[::4])
+    R = Rotation.from_euler("xyz", [-110, 0, 10], degrees=True).as_matrix()
+    t = np.array([0.0, 20.0, 700.0])
+    plate = np.array([[x, y, 0.0] for x in np.linspace(-50, 50, 80) for y in np.linspace(-50, 50, 80)])
+    model_cam = model @ R.T + t
+    return model, tree, R, t, _zbuffer_depth(np.concatenate([model_cam, plate + [170.0, 20.0, 700.0]]), K_LM), \
+        _zbuffer_depth(model_cam, K_LM) > 0
+
+
+def test_posed_model_mask_takes_the_objects_pixels_and_not_its_neighbours():
+    """refine.posed_model_mask of a plate facing the camera at its true pose: its own pixels (IoU > 0.95 with where
+    it was seen), none of a second plate 10 mm beside it at the same depth; 60 mm nearer the camera, nothing."""
+    from posepoison.models.segmentation import mask_iou
+    rng = np.random.default_rng(8)
+    grid = np.array([[x, y, 0.0] for x in np.linspace(-50, 50, 200) for y in np.linspace(-50, 50, 200)])
+    tree = refine.surface_tree(np.c_[rng.uniform(-50, 50, (5000, 2)), np.zeros(5000)])
+    R, t = Rotation.from_euler("x", 20, degrees=True).as_matrix(), np.array([-60.0, 0.0, 700.0])
+    own = grid @ R.T + t
+    depth = _zbuffer_depth(np.concatenate([own, grid @ R.T + t + [110.0, 0.0, 0.0]]), K_LM)
+    own_px = _zbuffer_depth(own, K_LM) > 0
+    m = refine.posed_model_mask(R, t, tree, K_LM, depth, 15.0)
+    assert mask_iou(m, own_px) > 0.95, mask_iou(m, own_px)
+    assert not (m & (depth > 0) & ~own_px).any()
+    assert not refine.posed_model_mask(R, t - [0.0, 0.0, 60.0], tree, K_LM, depth, 15.0).any()
+
+
+def test_icp_reselect_recovers_from_a_mask_spilling_onto_a_neighbour(monkeypatch):
+    """predict_frame with --refine icp, the network's pose a little off (6 degrees, 15 mm), the mask the whole
+    object and a 20-px strip of the plate beside it (13 % of the mask): ICP on the mask's points is pulled off by
+    the strip; two reselection rounds on the points the pose explains land near the truth. icp_reselect 0 is the
+    plain path exactly."""
+    from posepoison.models import infer
+    model, tree, R, t, depth, model_px = _block_beside_a_plate(np.random.default_rng(9))
+    plate_px = (depth > 0) & ~model_px
+    x0 = np.nonzero(plate_px.any(0))[0].min()
+    mask = model_px | (plate_px & (np.arange(640)[None, :] < x0 + 20))
+    R0 = Rotation.from_euler("z", 6, degrees=True).as_matrix() @ R
+    monkeypatch.setattr(infer, "_predict_network", lambda *a, **k: (R0, t + [12.0, -5.0, 8.0], 0.5))
+    ref = data.FrameRef(None, 1, 0, 1, R, t, K_LM, 1.0)
+    frame = data.Frame(np.zeros((480, 640, 3), np.uint8), depth.astype(np.float32), mask)
+    geom = keypoints.ObjectGeometry(1, np.zeros((9, 3)), model[:100], 186.0, False)
+    err = lambda res: (rotation_angle_deg(res[0], R), float(np.linalg.norm(res[1] - t)))
+    plain = infer.predict_frame("densefusion", None, ref, frame, geom, 64, 100, 0, tree)
+    again = infer.predict_frame("densefusion", None, ref, frame, geom, 64, 100, 0, tree, icp_reselect=0)
+    assert np.array_equal(plain[0], again[0]) and np.array_equal(plain[1], again[1])
+    resel = infer.predict_frame("densefusion", None, ref, frame, geom, 64, 100, 0, tree, icp_reselect=2)
+    assert err(plain)[0] > 5.0 and err(resel)[0] < 2.5 and err(resel)[1] < 1.5, (err(plain), err(resel))

@@ -120,7 +120,7 @@ def test_seg_candidates_with_one_candidate_is_the_plain_path_and_records_itself(
     assert cli.predict_main(base + ["--out", str(oracle)]) == 0
     refs = data.index_frames([split])
     masks = {_rgb_key(data.load_frame(r).rgb): data.load_frame(r).mask for r in refs}
-    monkeypatch.setattr(S, "predict_masks", lambda model, rgb, size, scale, k: [masks[_rgb_key(rgb)]])
+    monkeypatch.setattr(S, "predict_masks", lambda model, rgb, size, scale, k, **kw: [masks[_rgb_key(rgb)]])
     assert cli.predict_main(base + ["--out", str(fed), "--segmentation", str(run), "--seg-candidates", "3"]) == 0
     capsys.readouterr()
     assert _rows(fed) == _rows(oracle)
@@ -132,10 +132,10 @@ class _RedSegmenter:
     """Stand-in network: foreground = the red pixels of its crop."""
 
     def __call__(self, x):
-        img = x[0].numpy().astype(np.int16)
-        fg = (img[0] > 150) & (img[1] < 80)
-        logits = torch.from_numpy(np.stack([np.zeros(fg.shape), np.where(fg, 10.0, -10.0)]).astype(np.float32))
-        return logits[None], torch.zeros(1, 0, *fg.shape)
+        img = x.numpy().astype(np.int16)
+        fg = (img[:, 0] > 150) & (img[:, 1] < 80)
+        logits = torch.from_numpy(np.stack([np.zeros(fg.shape), np.where(fg, 10.0, -10.0)], 1).astype(np.float32))
+        return logits, torch.zeros(len(x), 0, *fg.shape[1:])
 
 
 def test_candidates_start_from_each_coarse_component_largest_first():
@@ -160,6 +160,42 @@ def test_candidates_start_from_each_coarse_component_largest_first():
     assert S.predict_masks(_RedSegmenter(), np.full_like(rgb, 90), 128, 1.3, k=3) == []
 
 
+def test_tile_boxes_cover_the_image_at_half_tile_steps():
+    """Tiles of side 320 on 640 x 480: x at 0, 160, 320, y at 0, 160 (flush with the bottom edge), 6 in all, every
+    pixel inside one; an image smaller than a tile gets one tile at the origin; a side < 2 is refused."""
+    from posepoison.models import infer
+    boxes = infer.tile_boxes(640, 480, 320)
+    assert [tuple(b) for b in boxes] == [(x, y, 320.0) for y in (0.0, 160.0) for x in (0.0, 160.0, 320.0)]
+    covered = np.zeros((480, 640), bool)
+    for x0, y0, side in boxes:
+        covered[int(y0):int(y0 + side), int(x0):int(x0 + side)] = True
+    assert covered.all()
+    assert [tuple(b) for b in infer.tile_boxes(300, 200, 320)] == [(0.0, 0.0, 320.0)]
+    assert [tuple(b) for b in infer.tile_boxes(700, 320, 320)][-1] == (380.0, 0.0, 320.0)
+    with pytest.raises(ValueError, match="tile side"):
+        infer.tile_boxes(640, 480, 1)
+
+
+def test_tiled_coarse_pass_finds_a_target_too_small_for_the_letterboxed_one():
+    """A 7 x 7 px red square in a 640 x 480 image is 1.4 px wide once letterboxed to 128 px (and blurred), so the
+    coarse pass finds nothing; on 160-px tiles it is 5.6 px wide, found, and the fine passes from its box segment the
+    square. A larger square found by both passes is one candidate, not two."""
+    from posepoison.models import infer
+    rgb = np.full((480, 640, 3), 90, np.uint8)
+    rgb[300:307, 450:457] = (220, 30, 30)
+    small = np.zeros((480, 640), bool)
+    small[300:307, 450:457] = True
+    net = _RedSegmenter()
+    assert infer.coarse_boxes(net, rgb, 128, 2.0, k=3) == [] and S.predict_masks(net, rgb, 128, 1.3, k=3) == []
+    boxes = infer.tiled_coarse_boxes(net, rgb, 128, 160, 2.0, k=3)
+    assert len(boxes) == 1 and boxes[0][0] < 450 and boxes[0][0] + boxes[0][2] > 457
+    masks = S.predict_masks(net, rgb, 128, 1.3, k=3, tile_px=160)
+    assert len(masks) == 1 and S.mask_iou(masks[0], small) > 0.8
+    rgb[100:200, 60:160] = (220, 30, 30)
+    masks = S.predict_masks(net, rgb, 128, 1.3, k=3, tile_px=160)
+    assert len(masks) == 2 and S.mask_iou(masks[1], small) > 0.8
+
+
 def test_bad_segmentation_runs_exit_2(dataset, seg_run, df_run, tmp_path, capsys):
     run, _ = seg_run
     argv = ["--ckpt", df_run, "--data", dataset / "train", "--out", tmp_path / "p.csv", "--segmentation"]
@@ -178,6 +214,13 @@ def test_bad_segmentation_runs_exit_2(dataset, seg_run, df_run, tmp_path, capsys
     _exit_2(cli.predict_main, cand + ["3", "--segmentation", run], capsys, "add --segmentation SEG_RUN and --refine icp")
     _exit_2(cli.predict_main, cand + ["0", "--segmentation", run, "--refine", "icp"], capsys,
             "--seg-candidates must be a whole number >= 1")
+    icp = ["--segmentation", run, "--refine", "icp", "--seg-tiles"]
+    _exit_2(cli.predict_main, cand + ["1"] + icp + ["320"], capsys, "--seg-tiles 320 adds candidate masks",
+            "add --seg-candidates K (K >= 2)")
+    _exit_2(cli.predict_main, cand + ["3"] + icp + ["8"], capsys, "--seg-tiles is a tile side in pixels, >= 16")
+    resel = ["--ckpt", df_run, "--data", dataset / "train", "--out", tmp_path / "p.csv", "--icp-reselect"]
+    _exit_2(cli.predict_main, resel + ["2"], capsys, "--icp-reselect 2 adds ICP rounds; add --refine icp")
+    _exit_2(cli.predict_main, resel + ["-1", "--refine", "icp"], capsys, "--icp-reselect must be a whole number >= 0")
     assert not (tmp_path / "p.csv").exists() and not (tmp_path / "p.predict.json").exists()
 
 
