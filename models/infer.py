@@ -23,7 +23,7 @@ from . import MASK_MODELS, data
 from . import posediffusion
 from .densefusion import estimate
 from .keypoints import ObjectGeometry
-from .pvnet import largest_component, pose_from_keypoints, vote_keypoints
+from .pvnet import components_largest_first, largest_component, pose_from_keypoints, vote_keypoints
 from .refine import icp_multistart, icp_refine, posed_model_mask
 
 N_ICP_POINTS = 2000  # observed depth points used by the ICP refinement
@@ -53,14 +53,11 @@ def coarse_boxes(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX
     and downscaled to `size`; for its k largest predicted 8-connected components (largest first, ties in label
     order), a square box (x0, y0, side) in original pixels `crop_scale` times the component's extent. Components of
     fewer than 3 pixels are left out, so the list may be shorter than k, or empty."""
-    import cv2
     h, w = rgb.shape[:2]
     box1 = data.full_box(w, h)
     fg = model(crop_tensor(rgb, box1, size))[0][0].argmax(0).numpy() == 1
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    order = 1 + np.argsort(-areas, kind="stable")
-    return [data.box_from_crop_mask(lab == c, box1, crop_scale) for c in order[:k] if areas[c - 1] >= 3]
+    return [data.box_from_crop_mask(m, box1, crop_scale) for m in components_largest_first(fg, k, 3)]
+
 
 
 def tile_boxes(width: int, height: int, side_px: int) -> list:
@@ -85,17 +82,13 @@ def tiled_coarse_boxes(model, rgb: np.ndarray, size: int, tile_px: int, crop_sca
     shows it at twice that scale. Alone it finds the real cat less often (tiles without the target light up on other
     objects), but in other frames than the letterboxed pass, so the two together give more candidates on the cat
     (README, "Real photographs")."""
-    import cv2
     h, w = rgb.shape[:2]
     boxes = tile_boxes(w, h, tile_px)
     prob = torch.softmax(model(torch.cat([crop_tensor(rgb, b, size) for b in boxes]))[0].float(), 1)[:, 1].numpy()
     full = np.zeros((h, w), np.float32)
     for b, p in zip(boxes, prob):
         full = np.maximum(full, data.paste_crop(np.ascontiguousarray(p), b, (h, w)))
-    n, lab, stats, _ = cv2.connectedComponentsWithStats((full > 0.5).astype(np.uint8), connectivity=8)
-    areas = stats[1:, cv2.CC_STAT_AREA]
-    order = 1 + np.argsort(-areas, kind="stable")
-    return [data.box_from_mask(lab == c, crop_scale) for c in order[:k] if areas[c - 1] >= min_area_px]
+    return [data.box_from_mask(m, crop_scale) for m in components_largest_first(full > 0.5, k, min_area_px)]
 
 
 def detect_box(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX_SCALE):

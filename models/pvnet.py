@@ -80,12 +80,20 @@ def vote_keypoints(seg, vec, generator=None, n_hyp: int = 128, cos_thresh: float
 
 
 def largest_component(mask: np.ndarray) -> np.ndarray:
-    """The largest 8-connected component of a (H,W) bool mask (the detection used for PVNet's second pass)."""
+    """The largest 8-connected component of a (H,W) bool mask (the detection used for PVNet's second pass); the mask
+    itself when it is empty."""
+    comps = components_largest_first(mask, 1, 0)
+    return comps[0] if comps else mask
+
+
+def components_largest_first(fg: np.ndarray, k: int, min_area_px: int) -> list:
+    """The k largest 8-connected components of a (H,W) bool mask as (H,W) bool masks, largest first (ties in label
+    order), those under min_area_px pixels left out."""
     import cv2
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    if n <= 1:
-        return mask
-    return lab == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    order = 1 + np.argsort(-areas, kind="stable")
+    return [lab == c for c in order[:k] if areas[c - 1] >= min_area_px]
 
 
 def pose_from_keypoints(kp2d, kp3d_mm, K):
