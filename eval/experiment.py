@@ -292,8 +292,8 @@ def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: 
             icp_turns: int = 1, segmentation: Path | None = None, seg_candidates: int = 1, seg_tiles: int = 0,
             icp_reselect: int = 0) -> None:
     """predict-pose of the run on the split into csv (with `segmentation`: that run's masks instead of the oracle's,
-    seg_candidates of them per frame, seg_tiles its --seg-tiles; icp_reselect: --icp-reselect); skipped when csv exists. RuntimeError on unusable
-    input."""
+    seg_candidates of them per frame, seg_tiles its --seg-tiles; icp_reselect: --icp-reselect); skipped when csv
+    exists. RuntimeError on unusable input."""
     from posepoison.models.predict import PredictError, write_predictions
     if csv.exists():
         log.step("predict", key, True)

@@ -395,9 +395,10 @@ def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
         if r.seg_candidates > 1 and not segmentation:
             raise ConfigError(f"{where}.seg_candidates {r.seg_candidates} picks among a learnt segmentation's "
                               "masks; add a [train.segmentation] table or drop it")
-        if r.seg_tiles and (r.seg_candidates < 2 or 0 < r.seg_tiles < 16):
-            raise ConfigError(f"{where}.seg_tiles {r.seg_tiles} is a tile side in pixels (>= 16) whose coarse pass "
-                              "adds candidates; it needs seg_candidates >= 2")
+        from posepoison.models.infer import MIN_TILE_PX
+        if r.seg_tiles and (r.seg_candidates < 2 or r.seg_tiles < MIN_TILE_PX):
+            raise ConfigError(f"{where}.seg_tiles {r.seg_tiles} is a tile side in pixels (>= {MIN_TILE_PX}) whose "
+                              "coarse pass adds candidates; it needs seg_candidates >= 2")
         other = {n: o for n, o in targets.items() if o != r.obj_id}
         if other:
             raise ConfigError(f"{where}.obj_id {r.obj_id} is not the target the models learn (scene(s) "

@@ -56,9 +56,9 @@ def prediction_csv(run: Path, split: str) -> Path:
 
 def real_tags(r: RealCfg, segmentation: bool = False) -> list:
     """[(file tag, predict-pose --refine)] of a real set: real_NAME, and with r.icp real_NAME_icp (real_NAME_icpN
-    with r.icp_turns N > 1, + rM with r.icp_reselect M, so that a changed setting predicts anew); with segmentation the same tags + SEG_SUFFIX
-    (predicted with the learnt segmentation's masks instead of the oracle's), the ICP one with _cK before it for
-    r.seg_candidates K > 1 (_cKtT with r.seg_tiles T)."""
+    with r.icp_turns N > 1, + rM with r.icp_reselect M, so that a changed setting predicts anew); with segmentation
+    the same tags + SEG_SUFFIX (predicted with the learnt segmentation's masks instead of the oracle's), the ICP one
+    with _cK before it for r.seg_candidates K > 1 (_cKtT with r.seg_tiles T)."""
     icp = f"real_{r.name}_icp" + (str(r.icp_turns) if r.icp_turns > 1 else "") \
         + (f"r{r.icp_reselect}" if r.icp_reselect else "")
     tags = [(f"real_{r.name}", "none")] + ([(icp, "icp")] if r.icp else [])

@@ -28,6 +28,7 @@ from .refine import icp_multistart, icp_refine, posed_model_mask
 
 N_ICP_POINTS = 2000  # observed depth points used by the ICP refinement
 RESELECT_TOL = 0.1   # ICP reselection: depth within this fraction of the diameter of the posed model's surface
+MIN_TILE_PX = 16     # smallest tile side of the tiled coarse pass (--seg-tiles, [[real]] seg_tiles)
 COARSE_BOX_SCALE = 2.0   # re-boxed location: first crop / coarse component's extent (segmentation: real IoU 0.454 ->
                          # 0.534 against 1.3)
 
@@ -57,7 +58,6 @@ def coarse_boxes(model, rgb: np.ndarray, size: int, crop_scale: float = data.BOX
     box1 = data.full_box(w, h)
     fg = model(crop_tensor(rgb, box1, size))[0][0].argmax(0).numpy() == 1
     return [data.box_from_crop_mask(m, box1, crop_scale) for m in components_largest_first(fg, k, 3)]
-
 
 
 def tile_boxes(width: int, height: int, side_px: int) -> list:

@@ -84,8 +84,8 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
         raise ValueError(f"--icp-reselect must be a whole number >= 0, got {icp_reselect}")
     if icp_reselect and refine != "icp":
         raise ValueError(f"--icp-reselect {icp_reselect} adds ICP rounds; add --refine icp")
-    if int(seg_tiles) != seg_tiles or seg_tiles < 0 or 0 < seg_tiles < 16:
-        raise ValueError(f"--seg-tiles is a tile side in pixels, >= 16 (0: off), got {seg_tiles}")
+    if int(seg_tiles) != seg_tiles or seg_tiles < 0 or 0 < seg_tiles < infer.MIN_TILE_PX:
+        raise ValueError(f"--seg-tiles is a tile side in pixels, >= {infer.MIN_TILE_PX} (0: off), got {seg_tiles}")
     if seg_tiles and seg_candidates < 2:
         raise ValueError(f"--seg-tiles {seg_tiles} adds candidate masks for the depth check to pick from; add "
                          "--seg-candidates K (K >= 2)")
