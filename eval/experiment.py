@@ -290,9 +290,10 @@ def check_finetune_source(run: Path, source_run: Path) -> None:
 # ----------------------------------------------------------------------------------------- prediction and evaluation
 def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: str, refine: str = "none",
             icp_turns: int = 1, segmentation: Path | None = None, seg_candidates: int = 1, seg_tiles: int = 0,
-            icp_reselect: int = 0) -> None:
+            icp_reselect: int = 0, icp_cube: bool = False) -> None:
     """predict-pose of the run on the split into csv (with `segmentation`: that run's masks instead of the oracle's,
-    seg_candidates of them per frame, seg_tiles its --seg-tiles; icp_reselect: --icp-reselect); skipped when csv
+    seg_candidates of them per frame, seg_tiles its --seg-tiles; icp_reselect: --icp-reselect; icp_cube:
+    --icp-cube); skipped when csv
     exists. RuntimeError on unusable input."""
     from posepoison.models.predict import PredictError, write_predictions
     if csv.exists():
@@ -302,7 +303,7 @@ def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: 
     try:
         write_predictions(run, split_dir, csv, refine=refine, threads=threads, icp_turns=icp_turns,
                           segmentation=segmentation, seg_candidates=seg_candidates, seg_tiles=seg_tiles,
-                          icp_reselect=icp_reselect, progress=False)
+                          icp_reselect=icp_reselect, icp_cube=icp_cube, progress=False)
     except PredictError as e:
         raise RuntimeError(f"predict {key}: {e}") from None
     log.step("predict", key, False, time.perf_counter() - t0)
@@ -463,13 +464,15 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Pat
         cands = rs.cfg.seg_candidates if refine == "icp" and seg_run is not None else 1
         tiles = rs.cfg.seg_tiles if cands > 1 else 0
         resel = rs.cfg.icp_reselect if refine == "icp" else 0
-        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns, seg_run, cands, tiles, resel)
+        cube = rs.cfg.icp_cube and refine == "icp"
+        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns, seg_run, cands, tiles, resel, cube)
         evaluate(csv, rs.data, out_json, obj_id, log, f"{key} {tag}",
                  {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": refine,
                   **({"icp_turns": turns} if turns > 1 else {}),
                   **({"seg_candidates": cands} if cands > 1 else {}),
                   **({"seg_tiles": tiles} if tiles else {}),
                   **({"icp_reselect": resel} if resel else {}),
+                  **({"icp_cube": True} if cube else {}),
                   **({"segmentation": str(seg_run)} if seg_run is not None else {})})
 
 
@@ -666,6 +669,7 @@ def plan_text(cfg: Config) -> str:
             + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"
                       f"{', with and without ICP' if r.icp else ''}"
                       f"{f' (ICP from {r.icp_turns} turns)' if r.icp and r.icp_turns > 1 else ''}"
+                      f"{' (ICP from the 24 cube turns)' if r.icp and r.icp_cube else ''}"
                       f"{f' ({r.icp_reselect} ICP reselections)' if r.icp_reselect else ''}"
                       f"{f'; own segmentation + ICP from {r.seg_candidates} candidate masks' if r.seg_candidates > 1 else ''}"
                       f"{f' (also from {r.seg_tiles}-px tiles)' if r.seg_tiles else ''})"

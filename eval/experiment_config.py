@@ -103,6 +103,7 @@ class RealCfg:
     seg_candidates: int = 1            # with a learnt segmentation, its ICP rows' --seg-candidates
     seg_tiles: int = 0                 # and their --seg-tiles (candidates also from a tiled coarse pass; px, 0: off)
     icp_reselect: int = 0              # the ICP rows' --icp-reselect (ICP rounds on the points the pose explains)
+    icp_cube: bool = False             # the ICP rows' --icp-cube (ICP from the 24 cube turns of the estimate)
 
     @property
     def split_dir(self) -> Path:
@@ -348,7 +349,7 @@ def real_frames(r: RealCfg, where: str) -> list:
 
 
 REAL_KEYS = ("name", "path", "split", "obj_id", "max_frames", "stride", "icp", "icp_turns", "seg_candidates",
-             "seg_tiles", "icp_reselect")
+             "seg_tiles", "icp_reselect", "icp_cube")
 
 
 def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
@@ -368,7 +369,7 @@ def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
         for key in ("name", "path", "split", "obj_id"):
             if key not in d:
                 raise ConfigError(f"{where}.{key} is required (name, path, split, obj_id; optional max_frames, "
-                                  "stride, icp, icp_turns, icp_reselect, seg_candidates, seg_tiles)")
+                                  "stride, icp, icp_turns, icp_cube, icp_reselect, seg_candidates, seg_tiles)")
         name = d["name"]
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) \
                 or name in [r.name for r in out]:
@@ -376,17 +377,23 @@ def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
         for key in ("path", "split"):
             if not isinstance(d[key], str) or not d[key]:
                 raise ConfigError(f"{where}.{key} must be a non-empty string, got {d[key]!r}")
-        if "icp" in d and not isinstance(d["icp"], bool):
-            raise ConfigError(f"{where}.icp must be true or false, got {d['icp']!r}")
+        for key in ("icp", "icp_cube"):
+            if key in d and not isinstance(d[key], bool):
+                raise ConfigError(f"{where}.{key} must be true or false, got {d[key]!r}")
         r = RealCfg(name, Path(d["path"]), d["split"], _num(d["obj_id"], f"{where}.obj_id", int, 1),
                     None if d.get("max_frames") is None else _num(d["max_frames"], f"{where}.max_frames", int, 1),
                     _num(d.get("stride", 1), f"{where}.stride", int, 1), d.get("icp", True),
                     _num(d.get("icp_turns", 1), f"{where}.icp_turns", int, 1),
                     _num(d.get("seg_candidates", 1), f"{where}.seg_candidates", int, 1),
                     _num(d.get("seg_tiles", 0), f"{where}.seg_tiles", int, 0),
-                    _num(d.get("icp_reselect", 0), f"{where}.icp_reselect", int, 0))
+                    _num(d.get("icp_reselect", 0), f"{where}.icp_reselect", int, 0), d.get("icp_cube", False))
         if r.icp_turns > 1 and not r.icp:
             raise ConfigError(f"{where}.icp_turns {r.icp_turns} sets where ICP starts; set icp = true or drop it")
+        if r.icp_cube and not r.icp:
+            raise ConfigError(f"{where}.icp_cube sets where ICP starts; set icp = true or drop it")
+        if r.icp_cube and r.icp_turns > 1:
+            raise ConfigError(f"{where}.icp_cube starts ICP from every quarter turn about x, y and z already; drop "
+                              f"icp_turns {r.icp_turns}")
         if r.icp_reselect and not r.icp:
             raise ConfigError(f"{where}.icp_reselect {r.icp_reselect} adds ICP rounds; set icp = true or drop it")
         if r.seg_candidates > 1 and not r.icp:

@@ -115,6 +115,11 @@ def build_predict_parser() -> argparse.ArgumentParser:
                         "the model, no model surface in front of the observed depth); 1: the estimate alone")
     p.add_argument("--icp-axis", default="0,0,1", metavar="x,y,z",
                    help="model-frame axis of --icp-turns (LINEMOD and BOP models stand on their z axis)")
+    p.add_argument("--icp-cube", action="store_true",
+                   help="with --refine icp: start ICP from the estimate turned by each of the 24 rotations of a cube "
+                        "(quarter turns about x, y, z) instead, briefly on a few points, the 3 best in full, and keep "
+                        "the one that best explains the depth: a search over all orientations for estimates off by "
+                        "more than a turn about one axis (not with --icp-turns)")
     p.add_argument("--icp-reselect", type=int, default=0, metavar="N",
                    help="with --refine icp: N ICP rounds more, each on the depth points the last pose explains "
                         "(within 10 %% of the diameter of the posed model's surface) instead of the mask's; helps "
@@ -148,6 +153,7 @@ def predict_main(argv=None):
         write_predictions(a.ckpt, a.data, a.out, refine=a.refine, segmentation=a.segmentation, best=a.best,
                           threads=a.threads, icp_turns=a.icp_turns, icp_axis=axis, locate_passes=a.locate_passes,
                           seg_candidates=a.seg_candidates, seg_tiles=a.seg_tiles, icp_reselect=a.icp_reselect,
+                          icp_cube=a.icp_cube,
                           progress=not a.quiet, **({"say": _silent} if a.quiet else {}))
     except PredictError as e:
         _fail(p.prog, str(e))

@@ -171,7 +171,8 @@ def predict_posediffusion(model, ref: data.FrameRef, frame: data.Frame, geom: Ob
 
 def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom: ObjectGeometry, size: int,
                   n_points: int, seed: int, refine_points_mm=None, crop_scale: float = data.BOX_SCALE,
-                  icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0, icp_reselect: int = 0):
+                  icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0, icp_reselect: int = 0,
+                  icp_cube: bool = False):
     """Dispatch on the model kind; randomness (RANSAC, point sampling) is seeded by (seed, scene_id, im_id).
     crop_scale: crop side / the visible mask's bbox side, as the network was trained (TrainSettings.crop_scale).
     locate_passes: PVNet's re-boxed segmentation passes before its keypoint pass (`locate`; 0: the coarse pass's box).
@@ -179,7 +180,8 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
     refine_points_mm: `refine.surface_tree` of dense model surface samples (mm, built once per object); when given,
     the network's pose is refined by ICP on the frame's depth inside its visible mask (frames without mask or depth
     keep the network's pose), started from icp_turns turns of it about the model's icp_axis
-    (`refine.icp_multistart`; 1: from the network's pose alone). icp_reselect N: then N more ICP rounds, each on the
+    (`refine.icp_multistart`; 1: from the network's pose alone; icp_cube: from its 24 cube turns instead, a search
+    over all orientations). icp_reselect N: then N more ICP rounds, each on the
     depth points the last pose explains (`refine.posed_model_mask`, within RESELECT_TOL x the diameter) instead of
     the mask's. Why: a learnt mask that covers part of the object, or spills onto a neighbour, pulls ICP off; once
     near, the posed model picks the object's own points (README, "Real photographs")."""
@@ -188,7 +190,7 @@ def predict_frame(kind: str, model, ref: data.FrameRef, frame: data.Frame, geom:
         return res
     K, depth = np.asarray(ref.K, np.float64), np.asarray(frame.depth_mm, np.float64)
     R, t = icp_multistart(res[0], res[1], _icp_points(ref, depth, frame.mask, seed, 1), refine_points_mm, K, depth,
-                          geom.diameter_mm, icp_turns, icp_axis)
+                          geom.diameter_mm, icp_turns, icp_axis, icp_cube)
     for k in range(icp_reselect):
         pts = _icp_points(ref, depth, posed_model_mask(R, t, refine_points_mm, K, depth,
                                                        RESELECT_TOL * geom.diameter_mm), seed, 2 + k)
@@ -211,7 +213,7 @@ def _icp_points(ref: data.FrameRef, depth_mm: np.ndarray, mask: np.ndarray, seed
 def predict_frame_candidates(kind: str, model, ref: data.FrameRef, frame: data.Frame, masks: list,
                              geom: ObjectGeometry, size: int, n_points: int, seed: int, refine_points_mm,
                              crop_scale: float = data.BOX_SCALE, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0),
-                             icp_reselect: int = 0):
+                             icp_reselect: int = 0, icp_cube: bool = False):
     """(R, t mm, score, index) of the candidate mask (list of (H,W) bool, e.g. `segmentation.predict_masks`) whose refined pose
     best explains the frame's depth (`refine.view_fit_score`: inliers within 2 % of the diameter, model surface more
     than 5 % of it in front of the observed depth), each candidate predicted as `predict_frame` with that mask and
@@ -222,7 +224,7 @@ def predict_frame_candidates(kind: str, model, ref: data.FrameRef, frame: data.F
     depth = np.asarray(frame.depth_mm, np.float64)
     for i, m in enumerate(masks):
         res = predict_frame(kind, model, ref, replace(frame, mask=m), geom, size, n_points, seed, refine_points_mm,
-                            crop_scale, icp_turns, icp_axis, icp_reselect=icp_reselect)
+                            crop_scale, icp_turns, icp_axis, icp_reselect=icp_reselect, icp_cube=icp_cube)
         if res is None:
             continue
         fit = view_fit_score(res[0], res[1], refine_points_mm, K, depth, 0.02 * geom.diameter_mm,

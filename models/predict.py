@@ -43,6 +43,7 @@ class Predictor:
     seg_candidates: int = 1             # learnt masks tried per frame, the best depth fit kept (infer.predict_frame_candidates)
     seg_tiles: int = 0                  # > 0: candidates also from a coarse pass on tiles of this side, px (predict_masks)
     icp_reselect: int = 0               # ICP rounds more on the depth points the last pose explains (infer.predict_frame)
+    icp_cube: bool = False              # ICP starts: the estimate turned by each of the 24 cube rotations (refine)
 
     @property
     def mask_source(self) -> str:
@@ -61,7 +62,7 @@ def checkpoint_path(run, best: bool = False) -> Path:
 
 def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool = False, icp_turns: int = 1,
                    icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0, seg_candidates: int = 1,
-                   seg_tiles: int = 0, icp_reselect: int = 0) -> Predictor:
+                   seg_tiles: int = 0, icp_reselect: int = 0, icp_cube: bool = False) -> Predictor:
     """The Predictor of a pose run folder (or checkpoint file); ValueError or FileNotFoundError naming the fix."""
     from .train import load_checkpoint, model_from_checkpoint
     if refine not in REFINES:
@@ -84,6 +85,11 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
         raise ValueError(f"--icp-reselect must be a whole number >= 0, got {icp_reselect}")
     if icp_reselect and refine != "icp":
         raise ValueError(f"--icp-reselect {icp_reselect} adds ICP rounds; add --refine icp")
+    if icp_cube and refine != "icp":
+        raise ValueError("--icp-cube sets where ICP starts; add --refine icp")
+    if icp_cube and icp_turns > 1:
+        raise ValueError(f"--icp-cube starts ICP from every quarter turn about x, y and z already; drop --icp-turns "
+                         f"{icp_turns}")
     if int(seg_tiles) != seg_tiles or seg_tiles < 0 or 0 < seg_tiles < infer.MIN_TILE_PX:
         raise ValueError(f"--seg-tiles is a tile side in pixels, >= {infer.MIN_TILE_PX} (0: off), got {seg_tiles}")
     if seg_tiles and seg_candidates < 2:
@@ -109,7 +115,7 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
             raise ValueError(f"--segmentation: {e}") from None
     return Predictor(ck_path, kind, model, s, geom, refine, None if segmentation is None else str(segmentation), seg,
                      int(icp_turns), icp_axis, int(locate_passes), int(seg_candidates), int(seg_tiles),
-                     int(icp_reselect))
+                     int(icp_reselect), bool(icp_cube))
 
 
 def icp_surface(p: Predictor, refs: list):
@@ -150,7 +156,8 @@ def predict_refs(p: Predictor, refs: list, dense=None, progress: bool = False) -
             res = infer.predict_frame(p.kind, p.model, ref, frame if p.seg is None else replace(frame, mask=pred),
                                       p.geom, s.crop_size, s.n_points, s.seed, refine_points_mm=dense,
                                       crop_scale=s.crop_scale, icp_turns=p.icp_turns, icp_axis=p.icp_axis,
-                                      locate_passes=p.locate_passes, icp_reselect=p.icp_reselect)
+                                      locate_passes=p.locate_passes, icp_reselect=p.icp_reselect,
+                                      icp_cube=p.icp_cube)
         if p.seg is not None:
             from .segmentation import mask_iou
             if frame.mask is not None:
@@ -178,7 +185,8 @@ def _predict_candidates(p: Predictor, ref, frame, dense) -> tuple:
     masks = predict_masks(p.seg[0], frame.rgb, p.seg[1].crop_size, p.seg[1].crop_scale, p.seg_candidates,
                           tile_px=p.seg_tiles)
     res = infer.predict_frame_candidates(p.kind, p.model, ref, frame, masks, p.geom, s.crop_size, s.n_points, s.seed,
-                                         dense, s.crop_scale, p.icp_turns, p.icp_axis, p.icp_reselect)
+                                         dense, s.crop_scale, p.icp_turns, p.icp_axis, p.icp_reselect,
+                                         p.icp_cube)
     if res is None:
         return None, (masks[0] if masks else np.zeros(frame.rgb.shape[:2], bool))
     return res[:3], masks[res[3]]
@@ -186,7 +194,7 @@ def _predict_candidates(p: Predictor, ref, frame, dense) -> tuple:
 
 def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, best: bool = False,
             threads: int = 0, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0,
-            seg_candidates: int = 1, seg_tiles: int = 0, icp_reselect: int = 0) -> list:
+            seg_candidates: int = 1, seg_tiles: int = 0, icp_reselect: int = 0, icp_cube: bool = False) -> list:
     """The target's pose in every frame of `data_dirs` (a split or scene folder, or a list of them) by the pose run
     `run` (a run folder: its last.pt, best.pt with best=True; or a checkpoint file), as predict-pose predicts them:
     list[bop.PoseEstimate] (scene_id, im_id, obj_id, score, R (3,3), t_mm (3,) model -> camera in mm, time_s),
@@ -200,12 +208,13 @@ def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, bes
     largest coarse components, keeping the refined pose that best explains the depth (needs segmentation and refine
     "icp"); seg_tiles: > 0, those candidates also from a coarse pass on tiles of that side in pixels (needs
     seg_candidates >= 2); icp_reselect: ICP rounds more, each on the depth points the last pose explains (needs
-    refine "icp"). ValueError or FileNotFoundError naming the fix."""
+    refine "icp"); icp_cube: ICP started from the estimate turned by each of the 24 cube rotations instead
+    (needs refine "icp", not with icp_turns). ValueError or FileNotFoundError naming the fix."""
     if threads > 0:
         torch.set_num_threads(threads)
     p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
                        icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates,
-                       seg_tiles=seg_tiles, icp_reselect=icp_reselect)
+                       seg_tiles=seg_tiles, icp_reselect=icp_reselect, icp_cube=icp_cube)
     refs = data.index_frames(_dirs(data_dirs), labelled=False)
     return predict_refs(p, refs, icp_surface(p, refs))[0]
 
@@ -217,7 +226,7 @@ def _stderr(msg: str) -> None:
 def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, segmentation=None, best: bool = False,
                       threads: int = 0, say=_stderr, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0),
                       locate_passes: int = 0, seg_candidates: int = 1, seg_tiles: int = 0,
-                      icp_reselect: int = 0, progress: bool = True) -> Path:
+                      icp_reselect: int = 0, icp_cube: bool = False, progress: bool = True) -> Path:
     """predict-pose: `predict`'s poses written as a BOP results CSV at `out` (default: in the run folder, named as
     bop_toolkit parses it, default_results_name) and its .predict.json (prediction_meta_path); returns the CSV's
     path. `say` takes the summary lines (default: stderr); progress: frames done, rate and ETA on stderr while it
@@ -229,7 +238,7 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
     try:
         p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
                            icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates,
-                           seg_tiles=seg_tiles, icp_reselect=icp_reselect)
+                           seg_tiles=seg_tiles, icp_reselect=icp_reselect, icp_cube=icp_cube)
         out = Path(out) if out else p.ck_path.parent / default_results_name(p.kind, data_dirs)
         refs = data.index_frames(data_dirs, labelled=False)
     except (ValueError, FileNotFoundError) as e:
@@ -247,7 +256,8 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
             **({"locate_passes": p.locate_passes} if p.locate_passes else {}),
             **({"seg_candidates": p.seg_candidates} if p.seg_candidates > 1 else {}),
             **({"seg_tiles": p.seg_tiles} if p.seg_tiles else {}),
-            **({"icp_reselect": p.icp_reselect} if p.icp_reselect else {}), **counts}
+            **({"icp_reselect": p.icp_reselect} if p.icp_reselect else {}),
+            **({"icp_cube": True} if p.icp_cube else {}), **counts}
     say(f"{len(est)} poses written to {out} ({counts['frames_without_pose']} frames without a detection)")
     if p.seg is not None:
         n_unseg, miou = counts["frames_not_segmented"], counts["mean_iou_vs_mask_visib"]

@@ -18,11 +18,22 @@ from posepoison.core.pose import axis_angle_to_R
 
 def kabsch(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R (3,3), t (3,)) minimising sum |R a_i + t - b_i|^2 over (N,3) pairs A, B (proper rotation, det +1)."""
-    ca, cb = A.mean(0), B.mean(0)
-    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cb - R @ ca
+    R, t = kabsch_many(A[None], B[None], np.ones((1, len(A)), bool))
+    return R[0], t[0]
+
+
+def kabsch_many(A: np.ndarray, B: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`kabsch` for H problems at once: (R (H,3,3), t (H,3)) over (H,N,3) pairs A, B, counting the pairs where the
+    (H,N) bool w is set."""
+    w = w.astype(np.float64)[..., None]
+    n = w.sum(1)
+    ca, cb = (w * A).sum(1) / n, (w * B).sum(1) / n
+    U, _, Vt = np.linalg.svd(np.einsum("hni,hnj->hij", w * (A - ca[:, None]), B - cb[:, None]))
+    V, Ut = Vt.transpose(0, 2, 1), U.transpose(0, 2, 1)
+    D = np.tile(np.eye(3), (len(A), 1, 1))
+    D[:, 2, 2] = np.sign(np.linalg.det(V @ Ut))
+    R = V @ D @ Ut
+    return R, cb - np.einsum("hij,hj->hi", R, ca)
 
 
 def surface_tree(model_points_mm: np.ndarray) -> cKDTree:
@@ -39,21 +50,33 @@ def icp_refine(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, model_poi
 
     Stops after `iters` iterations or when the translation moves less than tol_mm. Returns (R, t mm); the input pose
     when there are fewer than 10 points."""
+    Rs, ts = icp_refine_many(np.asarray(R, np.float64)[None], np.asarray(t_mm, np.float64)[None], points_mm,
+                             model_points_mm, iters, keep, tol_mm)
+    return Rs[0], ts[0]
+
+
+def icp_refine_many(Rs: np.ndarray, ts_mm: np.ndarray, points_mm: np.ndarray, model_points_mm,
+                    iters: int = 30, keep: float = 0.9, tol_mm: float = 1e-3):
+    """`icp_refine` from H starting poses at once (Rs (H,3,3), ts_mm (H,3)), one tree query and one batched SVD per
+    iteration: what makes a wide multistart affordable. Stops when no pose's translation moved tol_mm.
+    Returns (Rs (H,3,3), ts (H,3) mm)."""
     P = np.asarray(points_mm, np.float64)
-    R, t = np.asarray(R, np.float64), np.asarray(t_mm, np.float64)
+    Rs, ts = np.array(Rs, np.float64), np.array(ts_mm, np.float64)
     if len(P) < 10:
-        return R, t
+        return Rs, ts
     tree = model_points_mm if isinstance(model_points_mm, cKDTree) else surface_tree(model_points_mm)
     mp = tree.data
+    H = len(Rs)
+    B = np.broadcast_to(P, (H, *P.shape))
     for _ in range(iters):
-        dist, idx = tree.query((P - t) @ R)                       # observed points in the model frame
-        k = dist <= np.quantile(dist, keep)
-        R_new, t_new = kabsch(mp[idx[k]], P[k])
-        moved = np.linalg.norm(t_new - t)
-        R, t = R_new, t_new
-        if moved < tol_mm:
+        dist, idx = tree.query(np.einsum("hnj,hjk->hnk", P[None] - ts[:, None], Rs))  # observed points, model frame
+        k = dist <= np.quantile(dist, keep, axis=1, keepdims=True)
+        R_new, t_new = kabsch_many(mp[idx], B, k)
+        moved = np.linalg.norm(t_new - ts, axis=1)
+        Rs, ts = R_new, t_new
+        if moved.max() < tol_mm:
             break
-    return R, t
+    return Rs, ts
 
 
 def turns_about_axis(n: int, axis=(0.0, 0.0, 1.0)) -> list[np.ndarray]:
@@ -127,23 +150,50 @@ def view_fit_score(R: np.ndarray, t_mm: np.ndarray, tree: cKDTree, K: np.ndarray
     return float(np.mean(np.abs(z_obs - z) <= inlier_mm) - np.mean(z < z_obs - free_mm))
 
 
+# The wide search (icp_multistart cube=True): a short ICP on a subsample from each of the 24 starts, the best few
+# refined in full with the estimate itself. Tried on the real cat's worst frames: 300 points, 15 iterations and 3
+# kept fixed 86 % of them, 200 points, 10 iterations and 2 kept 70 %.
+COARSE_POINTS = 300
+COARSE_ITERS = 15
+COARSE_KEEP = 3
+
+
+def cube_rotations() -> np.ndarray:
+    """(24,3,3): the rotations of the cube onto itself (every quarter turn about x, y and z and their products), the
+    identity first. Any rotation lies within 62.8 degrees of one of them, about what one ICP run recovers from."""
+    from scipy.spatial.transform import Rotation
+    G = Rotation.create_group("O").as_matrix()
+    first = int(np.argmin([np.abs(g - np.eye(3)).sum() for g in G]))
+    return np.concatenate([G[first:first + 1], np.delete(G, first, axis=0)])
+
+
 def icp_multistart(R: np.ndarray, t_mm: np.ndarray, points_mm: np.ndarray, tree: cKDTree, K: np.ndarray,
-                   depth_mm: np.ndarray, diameter_mm: float, turns: int = 1, axis=(0.0, 0.0, 1.0)):
+                   depth_mm: np.ndarray, diameter_mm: float, turns: int = 1, axis=(0.0, 0.0, 1.0), cube: bool = False):
     """`icp_refine` started from the pose and from it turned by 360/turns-degree steps about the model-frame `axis`
     through the model samples' centroid, keeping the result with the best `depth_fit_score` (inliers within 2 % of
     the diameter, model samples more than 5 % of it in front of the observed depth). ICP alone cannot leave a wrong
     basin; a misread yaw (front for back) is the common one for objects standing on a base. turns=1 is plain
-    `icp_refine`. Returns (R, t mm)."""
-    if turns <= 1 or len(points_mm) < 10:
+    `icp_refine`.
+
+    cube=True: the starts are the pose turned by each of the 24 `cube_rotations` instead (turns, axis unused), every
+    start first refined briefly on COARSE_POINTS of the points, the COARSE_KEEP best by the score then in full: a
+    search over all orientations, for estimates off by more than a yaw. The estimate itself is always refined in
+    full too (its short run on few points can land short of the basin plain ICP finds: 15 of 786 real cat frames
+    lost that way). Returns (R, t mm)."""
+    if (turns <= 1 and not cube) or len(points_mm) < 10:
         return icp_refine(R, t_mm, points_mm, tree)
     R, t = np.asarray(R, np.float64), np.asarray(t_mm, np.float64)
+    P = np.asarray(points_mm, np.float64)
     c = tree.data.mean(0)
-    best, best_score = None, -np.inf
-    for H in turns_about_axis(turns, axis):
-        Rh = R @ H
-        th = t + R @ c - Rh @ c                                   # the centroid stays where the estimate put it
-        Ri, ti = icp_refine(Rh, th, points_mm, tree)
-        s = depth_fit_score(Ri, ti, points_mm, tree, K, depth_mm, 0.02 * diameter_mm, 0.05 * diameter_mm)
-        if s > best_score:
-            best, best_score = (Ri, ti), s
-    return best
+    Hs = cube_rotations() if cube else np.stack(turns_about_axis(turns, axis))
+    Rs = R @ Hs
+    ts = t + R @ c - Rs @ c                                       # the centroid stays where the estimate put it
+    score = lambda Rh, th, pts: depth_fit_score(Rh, th, pts, tree, K, depth_mm, 0.02 * diameter_mm, 0.05 * diameter_mm)
+    if cube:
+        sub = P[:: max(1, len(P) // COARSE_POINTS)]                # the points are a random draw already
+        Rs, ts = icp_refine_many(Rs[1:], ts[1:], sub, tree, iters=COARSE_ITERS)   # [0] is the estimate itself
+        best = np.argsort([-score(Rh, th, sub) for Rh, th in zip(Rs, ts)], kind="stable")[:COARSE_KEEP]
+        Rs, ts = np.concatenate([R[None], Rs[best]]), np.concatenate([t[None], ts[best]])
+    Rs, ts = icp_refine_many(Rs, ts, P, tree)
+    i = int(np.argmax([score(Rh, th, P) for Rh, th in zip(Rs, ts)]))
+    return Rs[i], ts[i]

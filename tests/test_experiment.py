@@ -438,6 +438,7 @@ def real_exp(tmp_path_factory):
     real = _real_entry("fake", fake, "test_clean", 6) + _real_entry("fake_sub", fake, "test_clean", 6, stride=2,
                                                                     icp=True, icp_turns=2, seg_candidates=2, seg_tiles=64,
                                                                     icp_reselect=1)
+    real += _real_entry("fake_cube", fake, "test_clean", 6, icp_cube=True, icp_reselect=1)
     if LINEMOD_CAT.is_dir():
         real += _real_entry("linemod_cat", "../shared/datasets/linemod_cat", "test", 6, max_frames=3)
     cfg = tmp / "real.toml"
@@ -482,6 +483,11 @@ def test_real_rows_equal_predict_and_eval_by_hand(real_exp, tmp_path):
     ev_c = json.loads((run / "eval_real_fake_sub_icp2r1_c2t64_seg.json").read_text())
     assert ev_c["seg_candidates"] == 2 and ev_c["seg_tiles"] == 64
     assert "seg_candidates" not in json.loads((run / "eval_real_fake_sub_seg.json").read_text())
+    # icp_cube: the ICP row is predict-pose --icp-cube
+    _check_rows(rows, "fake_cube + ICP (cube starts, 1 reselection)",
+                _by_hand(run, fake / "test_clean", tmp_path / "s", "icp", "--icp-cube", "--icp-reselect", "1"))
+    ev_q = json.loads((run / "eval_real_fake_cube_icpcuber1.json").read_text())
+    assert ev_q["icp_cube"] is True and "icp_turns" not in ev_q
     ev = json.loads((run / "eval_test_clean.json").read_text())
     _check_rows(rows, "test_clean (synthetic)", ev)
     # the Markdown report holds the same table, one per model and rate
@@ -571,6 +577,9 @@ BAD_REAL = {  # case: ([[real]] keys, words the message must hold); BOP stands f
     "seg_candidates without a segmentation": (dict(seg_candidates=3), "add a [train.segmentation] table or drop it"),
     "seg_tiles negative": (dict(seg_tiles=-1), "real[0].seg_tiles must be >= 0"),
     "icp_reselect without icp": (dict(icp="false", icp_reselect=2), "real[0].icp_reselect 2 adds ICP rounds"),
+    "icp_cube not a boolean": (dict(icp_cube=1), "real[0].icp_cube must be true or false"),
+    "icp_cube without icp": (dict(icp="false", icp_cube="true"), "real[0].icp_cube sets where ICP starts; set icp = true"),
+    "icp_cube with icp_turns": (dict(icp_cube="true", icp_turns=4), "real[0].icp_cube starts ICP from every quarter turn"),
     "seg_tiles without candidates": (dict(seg_tiles=320), "real[0].seg_tiles 320 is a tile side in pixels"),
     "name with a slash": (dict(name='"a/b"'), "real[0].name 'a/b' must be unique"),
 }

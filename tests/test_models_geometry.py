@@ -246,6 +246,54 @@ def test_icp_multistart_undoes_a_front_for_back_yaw_that_icp_alone_keeps():
         assert abs(rotation_angle_deg(T, np.eye(3)) - min(45 * k, 360 - 45 * k)) < 1e-9
 
 
+def test_icp_refine_many_matches_icp_refine_start_by_start():
+    """The batched ICP gives each start the pose icp_refine gives it alone (to rounding), when all run the same
+    iterations; kabsch is kabsch_many of one problem."""
+    rng = np.random.default_rng(5)
+    model = _block_with_nose(rng, 8000)
+    R = Rotation.from_euler("xyz", [-100, 5, 30], degrees=True).as_matrix()
+    t = np.array([10.0, -20.0, 650.0])
+    obs = model[model[:, 1] < 0] @ R.T + t                         # the half of the block facing the camera
+    tree = refine.surface_tree(model[::3])
+    starts = [Rotation.from_rotvec(rng.normal(size=3) * 0.25).as_matrix() @ R for _ in range(3)]
+    t0s = np.array([t + rng.normal(size=3) * 8 for _ in range(3)])
+    Rs, ts = refine.icp_refine_many(np.stack(starts), t0s, obs, tree, iters=12, tol_mm=-1.0)
+    for k in range(3):
+        Rk, tk = refine.icp_refine(starts[k], t0s[k], obs, tree, iters=12, tol_mm=-1.0)
+        assert np.allclose(Rs[k], Rk, atol=1e-9) and np.allclose(ts[k], tk, atol=1e-6)
+
+
+def test_cube_rotations_are_the_24_turns_of_a_cube_identity_first():
+    G = refine.cube_rotations()
+    assert G.shape == (24, 3, 3) and np.array_equal(G[0], np.eye(3))
+    assert np.allclose(G @ G.transpose(0, 2, 1), np.eye(3), atol=1e-12) and np.allclose(np.linalg.det(G), 1.0)
+    assert np.allclose(np.round(G), G, atol=1e-12)                 # each maps axes onto axes
+    assert len({tuple(np.round(g).astype(int).ravel()) for g in G}) == 24
+    worst = max(min(rotation_angle_deg(Rotation.random(random_state=i).as_matrix(), g) for g in G) for i in range(300))
+    assert 45.0 < worst <= 62.9                                    # every rotation lies within 62.8 deg of one
+
+
+def test_icp_cube_search_undoes_a_tipped_estimate_that_turns_about_z_keep():
+    """The block standing on its base, its estimate tipped 90 degrees about model x (onto its side) and 20 degrees
+    more about z: turns about z cannot undo a tip, the 24 cube starts can, and the depth picks the right one."""
+    from posepoison.core.camera import depth_to_points
+    rng = np.random.default_rng(6)
+    model = _block_with_nose(rng)
+    R = Rotation.from_euler("xyz", [-110, 0, 10], degrees=True).as_matrix()
+    t = np.array([0.0, 20.0, 700.0])
+    depth = _zbuffer_depth(model @ R.T + t, K_LM)
+    pts, _ = depth_to_points(K_LM, depth, depth > 0)
+    pts = pts[rng.choice(len(pts), 2000, replace=False)]
+    tree = refine.surface_tree(model[::4])
+    c = tree.data.mean(0)
+    R0 = R @ Rotation.from_euler("xz", [90, 20], degrees=True).as_matrix()
+    t0 = t + R @ c - R0 @ c + np.array([5.0, 4.0, -6.0])
+    R4, _ = refine.icp_multistart(R0, t0, pts, tree, K_LM, depth, 186.0, turns=4)
+    assert rotation_angle_deg(R4, R) > 30                           # no turn about z undoes the tip
+    Rc, tc = refine.icp_multistart(R0, t0, pts, tree, K_LM, depth, 186.0, cube=True)
+    assert rotation_angle_deg(Rc, R) < 2.0 and np.linalg.norm(tc - t) < 3.0, (rotation_angle_deg(Rc, R), tc - t)
+
+
 def _block_with_nose(rng, n=20000):
     import trimesh
     mesh = trimesh.util.concatenate([trimesh.creation.box((160, 60, 100), trimesh.transformations.translation_matrix((0, 0, 50))),

@@ -221,6 +221,10 @@ def test_bad_segmentation_runs_exit_2(dataset, seg_run, df_run, tmp_path, capsys
     resel = ["--ckpt", df_run, "--data", dataset / "train", "--out", tmp_path / "p.csv", "--icp-reselect"]
     _exit_2(cli.predict_main, resel + ["2"], capsys, "--icp-reselect 2 adds ICP rounds; add --refine icp")
     _exit_2(cli.predict_main, resel + ["-1", "--refine", "icp"], capsys, "--icp-reselect must be a whole number >= 0")
+    cube = ["--ckpt", df_run, "--data", dataset / "train", "--out", tmp_path / "p.csv", "--icp-cube"]
+    _exit_2(cli.predict_main, cube, capsys, "--icp-cube sets where ICP starts; add --refine icp")
+    _exit_2(cli.predict_main, cube + ["--refine", "icp", "--icp-turns", "4"], capsys,
+            "every quarter turn about x, y and z already; drop --icp-turns 4")
     assert not (tmp_path / "p.csv").exists() and not (tmp_path / "p.predict.json").exists()
 
 
