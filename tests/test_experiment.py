@@ -701,8 +701,8 @@ def test_real_cat_config_reads_and_plans(capsys, monkeypatch):
     out = capsys.readouterr().out
     assert ("models pvnet, densefusion, posediffusion, rates [0.0], 500+40+40 frames at 8 spp, 3 training runs "
             "(defence included) and 1 segmentation run(s) (their masks scored beside the oracle's), scored on real "
-            "set linemod_cat (../shared/datasets/linemod_cat/test, obj_id 6, with and without ICP (ICP from 4 "
-            "turns) (2 ICP reselections); own segmentation + ICP from 3 candidate masks (also from 320-px tiles))") \
+            "set linemod_cat (../shared/datasets/linemod_cat/test, obj_id 6, with and without ICP (ICP from the 24 "
+            "cube turns) (2 ICP reselections); own segmentation + ICP from 3 candidate masks (also from 320-px tiles))") \
         in out, out
 
 
