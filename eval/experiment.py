@@ -293,8 +293,7 @@ def predict(run: Path, split_dir: Path, csv: Path, threads: int, log: Log, key: 
             icp_reselect: int = 0, icp_cube: bool = False) -> None:
     """predict-pose of the run on the split into csv (with `segmentation`: that run's masks instead of the oracle's,
     seg_candidates of them per frame, seg_tiles its --seg-tiles; icp_reselect: --icp-reselect; icp_cube:
-    --icp-cube); skipped when csv
-    exists. RuntimeError on unusable input."""
+    --icp-cube); skipped when csv exists. RuntimeError on unusable input."""
     from posepoison.models.predict import PredictError, write_predictions
     if csv.exists():
         log.step("predict", key, True)

@@ -56,9 +56,10 @@ def prediction_csv(run: Path, split: str) -> Path:
 
 def real_tags(r: RealCfg, segmentation: bool = False) -> list:
     """[(file tag, predict-pose --refine)] of a real set: real_NAME, and with r.icp real_NAME_icp (real_NAME_icpN
-    with r.icp_turns N > 1, real_NAME_icpcube with r.icp_cube, + rM with r.icp_reselect M, so that a changed setting predicts anew); with segmentation
-    the same tags + SEG_SUFFIX (predicted with the learnt segmentation's masks instead of the oracle's), the ICP one
-    with _cK before it for r.seg_candidates K > 1 (_cKtT with r.seg_tiles T)."""
+    with r.icp_turns N > 1, real_NAME_icpcube with r.icp_cube, + rM with r.icp_reselect M, so that a changed
+    setting predicts anew); with segmentation the same tags + SEG_SUFFIX (predicted with the learnt segmentation's
+    masks instead of the oracle's), the ICP one with _cK before it for r.seg_candidates K > 1 (_cKtT with
+    r.seg_tiles T)."""
     icp = f"real_{r.name}_icp" + ("cube" if r.icp_cube else str(r.icp_turns) if r.icp_turns > 1 else "") \
         + (f"r{r.icp_reselect}" if r.icp_reselect else "")
     tags = [(f"real_{r.name}", "none")] + ([(icp, "icp")] if r.icp else [])
@@ -70,9 +71,9 @@ def real_tags(r: RealCfg, segmentation: bool = False) -> list:
 
 
 def refine_label(r: RealCfg, refine: str, segmentation: bool = False) -> str:
-    """The report's name of a real set's row: NAME, NAME + ICP, NAME + ICP (N turns | cube starts[, M reselections]), each +
-    SEG_LABEL with the learnt segmentation's masks (+ " (K candidates)" on its ICP row with r.seg_candidates K > 1,
-    " (K candidates, T-px tiles)" with r.seg_tiles T)."""
+    """The report's name of a real set's row: NAME, NAME + ICP, NAME + ICP (N turns | cube starts[, M
+    reselections]), each + SEG_LABEL with the learnt segmentation's masks (+ " (K candidates)" on its ICP row
+    with r.seg_candidates K > 1, " (K candidates, T-px tiles)" with r.seg_tiles T)."""
     how = (["cube starts"] if r.icp_cube else [f"{r.icp_turns} turns"] if r.icp_turns > 1 else []) \
         + ([f"{r.icp_reselect} reselection" + ("s" if r.icp_reselect > 1 else "")] if r.icp_reselect else [])
     label = r.name if refine != "icp" else r.name + " + ICP" + (f" ({', '.join(how)})" if how else "")
