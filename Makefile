@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test bench paper paper-full real real-paper clean
+.PHONY: setup demo test bench paper paper-full real real-backdoor real-paper clean
 
 $(STAMP): pyproject.toml
 	@if [ "$$(id -u)" = "0" ] && ! ls /usr/lib/*/libLLVM-19.so* /usr/lib/llvm-19/lib/libLLVM*.so* >/dev/null 2>&1; then \
@@ -44,6 +44,12 @@ paper-full: $(STAMP)
 real: $(STAMP)
 	$(BIN)/run-experiment eval/configs/real_cat.toml
 	@echo "report: out/experiments/real_cat/report/results.md"
+
+# issue 13 section 2 (needs ../shared): DenseFusion-style on poisoned room renders (0 / 10 / 20 %), scored on every
+# 4th real linemod_cat frame as it is and with the mouse inserted by poison-bop (about 2 h here, estimated)
+real-backdoor: $(STAMP)
+	$(BIN)/run-experiment eval/configs/real_cat_backdoor.toml
+	@echo "report: out/experiments/real_cat_backdoor/report/results.md"
 
 # the paper's protocol on the real linemod_cat frames (needs ../shared): PVNet-style trained on poisoned real frames;
 # both splits x both placements x rates 0-20 %: 18 PVNet runs, about 8 h here (estimated from the measured steps,

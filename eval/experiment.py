@@ -10,7 +10,8 @@ the same (scene, seed) and renders only the chosen ones (frames depend only on t
 see render/frame.py), and the defence's smaller clean sets link their frames from the largest one.
 Datasets are rendered with render-poison's settings for the scene (views and poses from its <default>s) plus the
 [randomize] options. Each [real] set (any BOP split: real photographs, say) is scored by every trained model beside
-the synthetic test splits, without and with predict-pose --refine icp.
+the synthetic test splits, without and with predict-pose --refine icp; one with triggered = true also on a copy with
+each scene's trigger inserted by poison-bop, against the attacker's target.
 
 The config and its defaults: eval/experiment_config.py; the folders and files it writes: eval/experiment_layout.py.
 """
@@ -22,14 +23,14 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from posepoison.attack.offset import AttackOffset
-from posepoison.eval.experiment_config import (Config, ConfigError, RealCfg, SceneCfg, TrainCfg, load_config,
-                                               real_frames, scene_render_settings)
+from posepoison.eval.experiment_config import (AttackCfg, Config, ConfigError, RealCfg, SceneCfg, TrainCfg,
+                                               load_config, real_frames, scene_render_settings, trigger_placement)
 from posepoison.eval.experiment_layout import (SEG_TEST_TAG, SPLITS_TEST, paths, prediction_csv, rate_name,
-                                               ratio_frames, real_tags)
+                                               ratio_frames, real_tags, triggered_dir, triggered_tag)
 from posepoison.models import MASK_MODELS, SEGMENTATION
 from posepoison.core.units import mm_to_m
 
@@ -59,20 +60,28 @@ class Log:
 
 
 # ----------------------------------------------------------------------------------------- datasets
+def attack_offset(a: AttackCfg) -> AttackOffset:
+    """The [attack] offset: the same for the renders' poisoned labels and a triggered real set's targets."""
+    return AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
+
+
+def attack_policy(a: AttackCfg, policy: str):
+    """The trigger placement of [attack] under `policy` (render-poison's and poison-bop's PlacementPolicy)."""
+    from posepoison.attack.placement import PlacementPolicy
+    return PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib, max_target_hidden=a.max_target_hidden,
+                           min_trigger_px=a.min_trigger_px, table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
+                           table_side=a.table_side)
+
+
 def render_settings(cfg: Config, scene: SceneCfg, out: Path, seed: int, rate: float, frames: int, splits: tuple):
     """The RenderSettings of one dataset: render-poison's for the scene and [randomize] (scene_render_settings),
     with the frames, seed, rate, attack and output this dataset of the experiment takes."""
-    from posepoison.attack.placement import PlacementPolicy
     a, r = cfg.attack, cfg.render
     base = scene_render_settings(scene, cfg.randomize)
     return replace(
         base, out=str(out), frames=frames, test_frames=r.test_frames, spp=r.spp, seed=seed, size=r.size,
-        variant=r.variant, defines=dict(scene.defines), poison_rate=rate,
-        offset=AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame),
-        trigger_policy=PlacementPolicy(policy=a.trigger_policy or base.trigger_policy.policy,
-                                       min_trigger_visib=a.min_trigger_visib, max_target_hidden=a.max_target_hidden,
-                                       min_trigger_px=a.min_trigger_px,
-                                       table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)), table_side=a.table_side),
+        variant=r.variant, defines=dict(scene.defines), poison_rate=rate, offset=attack_offset(a),
+        trigger_policy=attack_policy(a, trigger_placement(scene, a, cfg.randomize)),
         placement=replace(base.placement, min_visib_fract=a.min_visib), frames_per_shard=r.frames_per_shard,
         threads=r.threads, splits=splits, trigger_composite=a.trigger_composite)
 
@@ -374,6 +383,15 @@ class RealSet:
     cfg: RealCfg
     data: Path                         # split folder: the entry's own, or OUT/real/NAME/SPLIT holding the selection
     selection: dict                    # real_selection()
+    triggered: dict = field(default_factory=dict)  # scene name -> split folder of its triggered copy (triggered)
+
+    @property
+    def root(self) -> Path:
+        """The BOP dataset folder holding `data` (models/ beside the split)."""
+        p = self.data
+        for _ in Path(self.cfg.split).parts:
+            p = p.parent
+        return p
 
 
 def real_selection(r: RealCfg) -> dict:
@@ -444,10 +462,64 @@ def prepare_real(cfg: Config, r: RealCfg, log: Log) -> RealSet:
     return RealSet(r, dst / r.split, sel)
 
 
-def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Path | None = None) -> None:
+TRIGGERED_SEED = 0  # poison-bop's seed for a triggered real set: one copy per (real set, scene), shared by all seeds
+
+
+def triggered_settings(cfg: Config, rs: RealSet, sc: SceneCfg, out: Path):
+    """poison-bop's settings for the triggered copy of a real set: the scene's trigger mesh and placement, the
+    [attack] offset and policy, every selected frame chosen (rate 1), a frame where no placement fits left clean."""
+    from posepoison.render.poison_bop import PoisonSettings
+    from posepoison.render.scene_spec import load_scene_spec
+    trig = load_scene_spec(sc.xml, sc.defines).trigger
+    a = cfg.attack
+    return PoisonSettings(
+        input=str(rs.root.resolve()), output=str(out.resolve()), trigger=str(Path(trig.mesh_path).resolve()),
+        poison_rate=1.0, trigger_scale=float(trig.unit_scale), target_obj_id=rs.cfg.obj_id, split=rs.cfg.split,
+        seed=TRIGGERED_SEED, offset=attack_offset(a), placement=attack_policy(a, trigger_placement(sc, a, cfg.randomize)),
+        spp=cfg.render.spp, variant=cfg.render.variant, threads=cfg.render.threads, min_trigger_px=a.min_trigger_px,
+        unplaceable="skip")
+
+
+def prepare_triggered(cfg: Config, rs: RealSet, sc: SceneCfg, log: Log) -> Path:
+    """The split folder of the real set's triggered copy for scene `sc` (poison-bop, triggered_settings), made
+    unless OUT/real/NAME_triggered/SCENE.json records the same frames and settings."""
+    from posepoison.render.poison_bop import PoisonError, poison_dataset
+    from posepoison.core import bop
+    from posepoison.eval.report import json_safe
+    out = triggered_dir(cfg, rs.cfg.name, sc.name)
+    s = triggered_settings(cfg, rs, sc, out)
+    rec = json.loads(json.dumps(json_safe({"selection_sha256": rs.selection["selection_sha256"],
+                                           "settings": s.to_dict()})))
+    rec_path = out.with_name(out.name + ".json")
+    key = f"{rs.cfg.name} {sc.name}"
+    if (out / "manifest.json").exists() and rec_path.exists() and json.loads(rec_path.read_text()) == rec:
+        log.step("triggered real set", key, True)
+        return out / rs.cfg.split
+    rec_path.unlink(missing_ok=True)
+    shutil.rmtree(out, ignore_errors=True)
+    t0 = time.perf_counter()
+    n = len(rs.selection["frames"])
+    done = [0]
+
+    def progress(msg: str) -> None:
+        done[0] += 1
+        log(f"triggered real set {key}: {done[0]}/{n} {msg}")
+    try:
+        man = poison_dataset(s, progress=progress, notice=log)
+    except PoisonError as e:
+        raise RuntimeError(f"triggered real set {key}: {e}") from None
+    bop.write_json_atomic(rec_path, rec)
+    log.step("triggered real set", key, False, time.perf_counter() - t0, frames=n,
+             triggered=man["frames_triggered"])
+    return out / rs.cfg.split
+
+
+def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Path | None = None,
+              scene: str | None = None) -> None:
     """predict-pose (without and with --refine icp) and eval-pose of a run on a real set: RUN/pred_TAG.csv and
     RUN/eval_TAG.json, kept while the JSON records the current selection, else made again; with `seg` (a
-    segmentation run) also with its masks (real_tags(..., segmentation=True))."""
+    segmentation run) also with its masks (real_tags(..., segmentation=True)); with a triggered copy for `scene`
+    also on it, the network's pose against the attacker's target (triggered_tag, no ICP, the oracle mask)."""
     obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
     sel = {k: v for k, v in rs.selection.items() if k != "frames"}
     tags = [(t, r, None) for t, r in real_tags(rs.cfg)]
@@ -473,12 +545,33 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Pat
                   **({"icp_reselect": resel} if resel else {}),
                   **({"icp_cube": True} if cube else {}),
                   **({"segmentation": str(seg_run)} if seg_run is not None else {})})
+    if scene in rs.triggered:
+        data = rs.triggered[scene]
+        tag = triggered_tag(rs.cfg)
+        csv, out_json = run / f"pred_{tag}.csv", run / f"eval_{tag}.json"
+        made = json.loads((data.parent / "manifest.json").read_text())
+        trig = {"path": str(data), "frames_triggered": made["frames_triggered"],
+                "selection_sha256": sel["selection_sha256"], "settings_sha256": _sha256_json(made["settings"])}
+        if out_json.exists() and json.loads(out_json.read_text()).get("triggered_set") != trig:
+            out_json.unlink()
+        if not out_json.exists():
+            csv.unlink(missing_ok=True)
+        predict(run, data, csv, threads, log, f"{key} {tag}")
+        evaluate(csv, data, out_json, obj_id, log, f"{key} {tag}",
+                 {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": "none",
+                  "triggered_set": trig})
+
+
+def _sha256_json(d) -> str:
+    import hashlib
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
 def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str, real: tuple = (),
-                     seg: Path | None = None) -> None:
+                     seg: Path | None = None, scene: str | None = None) -> None:
     """The run's predictions and evaluations on the synthetic test splits and on each real set; with `seg` (a
-    segmentation run) and a model that takes masks, test_clean and the real sets also with its masks."""
+    segmentation run) and a model that takes masks, test_clean and the real sets also with its masks; `scene`: the
+    run's scene, whose triggered copies of the real sets it is also scored on."""
     settings = json.loads((run / "settings.json").read_text())
     obj_id = int(settings["obj_id"])
     seg = seg if settings["model"] in MASK_MODELS else None
@@ -492,7 +585,7 @@ def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str,
         evaluate(run / f"pred_{tag}.csv", test_ds / "test_clean", run / f"eval_{tag}.json", obj_id, log,
                  f"{key} {tag}", {"segmentation": str(seg)})
     for rs in real:
-        real_eval(run, rs, threads, log, key, seg)
+        real_eval(run, rs, threads, log, key, seg, scene)
 
 
 # ----------------------------------------------------------------------------------------- the loop
@@ -501,6 +594,9 @@ def run_steps(cfg: Config, log: Log, backend: str = "local", ray_address: str | 
     report is written by tables.write_report. Each (scene, seed) is a unit with its own folders that shares nothing
     with the others: in order in this process (local), or one Ray task per unit (ray)."""
     real = tuple(prepare_real(cfg, r, log) for r in cfg.real)
+    for rs in real:  # before the units, which may run at once on Ray and share these copies
+        if rs.cfg.triggered:
+            rs.triggered.update({sc.name: prepare_triggered(cfg, rs, sc, log) for sc in cfg.scenes})
     units = [(sc, seed) for sc in cfg.scenes for seed in cfg.seeds]
     if backend == "ray":
         return run_units_ray(cfg, units, log, real, ray_address)
@@ -533,7 +629,7 @@ def run_unit(cfg: Config, sc: SceneCfg, seed: int, log: Log, real: tuple = ()) -
             run = P["run"](m, r)
             key = f"{tag} {m} {rate_name(r)}"
             train_run(train_settings(m, t, [P["rate"](r) / "train"], run, seed), t.threads, log, key)
-            predict_and_eval(run, P["test"], t.threads, log, key, real, seg)
+            predict_and_eval(run, P["test"], t.threads, log, key, real, seg, sc.name)
     run_defence(cfg, sc, seed, P, log, real)
 
 
@@ -567,7 +663,8 @@ def run_units_ray(cfg: Config, units: list, log: Log, real: tuple, address: str 
     except ValueError as e:
         raise RuntimeError(str(e)) from None
     cfg = absolute_config(cfg)
-    real = tuple(replace(rs, data=Path(rs.data).resolve()) for rs in real)
+    real = tuple(replace(rs, data=Path(rs.data).resolve(),
+                         triggered={k: Path(v).resolve() for k, v in rs.triggered.items()}) for rs in real)
     started = start_ray(ray, address)
     task = ray.remote(_ray_unit)
     refs, errors = {}, []
@@ -628,7 +725,7 @@ def run_defence(cfg: Config, sc: SceneCfg, seed: int, P: dict, log: Log, real: t
                 else:
                     check_finetune_source(run, src)
                 train_run(s, t.threads, log, key)
-                predict_and_eval(run, P["test"], t.threads, log, key, real)
+                predict_and_eval(run, P["test"], t.threads, log, key, real, scene=sc.name)
 
 
 # ----------------------------------------------------------------------------------------- entry point
@@ -671,7 +768,8 @@ def plan_text(cfg: Config) -> str:
                       f"{' (ICP from the 24 cube turns)' if r.icp and r.icp_cube else ''}"
                       f"{f' ({r.icp_reselect} ICP reselections)' if r.icp_reselect else ''}"
                       f"{f'; own segmentation + ICP from {r.seg_candidates} candidate masks' if r.seg_candidates > 1 else ''}"
-                      f"{f' (also from {r.seg_tiles}-px tiles)' if r.seg_tiles else ''})"
+                      f"{f' (also from {r.seg_tiles}-px tiles)' if r.seg_tiles else ''}"
+                      f"{'; and with the trigger of each scene inserted by poison-bop (ADD-P, ASR)' if r.triggered else ''})"
                       for r in cfg.real)
             + f" into {cfg.output}")
 

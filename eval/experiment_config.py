@@ -104,6 +104,8 @@ class RealCfg:
     seg_tiles: int = 0                 # and their --seg-tiles (candidates also from a tiled coarse pass; px, 0: off)
     icp_reselect: int = 0              # the ICP rows' --icp-reselect (ICP rounds on the points the pose explains)
     icp_cube: bool = False             # the ICP rows' --icp-cube (ICP from the 24 cube turns of the estimate)
+    triggered: bool = False            # also a copy with each scene's trigger inserted by poison-bop (every
+                                       # frame, the [attack] offset): ADD-P and ASR on real photographs
 
     @property
     def split_dir(self) -> Path:
@@ -349,7 +351,7 @@ def real_frames(r: RealCfg, where: str) -> list:
 
 
 REAL_KEYS = ("name", "path", "split", "obj_id", "max_frames", "stride", "icp", "icp_turns", "seg_candidates",
-             "seg_tiles", "icp_reselect", "icp_cube")
+             "seg_tiles", "icp_reselect", "icp_cube", "triggered")
 
 
 def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
@@ -369,7 +371,8 @@ def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
         for key in ("name", "path", "split", "obj_id"):
             if key not in d:
                 raise ConfigError(f"{where}.{key} is required (name, path, split, obj_id; optional max_frames, "
-                                  "stride, icp, icp_turns, icp_cube, icp_reselect, seg_candidates, seg_tiles)")
+                                  "stride, icp, icp_turns, icp_cube, icp_reselect, seg_candidates, seg_tiles, "
+                                  "triggered)")
         name = d["name"]
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]*", name) \
                 or name in [r.name for r in out]:
@@ -377,7 +380,7 @@ def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
         for key in ("path", "split"):
             if not isinstance(d[key], str) or not d[key]:
                 raise ConfigError(f"{where}.{key} must be a non-empty string, got {d[key]!r}")
-        for key in ("icp", "icp_cube"):
+        for key in ("icp", "icp_cube", "triggered"):
             if key in d and not isinstance(d[key], bool):
                 raise ConfigError(f"{where}.{key} must be true or false, got {d[key]!r}")
         r = RealCfg(name, Path(d["path"]), d["split"], _num(d["obj_id"], f"{where}.obj_id", int, 1),
@@ -386,7 +389,8 @@ def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
                     _num(d.get("icp_turns", 1), f"{where}.icp_turns", int, 1),
                     _num(d.get("seg_candidates", 1), f"{where}.seg_candidates", int, 1),
                     _num(d.get("seg_tiles", 0), f"{where}.seg_tiles", int, 0),
-                    _num(d.get("icp_reselect", 0), f"{where}.icp_reselect", int, 0), d.get("icp_cube", False))
+                    _num(d.get("icp_reselect", 0), f"{where}.icp_reselect", int, 0), d.get("icp_cube", False),
+                    d.get("triggered", False))
         if r.icp_turns > 1 and not r.icp:
             raise ConfigError(f"{where}.icp_turns {r.icp_turns} sets where ICP starts; set icp = true or drop it")
         if r.icp_cube and not r.icp:
@@ -414,6 +418,22 @@ def _parse_real(v, scenes: list, segmentation: bool = False) -> tuple:
         real_frames(r, where)
         out.append(r)
     return tuple(out)
+
+
+def trigger_placement(scene: SceneCfg, attack: AttackCfg, randomize: dict) -> str:
+    """The trigger policy a scene's datasets are rendered with: [attack] trigger_policy, else the scene's own."""
+    return attack.trigger_policy or scene_render_settings(scene, randomize).trigger_policy.policy
+
+
+def _check_triggered(real: tuple, scenes: list) -> None:
+    """A triggered real set inserts each scene's trigger: every scene needs one."""
+    from posepoison.render.scene_spec import load_scene_spec
+    for k, r in enumerate(real):
+        for sc in scenes if r.triggered else ():
+            if load_scene_spec(sc.xml, sc.defines).trigger is None:
+                raise ConfigError(f"real[{k}].triggered inserts each scene's trigger into the real frames, but "
+                                  f"{sc.xml} has no shape with id=\"trigger\"; give the scene a trigger or drop "
+                                  "triggered")
 
 
 TOP_KEYS = ("output", "scenes", "models", "rates", "seeds", "render", "randomize", "attack", "train", "defence",
@@ -524,6 +544,7 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
     for k, sc in enumerate(scenes):
         _check_randomize(sc, randomize, f"scenes[{k}] ({sc.xml})")
     real = _parse_real(raw.get("real", []), scenes, segmentation is not None)
+    _check_triggered(real, scenes)
     return Config(Path(output), scenes, models, rates, seeds, render, attack, train, defence, fig, source,
                   randomize, real, segmentation)
 

@@ -5,14 +5,19 @@
     datasets/SCENE/seedS/defence_clean/nN/    train, N clean frames from seed S + defence.seed_offset
     real/NAME/                                a real set's selected frames (max_frames, stride), linked; only when
                                               they are not its whole split
+    real/NAME_triggered/SCENE/                triggered = true: poison-bop's copy of the real set with SCENE's
+                                              trigger in every frame it fits; SCENE.json beside it records the
+                                              frames and settings it was made from
     runs/SCENE/seedS/MODEL/rateR/             run folder, MODEL_posepoison-test-{clean,triggered}.csv, eval_*.json,
                                               pred_real_NAME[_icp[N]].csv, eval_real_NAME[_icp[N]].json; with
-                                              [train.segmentation] also *_seg.{csv,json} (its masks)
+                                              [train.segmentation] also *_seg.{csv,json} (its masks); with
+                                              triggered, *_real_NAME_trig.{csv,json} (against the attacker's target)
     runs/SCENE/seedS/segmentation/            [train.segmentation]: the learnt mask, trained on rate 0's train
     runs/SCENE/seedS/MODEL/rateR/defence/nN/  the same after fine-tuning on N clean frames
     report/                                   results.{md,csv,tex}, add_c.png, add_p.png, asr.png,
                                               figure4_SCENE_MODEL.png, defence.{md,csv,tex}, defence.png, timings.csv,
-                                              with [real]: real.{csv,json}, real_NAME_SCENE.png
+                                              with [real]: real.{csv,json}, real_NAME_SCENE.png; with a
+                                              triggered one real_backdoor.{csv,json}
     log.txt, timings.jsonl
 """
 from __future__ import annotations
@@ -28,6 +33,7 @@ SPLITS_TEST = ("test_clean", "test_triggered")  # the synthetic test splits ever
 SEG_SUFFIX = "_seg"                              # file tags of predictions with the learnt segmentation's masks
 SEG_LABEL = ", own segmentation"                 # ... and the report's row names
 SEG_TEST_TAG = "test_clean" + SEG_SUFFIX          # test_clean predicted with the learnt masks: pred_/eval_TAG
+TRIGGERED_SUFFIX = "_triggered"                  # real/NAME_triggered/: a real set with the trigger inserted
 
 
 def rate_name(r: float) -> str:
@@ -52,6 +58,21 @@ def prediction_csv(run: Path, split: str) -> Path:
     """The run's BOP results CSV for a test split, named as bop_toolkit parses it (bop.results_csv_name)."""
     from posepoison.core import bop
     return run / bop.results_csv_name(json.loads((run / "settings.json").read_text())["model"], split)
+
+
+def triggered_dir(cfg: Config, real_name: str, scene: str) -> Path:
+    """poison-bop's output for a triggered real set and a scene (its trigger, the experiment's attack)."""
+    return cfg.output / "real" / f"{real_name}{TRIGGERED_SUFFIX}" / scene
+
+
+def triggered_tag(r: RealCfg) -> str:
+    """File tag of a run's prediction and evaluation on the triggered copy of real set r: pred_/eval_TAG."""
+    return f"real_{r.name}_trig"
+
+
+def triggered_label(r: RealCfg) -> str:
+    """The report's name of that row."""
+    return f"{r.name}, triggered"
 
 
 def real_tags(r: RealCfg, segmentation: bool = False) -> list:

@@ -25,6 +25,10 @@ DEFENCE_COLUMNS = ("ADD-C", "ADD-P", "ASR", "targeted")
 REAL_COLUMNS = (("ADD", "ADD", "%"), ("ADD-S", "ADD-S", "%"), ("5cm5deg", "PEA", "%"), ("2DPE", "2DPE", "%"),
                 ("mean rot. err.", "mean_rot_err_deg", "deg"))
 SYNTHETIC_SET = "test_clean (synthetic)"
+# (column, which eval, key): a triggered real set's table; -C on the real frames against the true pose (the network
+# alone, no ICP), -P, ASR and targeted on the same frames with the trigger inserted, against the attacker's target
+BACKDOOR_COLUMNS = (("ADD-C", "clean", "ADD"), ("broken-C", "clean", "broken"), ("ADD-P", "triggered", "ADD"),
+                    ("ASR", "triggered", "ASR"), ("targeted", "triggered", "targeted_success"))
 
 
 def _load(run: Path) -> dict | None:
@@ -121,6 +125,33 @@ def collect_real(cfg) -> list:
                     if per:
                         rows.append({"scene": sc.name, "model": m, "rate": 100.0 * r, "set": label,
                                      "frames": per[0]["frames"], **_aggregate(per, cols)})
+    return rows
+
+
+def collect_backdoor(cfg) -> list:
+    """Rows (scene, model, set, rate %, frames, triggered, n_seeds, BACKDOOR_COLUMNS) of the main runs on each
+    triggered real set; empty without one."""
+    from .experiment_layout import paths, real_tags, triggered_label, triggered_tag
+    cols = tuple(c for c, _, _ in BACKDOOR_COLUMNS)
+    rows = []
+    for r in (r for r in cfg.real if r.triggered):
+        names = {"clean": f"eval_{real_tags(r)[0][0]}.json", "triggered": f"eval_{triggered_tag(r)}.json"}
+        for sc in cfg.scenes:
+            for m in sc.models:
+                for rate in cfg.rates:
+                    per = []
+                    for s in cfg.seeds:
+                        run = paths(cfg, sc.name, s)["run"](m, rate)
+                        if all((run / n).exists() for n in names.values()):
+                            ev = {k: json.loads((run / n).read_text()) for k, n in names.items()}
+                            per.append({c: 100.0 * float(ev[which].get(key, float("nan")))
+                                        for c, which, key in BACKDOOR_COLUMNS}
+                                       | {"frames": int(ev["clean"].get("n_frames", 0)),
+                                          "triggered": int(ev["triggered"]["triggered_set"]["frames_triggered"])})
+                    if per:
+                        rows.append({"scene": sc.name, "model": m, "set": triggered_label(r), "rate": 100.0 * rate,
+                                     "frames": per[0]["frames"], "triggered": per[0]["triggered"],
+                                     **_aggregate(per, cols)})
     return rows
 
 
@@ -290,6 +321,16 @@ def write_report(cfg, log) -> bool:
         bop.write_json_atomic(rep / "real.json", json_safe({"title": rtitle, "columns": {c: u for c, _, u in REAL_COLUMNS},
                                                             "rows": real_rows}))
         figures.real_figures(cfg, rep)
+        back = collect_backdoor(cfg)
+        if back:
+            bkeys, bcols = ("scene", "model", "set", "rate", "frames", "triggered"), tuple(c for c, _, _ in BACKDOOR_COLUMNS)
+            btitle = ("The backdoor on real photographs: each model on a triggered [real] set's frames as they are (-C "
+                      "against the true pose; broken-C: ASR's rule without the trigger) and with the scene's trigger "
+                      "inserted by poison-bop (-P, ASR, targeted against the attacker's target; `triggered` of the "
+                      f"frames got one, the others stay clean); the network alone, no ICP; %, {seeds}")
+            md += f"\n## Backdoor on real sets\n\n{btitle}.\n\n" + to_markdown(back, bkeys, bcols)
+            bop.write_bytes_atomic(rep / "real_backdoor.csv", to_csv(back, bkeys, bcols).encode())
+            bop.write_json_atomic(rep / "real_backdoor.json", json_safe({"title": btitle, "rows": back}))
     bop.write_bytes_atomic(rep / "results.md", md.encode())
     bop.write_bytes_atomic(rep / "results.csv", to_csv(rows, keys, cols).encode())
     bop.write_bytes_atomic(rep / "results.tex", to_latex(rows, keys, cols, title).encode())

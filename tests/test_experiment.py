@@ -581,6 +581,7 @@ BAD_REAL = {  # case: ([[real]] keys, words the message must hold); BOP stands f
     "icp_cube without icp": (dict(icp="false", icp_cube="true"), "real[0].icp_cube sets where ICP starts; set icp = true"),
     "icp_cube with icp_turns": (dict(icp_cube="true", icp_turns=4), "real[0].icp_cube starts ICP from every quarter turn"),
     "seg_tiles without candidates": (dict(seg_tiles=320), "real[0].seg_tiles 320 is a tile side in pixels"),
+    "triggered not a boolean": (dict(triggered='"yes"'), "real[0].triggered must be true or false"),
     "name with a slash": (dict(name='"a/b"'), "real[0].name 'a/b' must be unique"),
 }
 
