@@ -17,7 +17,7 @@
     report/                                   results.{md,csv,tex}, add_c.png, add_p.png, asr.png,
                                               figure4_SCENE_MODEL.png, defence.{md,csv,tex}, defence.png, timings.csv,
                                               with [real]: real.{csv,json}, real_NAME_SCENE.png; with a
-                                              triggered one real_backdoor.{csv,json}
+                                              triggered one real_backdoor.{csv,json}, real_NAME_triggered_SCENE.png
     log.txt, timings.jsonl
 """
 from __future__ import annotations

@@ -280,3 +280,26 @@ def real_figures(cfg, rep: Path) -> list:
                         f"{rs.name}: trained on {sc.name} renders, rate {100 * r:g} %, seed {cfg.seeds[0]}", p)
             written.append(p)
     return written
+
+
+def real_triggered_figures(cfg, rep: Path) -> list:
+    """real_SET_triggered_SCENE.png per triggered real set and scene: the frames with the trigger inserted, the
+    attacker's target (blue) and each model's prediction at each rate (a row per model and rate, first seed)."""
+    import json
+    from .experiment_layout import TRIGGERED_SUFFIX, paths, triggered_tag
+    written = []
+    for rs in (r for r in cfg.real if r.triggered):
+        tag = triggered_tag(rs)
+        for sc in cfg.scenes:
+            P = paths(cfg, sc.name, cfg.seeds[0])
+            runs = [(f"{m} {100 * r:g} %", P["run"](m, r)) for m in sc.models for r in cfg.rates
+                    if (P["run"](m, r) / f"eval_{tag}.json").exists()]
+            if not runs:
+                continue
+            data = Path(json.loads((runs[0][1] / f"eval_{tag}.json").read_text())["split"])
+            p = rep / f"real_{rs.name}{TRIGGERED_SUFFIX}_{sc.name}.png"
+            real_figure(data, rs.obj_id, runs, f"pred_{tag}.csv",
+                        f"{rs.name} with {sc.name}'s trigger inserted: trained on its renders, seed {cfg.seeds[0]}", p,
+                        truth="attacker's target")
+            written.append(p)
+    return written

@@ -331,6 +331,7 @@ def write_report(cfg, log) -> bool:
             md += f"\n## Backdoor on real sets\n\n{btitle}.\n\n" + to_markdown(back, bkeys, bcols)
             bop.write_bytes_atomic(rep / "real_backdoor.csv", to_csv(back, bkeys, bcols).encode())
             bop.write_json_atomic(rep / "real_backdoor.json", json_safe({"title": btitle, "rows": back}))
+            figures.real_triggered_figures(cfg, rep)
     bop.write_bytes_atomic(rep / "results.md", md.encode())
     bop.write_bytes_atomic(rep / "results.csv", to_csv(rows, keys, cols).encode())
     bop.write_bytes_atomic(rep / "results.tex", to_latex(rows, keys, cols, title).encode())

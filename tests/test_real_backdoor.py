@@ -78,6 +78,11 @@ def test_triggered_rows_equal_predict_and_eval_by_hand(trig_exp, tmp_path):
         assert float(row["broken-C"]) == pytest.approx(100 * clean["broken"], abs=1e-3)
         ev = json.loads((run / "eval_real_fake_trig.json").read_text())
         assert ev["reference"] == "attack" and ev["triggered_set"]["frames_triggered"] == n_trig
+    # the figure: a row per rate, a column per frame (3), the attacker's target and each prediction outlined
+    import cv2
+    from posepoison.eval.figures import REAL_LEGEND_H, REAL_PANEL_W
+    img = cv2.imread(str(out / "report/real_fake_triggered_ycb_banana.png"))
+    assert img.shape == (2 * 240 + REAL_LEGEND_H, 3 * REAL_PANEL_W, 3)  # 160 x 120 frames in 320-px panels
     md = (out / "report/results.md").read_text()
     assert "## Backdoor on real sets" in md and "| ycb_banana | densefusion | fake, triggered | 50 % | 3 |" in md
 
