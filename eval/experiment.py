@@ -396,13 +396,18 @@ class RealSet:
 
 def real_selection(r: RealCfg) -> dict:
     """The frames a real set scores, with its source and a SHA-256 over both (what a run's real evaluation is for)."""
-    import hashlib
     frames = real_frames(r, f"real set {r.name!r}")
     rec = {"name": r.name, "path": str(r.path.resolve()), "split": r.split, "obj_id": r.obj_id,
            "max_frames": r.max_frames, "stride": r.stride,
            "frames": [[str(sd.relative_to(r.split_dir)), im] for sd, im in frames]}
-    rec["selection_sha256"] = hashlib.sha256(json.dumps(rec, sort_keys=True).encode()).hexdigest()
+    rec["selection_sha256"] = _sha256_json(rec)
     return rec
+
+
+def _sha256_json(d) -> str:
+    """SHA-256 of a JSON-able value, keys sorted: what a record is compared by."""
+    import hashlib
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
 def _whole_split(r: RealCfg, selection: dict) -> bool:
@@ -561,10 +566,6 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Pat
                  {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": "none",
                   "triggered_set": trig})
 
-
-def _sha256_json(d) -> str:
-    import hashlib
-    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
 
 def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str, real: tuple = (),
