@@ -567,7 +567,6 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Pat
                   "triggered_set": trig})
 
 
-
 def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str, real: tuple = (),
                      seg: Path | None = None, scene: str | None = None) -> None:
     """The run's predictions and evaluations on the synthetic test splits and on each real set; with `seg` (a
