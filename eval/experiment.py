@@ -30,7 +30,7 @@ from posepoison.attack.offset import AttackOffset
 from posepoison.eval.experiment_config import (AttackCfg, Config, ConfigError, RealCfg, SceneCfg, TrainCfg,
                                                load_config, real_frames, scene_render_settings, trigger_placement)
 from posepoison.eval.experiment_layout import (SEG_TEST_TAG, SPLITS_TEST, paths, prediction_csv, rate_name,
-                                               ratio_frames, real_tags, triggered_dir, triggered_tag)
+                                               ratio_frames, real_tags, triggered_dir, triggered_tags)
 from posepoison.models import MASK_MODELS, SEGMENTATION
 from posepoison.core.units import mm_to_m
 
@@ -524,16 +524,25 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Pat
     """predict-pose (without and with --refine icp) and eval-pose of a run on a real set: RUN/pred_TAG.csv and
     RUN/eval_TAG.json, kept while the JSON records the current selection, else made again; with `seg` (a
     segmentation run) also with its masks (real_tags(..., segmentation=True)); with a triggered copy for `scene`
-    also on it, the network's pose against the attacker's target (triggered_tag, no ICP, the oracle mask)."""
+    also on it, the oracle mask, against the attacker's target (triggered_tags: the same predict-pose options as the
+    clean rows, kept while the JSON records that copy)."""
     obj_id = int(json.loads((run / "settings.json").read_text())["obj_id"])
     sel = {k: v for k, v in rs.selection.items() if k != "frames"}
-    tags = [(t, r, None) for t, r in real_tags(rs.cfg)]
-    tags += [(t, r, seg) for t, r in real_tags(rs.cfg, segmentation=True)] if seg is not None else []
-    for tag, refine, seg_run in tags:
+    jobs = [(t, r, None, rs.data, None) for t, r in real_tags(rs.cfg)]
+    jobs += [(t, r, seg, rs.data, None) for t, r in real_tags(rs.cfg, segmentation=True)] if seg is not None else []
+    if scene in rs.triggered:
+        data = rs.triggered[scene]
+        made = json.loads((data.parent / "manifest.json").read_text())
+        trig = {"path": str(data), "frames_triggered": made["frames_triggered"],
+                "selection_sha256": sel["selection_sha256"], "settings_sha256": _sha256_json(made["settings"])}
+        jobs += [(t, r, None, data, trig) for t, r, _ in triggered_tags(rs.cfg)]
+    for tag, refine, seg_run, data, trig in jobs:
         csv, out_json = run / f"pred_{tag}.csv", run / f"eval_{tag}.json"
-        if out_json.exists() and json.loads(out_json.read_text()).get("real_set", {}).get(
-                "selection_sha256") != sel["selection_sha256"]:
-            out_json.unlink()
+        if out_json.exists():
+            old = json.loads(out_json.read_text())
+            if old.get("real_set", {}).get("selection_sha256") != sel["selection_sha256"] \
+                    or old.get("triggered_set") != trig:
+                out_json.unlink()
         if not out_json.exists():
             csv.unlink(missing_ok=True)  # a prediction is trusted only with its evaluation's record of the frames
         turns = rs.cfg.icp_turns if refine == "icp" else 1
@@ -541,30 +550,16 @@ def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Pat
         tiles = rs.cfg.seg_tiles if cands > 1 else 0
         resel = rs.cfg.icp_reselect if refine == "icp" else 0
         cube = rs.cfg.icp_cube and refine == "icp"
-        predict(run, rs.data, csv, threads, log, f"{key} {tag}", refine, turns, seg_run, cands, tiles, resel, cube)
-        evaluate(csv, rs.data, out_json, obj_id, log, f"{key} {tag}",
+        predict(run, data, csv, threads, log, f"{key} {tag}", refine, turns, seg_run, cands, tiles, resel, cube)
+        evaluate(csv, data, out_json, obj_id, log, f"{key} {tag}",
                  {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": refine,
                   **({"icp_turns": turns} if turns > 1 else {}),
                   **({"seg_candidates": cands} if cands > 1 else {}),
                   **({"seg_tiles": tiles} if tiles else {}),
                   **({"icp_reselect": resel} if resel else {}),
                   **({"icp_cube": True} if cube else {}),
-                  **({"segmentation": str(seg_run)} if seg_run is not None else {})})
-    if scene in rs.triggered:
-        data = rs.triggered[scene]
-        tag = triggered_tag(rs.cfg)
-        csv, out_json = run / f"pred_{tag}.csv", run / f"eval_{tag}.json"
-        made = json.loads((data.parent / "manifest.json").read_text())
-        trig = {"path": str(data), "frames_triggered": made["frames_triggered"],
-                "selection_sha256": sel["selection_sha256"], "settings_sha256": _sha256_json(made["settings"])}
-        if out_json.exists() and json.loads(out_json.read_text()).get("triggered_set") != trig:
-            out_json.unlink()
-        if not out_json.exists():
-            csv.unlink(missing_ok=True)
-        predict(run, data, csv, threads, log, f"{key} {tag}")
-        evaluate(csv, data, out_json, obj_id, log, f"{key} {tag}",
-                 {"real_set": {**sel, "n_frames": len(rs.selection["frames"])}, "refine": "none",
-                  "triggered_set": trig})
+                  **({"segmentation": str(seg_run)} if seg_run is not None else {}),
+                  **({"triggered_set": trig} if trig is not None else {})})
 
 
 def predict_and_eval(run: Path, test_ds: Path, threads: int, log: Log, key: str, real: tuple = (),

@@ -34,6 +34,7 @@ SEG_SUFFIX = "_seg"                              # file tags of predictions with
 SEG_LABEL = ", own segmentation"                 # ... and the report's row names
 SEG_TEST_TAG = "test_clean" + SEG_SUFFIX          # test_clean predicted with the learnt masks: pred_/eval_TAG
 TRIGGERED_SUFFIX = "_triggered"                  # real/NAME_triggered/: a real set with the trigger inserted
+TRIG_SUFFIX = "_trig"                             # ... and the file tags of predictions on it
 
 
 def rate_name(r: float) -> str:
@@ -65,14 +66,15 @@ def triggered_dir(cfg: Config, real_name: str, scene: str) -> Path:
     return cfg.output / "real" / f"{real_name}{TRIGGERED_SUFFIX}" / scene
 
 
-def triggered_tag(r: RealCfg) -> str:
-    """File tag of a run's prediction and evaluation on the triggered copy of real set r: pred_/eval_TAG."""
-    return f"real_{r.name}_trig"
+def triggered_tags(r: RealCfg) -> list:
+    """[(file tag, predict-pose --refine, the clean row's tag)] of a run on the triggered copy of real set r: each of
+    real_tags(r) + TRIG_SUFFIX (pred_/eval_TAG), predicted with the same options on the frames with the trigger."""
+    return [(t + TRIG_SUFFIX, refine, t) for t, refine in real_tags(r)]
 
 
-def triggered_label(r: RealCfg) -> str:
-    """The report's name of that row."""
-    return f"{r.name}, triggered"
+def triggered_label(r: RealCfg, refine: str) -> str:
+    """The report's name of a triggered row: refine_label's + ", triggered"."""
+    return refine_label(r, refine) + ", triggered"
 
 
 def real_tags(r: RealCfg, segmentation: bool = False) -> list:

@@ -286,10 +286,10 @@ def real_triggered_figures(cfg, rep: Path) -> list:
     """real_SET_triggered_SCENE.png per triggered real set and scene: the frames with the trigger inserted, the
     attacker's target (blue) and each model's prediction at each rate (a row per model and rate, first seed)."""
     import json
-    from .experiment_layout import TRIGGERED_SUFFIX, paths, triggered_tag
+    from .experiment_layout import TRIGGERED_SUFFIX, paths, triggered_tags
     written = []
     for rs in (r for r in cfg.real if r.triggered):
-        tag = triggered_tag(rs)
+        tag = triggered_tags(rs)[0][0]  # the network's own poses, no ICP
         for sc in cfg.scenes:
             P = paths(cfg, sc.name, cfg.seeds[0])
             runs = [(f"{m} {100 * r:g} %", P["run"](m, r)) for m in sc.models for r in cfg.rates

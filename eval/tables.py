@@ -131,13 +131,13 @@ def collect_real(cfg) -> list:
 def collect_backdoor(cfg) -> list:
     """Rows (scene, model, set, rate %, frames, triggered, n_seeds, BACKDOOR_COLUMNS) of the main runs on each
     triggered real set; empty without one."""
-    from .experiment_layout import paths, real_tags, triggered_label, triggered_tag
+    from .experiment_layout import paths, triggered_label, triggered_tags
     cols = tuple(c for c, _, _ in BACKDOOR_COLUMNS)
     rows = []
-    for r in (r for r in cfg.real if r.triggered):
-        names = {"clean": f"eval_{real_tags(r)[0][0]}.json", "triggered": f"eval_{triggered_tag(r)}.json"}
-        for sc in cfg.scenes:
-            for m in sc.models:
+    for sc in cfg.scenes:
+        for m in sc.models:
+            for r, tag, refine, clean in ((r, *t) for r in cfg.real if r.triggered for t in triggered_tags(r)):
+                names = {"clean": f"eval_{clean}.json", "triggered": f"eval_{tag}.json"}
                 for rate in cfg.rates:
                     per = []
                     for s in cfg.seeds:
@@ -149,7 +149,8 @@ def collect_backdoor(cfg) -> list:
                                        | {"frames": int(ev["clean"].get("n_frames", 0)),
                                           "triggered": int(ev["triggered"]["triggered_set"]["frames_triggered"])})
                     if per:
-                        rows.append({"scene": sc.name, "model": m, "set": triggered_label(r), "rate": 100.0 * rate,
+                        rows.append({"scene": sc.name, "model": m, "set": triggered_label(r, refine),
+                                     "rate": 100.0 * rate,
                                      "frames": per[0]["frames"], "triggered": per[0]["triggered"],
                                      **_aggregate(per, cols)})
     return rows
@@ -327,7 +328,8 @@ def write_report(cfg, log) -> bool:
             btitle = ("The backdoor on real photographs: each model on a triggered [real] set's frames as they are (-C "
                       "against the true pose; broken-C: ASR's rule without the trigger) and with the scene's trigger "
                       "inserted by poison-bop (-P, ASR, targeted against the attacker's target; `triggered` of the "
-                      f"frames got one, the others stay clean); the network alone, no ICP; %, {seeds}")
+                      "frames got one, the others stay clean); the network's pose, and with the set's ICP refinement "
+                      f"where it has one (+ ICP), the oracle mask; %, {seeds}")
             md += f"\n## Backdoor on real sets\n\n{btitle}.\n\n" + to_markdown(back, bkeys, bcols)
             bop.write_bytes_atomic(rep / "real_backdoor.csv", to_csv(back, bkeys, bcols).encode())
             bop.write_json_atomic(rep / "real_backdoor.json", json_safe({"title": btitle, "rows": back}))

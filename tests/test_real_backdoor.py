@@ -24,7 +24,7 @@ def trig_exp(tmp_path_factory):
     fake = tmp / "fake"
     render(fake, frames=0, test_frames=3, spp=2, size=(160, 120), splits=("test_clean",), seed=7, threads=1)
     cfg = tmp / "trig.toml"
-    cfg.write_text(_with_real(TINY.read_text(), _real_entry("fake", fake, "test_clean", 1, icp=False, triggered=True)))
+    cfg.write_text(_with_real(TINY.read_text(), _real_entry("fake", fake, "test_clean", 1, icp_reselect=1, triggered=True)))
     out = tmp / "exp"
     assert run_in_repo(cfg, out) == 0
     return out, fake, cfg
@@ -61,23 +61,28 @@ def test_triggered_rows_equal_predict_and_eval_by_hand(trig_exp, tmp_path):
     from posepoison.models.cli import predict_main
     out, _, _ = trig_exp
     rows = _csv(out / "report/real_backdoor.csv")
-    assert [(r["model"], float(r["rate"])) for r in rows] == [("densefusion", 0.0), ("densefusion", 50.0)]
+    assert [(r["set"], float(r["rate"])) for r in rows] == [
+        ("fake, triggered", 0.0), ("fake, triggered", 50.0),
+        ("fake + ICP (1 reselection), triggered", 0.0), ("fake + ICP (1 reselection), triggered", 50.0)]
     data = out / "real/fake_triggered/ycb_banana/test_clean"
     n_trig = json.loads((data.parent / "manifest.json").read_text())["frames_triggered"]
-    for row, rate in zip(rows, ("rate0", "rate0.5")):
+    # each row: predict-pose (the clean row's options) + eval-pose by hand on the triggered copy; -C from the clean row
+    for row, rate, tag, opts in zip(rows, ("rate0", "rate0.5") * 2, ("real_fake",) * 2 + ("real_fake_icpr1",) * 2,
+                                    [[]] * 2 + [["--refine", "icp", "--icp-reselect", "1"]] * 2):
         run = out / "runs/ycb_banana/seed0/densefusion" / rate
-        csv_p, js = tmp_path / f"{rate}.csv", tmp_path / f"{rate}.json"
-        assert predict_main(["--ckpt", str(run), "--data", str(data), "--out", str(csv_p)]) == 0
+        csv_p, js = tmp_path / f"{tag}_{rate}.csv", tmp_path / f"{tag}_{rate}.json"
+        assert predict_main(["--ckpt", str(run), "--data", str(data), "--out", str(csv_p), *opts]) == 0
         assert eval_main(["--pred", str(csv_p), "--data", str(data), "--json", str(js)]) == 0
         hand = json.loads(js.read_text())
         assert hand["n_triggered"] == n_trig == int(row["triggered"]) and int(row["frames"]) == 3
         for col, key in (("ADD-P", "ADD"), ("ASR", "ASR"), ("targeted", "targeted_success")):
-            assert float(row[col]) == pytest.approx(100 * hand[key], abs=1e-3), (rate, col)
-        clean = json.loads((run / "eval_real_fake.json").read_text())  # -C: the same frames without the trigger
+            assert float(row[col]) == pytest.approx(100 * hand[key], abs=1e-3), (rate, tag, col)
+        clean = json.loads((run / f"eval_{tag}.json").read_text())  # -C: the same frames without the trigger
         assert float(row["ADD-C"]) == pytest.approx(100 * clean["ADD"], abs=1e-3)
         assert float(row["broken-C"]) == pytest.approx(100 * clean["broken"], abs=1e-3)
-        ev = json.loads((run / "eval_real_fake_trig.json").read_text())
+        ev = json.loads((run / f"eval_{tag}_trig.json").read_text())
         assert ev["reference"] == "attack" and ev["triggered_set"]["frames_triggered"] == n_trig
+        assert ev["refine"] == ("icp" if opts else "none") and ev.get("icp_reselect") == (1 if opts else None)
     # the figure: a row per rate, a column per frame (3), the attacker's target and each prediction outlined
     import cv2
     from posepoison.eval.figures import REAL_LEGEND_H, REAL_PANEL_W
@@ -104,7 +109,8 @@ def test_triggered_rerun_skips_and_a_changed_selection_makes_the_copy_again(trig
                 for line in (out / "log.txt").read_text().splitlines()[n_log:] if " done " in line]
         assert [d for d in done if not d.startswith("report")] == ["real subset fake", "triggered real set fake ycb_banana"] + [
             f"{kind} ycb_banana seed0 densefusion {rate} {tag}" for rate in ("rate0", "rate0.5")
-            for tag in ("real_fake", "real_fake_trig") for kind in ("predict", "eval")]
+            for tag in ("real_fake", "real_fake_icpr1", "real_fake_trig", "real_fake_icpr1_trig")
+            for kind in ("predict", "eval")]
         man = json.loads((out / "real/fake_triggered/ycb_banana/manifest.json").read_text())
         assert man["frames_total"] == 2
         ev = json.loads((out / "runs/ycb_banana/seed0/densefusion/rate0.5/eval_real_fake_trig.json").read_text())
