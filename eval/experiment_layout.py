@@ -11,7 +11,7 @@
     runs/SCENE/seedS/MODEL/rateR/             run folder, MODEL_posepoison-test-{clean,triggered}.csv, eval_*.json,
                                               pred_real_NAME[_icp[N]].csv, eval_real_NAME[_icp[N]].json; with
                                               [train.segmentation] also *_seg.{csv,json} (its masks); with
-                                              triggered, *_real_NAME_trig.{csv,json} (against the attacker's target)
+                                              triggered, pred_/eval_real_NAME[_icp...]_trig (on its triggered copy)
     runs/SCENE/seedS/segmentation/            [train.segmentation]: the learnt mask, trained on rate 0's train
     runs/SCENE/seedS/MODEL/rateR/defence/nN/  the same after fine-tuning on N clean frames
     report/                                   results.{md,csv,tex}, add_c.png, add_p.png, asr.png,

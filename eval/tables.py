@@ -25,8 +25,8 @@ DEFENCE_COLUMNS = ("ADD-C", "ADD-P", "ASR", "targeted")
 REAL_COLUMNS = (("ADD", "ADD", "%"), ("ADD-S", "ADD-S", "%"), ("5cm5deg", "PEA", "%"), ("2DPE", "2DPE", "%"),
                 ("mean rot. err.", "mean_rot_err_deg", "deg"))
 SYNTHETIC_SET = "test_clean (synthetic)"
-# (column, which eval, key): a triggered real set's table; -C on the real frames against the true pose (the network
-# alone, no ICP), -P, ASR and targeted on the same frames with the trigger inserted, against the attacker's target
+# (column, which eval, key): a triggered real set's table; -C on the real frames against the true pose, -P, ASR and
+# targeted on the same frames with the trigger inserted, against the attacker's target (each refinement a row)
 BACKDOOR_COLUMNS = (("ADD-C", "clean", "ADD"), ("broken-C", "clean", "broken"), ("ADD-P", "triggered", "ADD"),
                     ("ASR", "triggered", "ASR"), ("targeted", "triggered", "targeted_success"))
 
