@@ -171,7 +171,8 @@ def test_run_steps_trains_each_scene_its_own_models(tmp_path, monkeypatch):
     monkeypatch.setattr(X, "make_dataset", lambda *a, **k: {})
     monkeypatch.setattr(X, "init_finetune", lambda *a, **k: None)
     monkeypatch.setattr(X, "train_run", lambda s, threads, log, key: trained.append(key))
-    monkeypatch.setattr(X, "predict_and_eval", lambda run, test, threads, log, key, real=(), seg=None: scored.append(key))
+    monkeypatch.setattr(X, "predict_and_eval",
+                        lambda run, test, threads, log, key, real=(), seg=None, scene=None: scored.append(key))
     cfg.output.mkdir(parents=True)
     X.run_steps(cfg, X.Log(cfg.output, quiet=True))
     assert trained == scored == ["a seed0 densefusion rate0", "a seed0 densefusion rate0.5",
