@@ -589,9 +589,9 @@ def run_steps(cfg: Config, log: Log, backend: str = "local", ray_address: str | 
     report is written by tables.write_report. Each (scene, seed) is a unit with its own folders that shares nothing
     with the others: in order in this process (local), or one Ray task per unit (ray)."""
     real = tuple(prepare_real(cfg, r, log) for r in cfg.real)
-    for rs in real:  # before the units, which may run at once on Ray and share these copies
-        if rs.cfg.triggered:
-            rs.triggered.update({sc.name: prepare_triggered(cfg, rs, sc, log) for sc in cfg.scenes})
+    # the triggered copies before the units, which may run at once on Ray and share them
+    real = tuple(replace(rs, triggered={sc.name: prepare_triggered(cfg, rs, sc, log) for sc in cfg.scenes})
+                 if rs.cfg.triggered else rs for rs in real)
     units = [(sc, seed) for sc in cfg.scenes for seed in cfg.seeds]
     if backend == "ray":
         return run_units_ray(cfg, units, log, real, ray_address)
