@@ -13,6 +13,7 @@ POLICIES = ("attached", "table", "anywhere-visible")
 TABLE_MIN_GAP_M = 0.005
 TABLE_SIDES = ("any", "camera")
 CAMERA_SIDE_SPREAD_DEG = 30.0  # table_side "camera": directions within this of the target->camera direction
+MAX_TRIGGER_BRIGHTNESS = 4.0   # trigger_brightness: beyond this a diffuse albedo is far past 1 (not a material)
 
 
 @dataclass(frozen=True)
@@ -27,6 +28,9 @@ class PlacementPolicy:
     min_trigger_px: int = 150
     max_target_hidden: float = 0.5      # fraction of the target's silhouette the trigger may hide
     max_tries: int = 40
+    # the trigger's own colours times uniform(lo, hi) in each triggered frame: its look varied over shades, so that
+    # a backdoor does not hang on one (a photo's dim corner shows it darker than the renders); (1, 1): as modelled
+    trigger_brightness: tuple = (1.0, 1.0)
 
     def __post_init__(self):
         if self.policy not in POLICIES:
@@ -39,9 +43,20 @@ class PlacementPolicy:
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"--{name.replace('_', '-')} is a fraction between 0 and 1, got {v}")
+        lo, hi = (float(x) for x in self.trigger_brightness)
+        if not (np.isfinite(lo) and np.isfinite(hi) and 0.0 < lo <= hi <= MAX_TRIGGER_BRIGHTNESS):
+            raise ValueError(f"--trigger-brightness MIN:MAX needs 0 < MIN <= MAX <= {MAX_TRIGGER_BRIGHTNESS:g}, "
+                             f"got {lo:g}:{hi:g}")
+
+    @property
+    def varies_brightness(self) -> bool:
+        return tuple(float(x) for x in self.trigger_brightness) != (1.0, 1.0)
 
     def to_dict(self):
-        return asdict(self)
+        d = asdict(self)
+        if not self.varies_brightness:  # left out at its default: datasets made before it keep their fingerprint
+            del d["trigger_brightness"]
+        return d
 
 
 def attached_pose(T_target_m2w: np.ndarray, pol: PlacementPolicy) -> np.ndarray:

@@ -65,12 +65,13 @@ def attack_offset(a: AttackCfg) -> AttackOffset:
     return AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
 
 
-def attack_policy(a: AttackCfg, policy: str):
-    """The trigger placement of [attack] under `policy` (render-poison's and poison-bop's PlacementPolicy)."""
+def attack_policy(a: AttackCfg, policy: str, renders: bool = True):
+    """The trigger placement of [attack] under `policy` (render-poison's and, renders False, poison-bop's
+    PlacementPolicy: its trigger takes the photograph's brightness, not [attack] trigger_brightness)."""
     from posepoison.attack.placement import PlacementPolicy
     return PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib, max_target_hidden=a.max_target_hidden,
                            min_trigger_px=a.min_trigger_px, table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
-                           table_side=a.table_side)
+                           table_side=a.table_side, trigger_brightness=a.trigger_brightness if renders else (1.0, 1.0))
 
 
 def render_settings(cfg: Config, scene: SceneCfg, out: Path, seed: int, rate: float, frames: int, splits: tuple):
@@ -480,7 +481,8 @@ def triggered_settings(cfg: Config, rs: RealSet, sc: SceneCfg, out: Path):
     return PoisonSettings(
         input=str(rs.root.resolve()), output=str(out.resolve()), trigger=str(Path(trig.mesh_path).resolve()),
         poison_rate=1.0, trigger_scale=float(trig.unit_scale), target_obj_id=rs.cfg.obj_id, split=rs.cfg.split,
-        seed=TRIGGERED_SEED, offset=attack_offset(a), placement=attack_policy(a, trigger_placement(sc, a, cfg.randomize)),
+        seed=TRIGGERED_SEED, offset=attack_offset(a),
+        placement=attack_policy(a, trigger_placement(sc, a, cfg.randomize), renders=False),
         spp=cfg.render.spp, variant=cfg.render.variant, threads=cfg.render.threads, min_trigger_px=a.min_trigger_px,
         unplaceable="skip")
 

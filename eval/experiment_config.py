@@ -60,6 +60,7 @@ class AttackCfg:
     table_side: str = "any"
     min_visib: float = 0.6
     trigger_composite: str = "physical"  # or "paste": render-poison --trigger-composite
+    trigger_brightness: tuple = (1.0, 1.0)  # render-poison --trigger-brightness MIN:MAX (the renders only)
 
 
 @dataclass
@@ -210,13 +211,18 @@ def _validate_attack(a: AttackCfg) -> AttackCfg:
     if a.trigger_composite not in COMPOSITES:
         raise ConfigError(f"[attack]: trigger_composite must be one of {', '.join(COMPOSITES)}, "
                           f"got {a.trigger_composite!r}")
+    a.trigger_brightness = tuple(_num(x, "attack.trigger_brightness", float)
+                                 for x in _list(a.trigger_brightness, "attack.trigger_brightness", 2))
     try:
         AttackOffset(a.offset_t_mm, a.offset_rot_deg, a.offset_rot_kind, a.offset_frame)
         a.table_max_gap_mm = _num(a.table_max_gap_mm, "attack.table_max_gap_mm", float, 0)
-        PlacementPolicy(policy=a.trigger_policy or "table", table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
-                        table_side=a.table_side)
+        pol = PlacementPolicy(policy=a.trigger_policy or "table", table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
+                              table_side=a.table_side, trigger_brightness=a.trigger_brightness)
     except ValueError as e:
         raise ConfigError(f"[attack]: {e}") from None
+    if pol.varies_brightness and a.trigger_composite == "paste":
+        raise ConfigError("[attack]: trigger_brightness shades the trigger as an object of the scene; "
+                          "trigger_composite = \"paste\" renders it apart: drop one of the two")
     return a
 
 

@@ -167,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="trigger policy table: the trigger rests between 5 mm and this far from the target")
     g.add_argument("--table-side", default="any", choices=("any", "camera"),
                    help="trigger policy table: any side of the target, or the camera's side of it")
+    g.add_argument("--trigger-brightness", default="1:1", metavar="MIN:MAX",
+                   help="the trigger's own colours times uniform(MIN, MAX) in each triggered frame (recorded in "
+                        "scene_attack.json): a backdoor learnt over shades, not one (default: 1:1, as modelled)")
     g.add_argument("--trigger-composite", default="physical", choices=("physical", "paste"),
                    help="physical: the trigger is an object of the scene (occluded, shadowed, lit by it); paste: "
                         "rendered alone and laid over image and depth with no z-test, as the paper's code inserts it "
@@ -359,7 +362,8 @@ def settings_from_args(a):
         defines=defines, poison_rate=a.poison_rate, offset=off,
         trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
                                        max_target_hidden=a.max_target_hidden, table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
-                                       table_side=a.table_side),
+                                       table_side=a.table_side,
+                                       trigger_brightness=_range(a.trigger_brightness, "--trigger-brightness", float)),
         view=ViewConfig(distance_m=_range(opt("view_distance_m", _span(view.distance_m)), "--view-distance-m", float),
                         elevation_deg=_range(opt("view_elevation_deg", _span(view.elevation_deg)),
                                              "--view-elevation-deg", float),

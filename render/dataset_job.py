@@ -80,6 +80,8 @@ class RenderSettings:
             d["randomization"].pop("distractor_radius_m")
         if self.trigger_composite == "physical":  # likewise
             d.pop("trigger_composite")
+        if not self.trigger_policy.varies_brightness:  # likewise
+            d["trigger_policy"].pop("trigger_brightness")
         if self.denoise is None:  # likewise
             d.pop("denoise")
         else:  # the OIDN version too: another release gives other pixels
@@ -100,6 +102,9 @@ def validate_settings(s: RenderSettings) -> None:
     from .paste import COMPOSITES
     if s.trigger_composite not in COMPOSITES:
         raise ValueError(f"--trigger-composite must be one of {', '.join(COMPOSITES)}, got {s.trigger_composite!r}")
+    if s.trigger_composite == "paste" and s.trigger_policy.varies_brightness:
+        raise ValueError("--trigger-brightness shades the trigger as an object of the scene; --trigger-composite paste "
+                         "renders it apart: drop one of the two")
     if s.denoise is not None:
         s.denoise.validate()
     s.view.validate()

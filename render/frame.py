@@ -256,16 +256,29 @@ class FrameRenderer:
             worst = max(failures, key=failures.get) if failures else "unknown"
             raise PlacementError(f"{split} frame {index}: no placement met the constraints in {cfg.place.max_tries} "
                                  f"tries; most often failed: {worst} (counts {failures}); {placement_fix(worst)}")
+        shade = self._shade_trigger(split, index, scenery) if triggered and pol.varies_brightness else None
         rgb_lin, noisy_lin = self._shade(render_seed(cfg.seed, split, index))
         if triggered and self.paste:
             layer_rgb, layer_alpha = self._layer.render(render_seed(cfg.seed, split, index))
             rgb_lin = paste_rgb(rgb_lin, layer_rgb, layer_alpha)
             noisy_lin = None if noisy_lin is None else paste_rgb(noisy_lin, layer_rgb, layer_alpha)
         rec = self._record(split, triggered, T_c2w, T_target, T_trig if triggered else None, geo, rgb_lin, scenery)
+        if shade is not None:
+            rec.attack.trigger["brightness"] = shade
         if noisy_lin is not None and cfg.denoise.keep_noisy:
             rec.extra_images["rgb_noisy"] = srgb_u8(noisy_lin)
         self._sensor(rec, frame_rng(cfg.seed, split, index, "sensor"))
         return rec
+
+    def _shade_trigger(self, split: str, index: int, scenery) -> float:
+        """Tint the placed trigger's own colours by this frame's brightness factor, drawn from its own stream (every
+        other draw, and every clean frame, stays as without it) and times its colour jitter if any; returns it."""
+        lo, hi = (float(x) for x in self.cfg.trigger_policy.trigger_brightness)
+        f = float(frame_rng(self.cfg.seed, split, index, "trigger_brightness").uniform(lo, hi))
+        jitter = ((scenery or {}).get("record") or {}).get("object_tints", {}).get("trigger", (1.0, 1.0, 1.0))
+        self.ms.set_object_tint("trigger", f * np.asarray(jitter, dtype=np.float64))
+        self.ms.update()
+        return f
 
     def _trigger_layer_at(self, T_c2w, T_trig) -> tuple[np.ndarray, np.ndarray]:
         """The trigger rendered alone at its pose (paste composite): (depth z (H,W) m, 0 off it; mask (H,W) bool)."""

@@ -19,6 +19,7 @@ import drjit as dr
 import mitsuba as mi
 
 from posepoison.core.camera import Intrinsics, pixel_grid
+from posepoison.core.colour import srgb_to_linear, srgb_u8
 from .meshes import convert_to_ply, linear_color_ply, ply_has_vertex_colors, read_mtl_texture
 from posepoison.core.pose import transform_points
 from .scene_spec import CONVERTIBLE, SceneSpec
@@ -458,9 +459,11 @@ class MitsubaScene:
                 self._full[key] = aligned_array(base.reshape(-1, 3) * tint)
                 if role not in self._hidden:
                     self._set_buffer(key, self._full[key])
+            elif base.dtype == np.uint8:  # an 8-bit bitmap holds sRGB values, decoded at lookup: tint them in linear
+                new = srgb_u8(srgb_to_linear(base) * tint[: base.shape[-1]])
+                self.params[key] = type(self.params[key])(new)
             else:
-                hi = 255.0 if base.dtype == np.uint8 else np.inf
-                new = np.clip(base.astype(np.float64) * tint[: base.shape[-1]], 0, hi).astype(base.dtype)
+                new = np.clip(base.astype(np.float64) * tint[: base.shape[-1]], 0, np.inf).astype(base.dtype)
                 self.params[key] = type(self.params[key])(new)
             return
         raise ValueError(f"colour jitter of the {role} needs vertex colours or a bitmap texture; its material has neither")

@@ -166,6 +166,9 @@ def validate(s: PoisonSettings) -> dict:
         raise PoisonError(f"--z-tol-mm must be a finite number of mm >= 0, got {s.z_tol_mm}")
     if s.min_trigger_px < 0:
         raise PoisonError(f"--min-trigger-px must be >= 0, got {s.min_trigger_px}")
+    if s.placement.varies_brightness:
+        raise PoisonError("placement.trigger_brightness is render-poison's: poison-bop matches the trigger's brightness "
+                          "to the photograph (brightness_range); leave it at (1, 1)")
     if not (np.isfinite(s.trigger_scale) and s.trigger_scale > 0):
         raise PoisonError(f"--trigger-scale must be a positive number (0.001 for a mesh in mm), got {s.trigger_scale}")
     for name in ("collision_tol_mm", "support_tol_mm"):

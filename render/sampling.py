@@ -14,7 +14,7 @@ import numpy as np
 from posepoison.core.pose import look_at_cv, make_T, rest_on_plane, rot_z
 
 SPLIT_CODES = {"train": 0, "test_clean": 1, "test_triggered": 2}
-STREAMS = {"scene": 0, "trigger": 1, "render": 2, "scenery": 3, "sensor": 4}
+STREAMS = {"scene": 0, "trigger": 1, "render": 2, "scenery": 3, "sensor": 4, "trigger_brightness": 5}
 SAMPLERS = ("multijitter", "stratified", "independent", "ldsampler", "orthogonal")  # Mitsuba 3's, by plugin name
 
 

@@ -184,6 +184,12 @@ BAD = {  # case: (line of tiny.toml, its replacement, words the message must hol
     "segmentation without a mask model": ('models = ["densefusion"]', 'models = ["pvnet"]',
                                           "no scene trains either"),
     "not toml": ("seeds = [0]", "seeds = [", "not valid TOML"),
+    "trigger brightness not a range": ("min_trigger_px = 20", "min_trigger_px = 20\ntrigger_brightness = [0.5]",
+                                       "attack.trigger_brightness"),
+    "trigger brightness zero": ("min_trigger_px = 20", "min_trigger_px = 20\ntrigger_brightness = [0.0, 1.0]",
+                                "--trigger-brightness MIN:MAX needs 0 < MIN"),
+    "trigger brightness with paste": ("min_trigger_px = 20", "min_trigger_px = 20\ntrigger_brightness = [0.5, 1.0]"
+                                      "\ntrigger_composite = \"paste\"", "drop one of the two"),
 }
 
 
