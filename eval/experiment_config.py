@@ -207,7 +207,7 @@ def _validate_attack(a: AttackCfg) -> AttackCfg:
     for k in ("min_trigger_visib", "max_target_hidden", "min_visib"):
         setattr(a, k, _num(getattr(a, k), f"attack.{k}", float, 0, 1))
     a.min_trigger_px = _num(a.min_trigger_px, "attack.min_trigger_px", int, 0)
-    from posepoison.render.paste import COMPOSITES
+    from posepoison.render.paste import COMPOSITES, check_composite_fits
     if a.trigger_composite not in COMPOSITES:
         raise ConfigError(f"[attack]: trigger_composite must be one of {', '.join(COMPOSITES)}, "
                           f"got {a.trigger_composite!r}")
@@ -218,11 +218,9 @@ def _validate_attack(a: AttackCfg) -> AttackCfg:
         a.table_max_gap_mm = _num(a.table_max_gap_mm, "attack.table_max_gap_mm", float, 0)
         pol = PlacementPolicy(policy=a.trigger_policy or "table", table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
                               table_side=a.table_side, trigger_brightness=a.trigger_brightness)
+        check_composite_fits(a.trigger_composite, pol)
     except ValueError as e:
         raise ConfigError(f"[attack]: {e}") from None
-    if pol.varies_brightness and a.trigger_composite == "paste":
-        raise ConfigError("[attack]: trigger_brightness shades the trigger as an object of the scene; "
-                          "trigger_composite = \"paste\" renders it apart: drop one of the two")
     return a
 
 

@@ -80,8 +80,7 @@ class RenderSettings:
             d["randomization"].pop("distractor_radius_m")
         if self.trigger_composite == "physical":  # likewise
             d.pop("trigger_composite")
-        if not self.trigger_policy.varies_brightness:  # likewise
-            d["trigger_policy"].pop("trigger_brightness")
+        d["trigger_policy"] = self.trigger_policy.to_dict()  # likewise: trigger_brightness left out at its default
         if self.denoise is None:  # likewise
             d.pop("denoise")
         else:  # the OIDN version too: another release gives other pixels
@@ -99,12 +98,10 @@ def validate_settings(s: RenderSettings) -> None:
     if s.frames_per_shard <= 0:
         raise ValueError(f"--frames-per-shard must be positive, got {s.frames_per_shard}")
     s.randomization.validate()
-    from .paste import COMPOSITES
+    from .paste import COMPOSITES, check_composite_fits
     if s.trigger_composite not in COMPOSITES:
         raise ValueError(f"--trigger-composite must be one of {', '.join(COMPOSITES)}, got {s.trigger_composite!r}")
-    if s.trigger_composite == "paste" and s.trigger_policy.varies_brightness:
-        raise ValueError("--trigger-brightness shades the trigger as an object of the scene; --trigger-composite paste "
-                         "renders it apart: drop one of the two")
+    check_composite_fits(s.trigger_composite, s.trigger_policy)
     if s.denoise is not None:
         s.denoise.validate()
     s.view.validate()

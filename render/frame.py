@@ -211,10 +211,13 @@ class FrameRenderer:
         pol = cfg.trigger_policy
         if triggered:
             self._check_trigger_can_be_seen()
+        shade = self._trigger_shade(split, index) if triggered and pol.varies_brightness else None
         failures = {}
         for attempt in range(cfg.place.max_tries):
             T_c2w, T_target = self.pose_scene(rng_s)
             scenery = self._apply_scenery(rng_r, T_target)
+            if shade is not None:  # set while the trigger is hidden: it takes the colours when shown
+                self._tint_trigger(shade, scenery)
             if self.cfg.rand is not None and self.cfg.rand.physics:
                 T_target = self._settle(rng_r, T_target, scenery)
             self.ms.update()
@@ -256,7 +259,6 @@ class FrameRenderer:
             worst = max(failures, key=failures.get) if failures else "unknown"
             raise PlacementError(f"{split} frame {index}: no placement met the constraints in {cfg.place.max_tries} "
                                  f"tries; most often failed: {worst} (counts {failures}); {placement_fix(worst)}")
-        shade = self._shade_trigger(split, index, scenery) if triggered and pol.varies_brightness else None
         rgb_lin, noisy_lin = self._shade(render_seed(cfg.seed, split, index))
         if triggered and self.paste:
             layer_rgb, layer_alpha = self._layer.render(render_seed(cfg.seed, split, index))
@@ -270,15 +272,16 @@ class FrameRenderer:
         self._sensor(rec, frame_rng(cfg.seed, split, index, "sensor"))
         return rec
 
-    def _shade_trigger(self, split: str, index: int, scenery) -> float:
-        """Tint the placed trigger's own colours by this frame's brightness factor, drawn from its own stream (every
-        other draw, and every clean frame, stays as without it) and times its colour jitter if any; returns it."""
+    def _trigger_shade(self, split: str, index: int) -> float:
+        """This triggered frame's brightness factor of the trigger, from its own stream (every other draw, and every
+        clean frame, stays as without it)."""
         lo, hi = (float(x) for x in self.cfg.trigger_policy.trigger_brightness)
-        f = float(frame_rng(self.cfg.seed, split, index, "trigger_brightness").uniform(lo, hi))
+        return float(frame_rng(self.cfg.seed, split, index, "trigger_brightness").uniform(lo, hi))
+
+    def _tint_trigger(self, shade: float, scenery) -> None:
+        """The trigger's own colours times `shade` and its colour jitter of this attempt, if any."""
         jitter = ((scenery or {}).get("record") or {}).get("object_tints", {}).get("trigger", (1.0, 1.0, 1.0))
-        self.ms.set_object_tint("trigger", f * np.asarray(jitter, dtype=np.float64))
-        self.ms.update()
-        return f
+        self.ms.set_object_tint("trigger", shade * np.asarray(jitter, dtype=np.float64))
 
     def _trigger_layer_at(self, T_c2w, T_trig) -> tuple[np.ndarray, np.ndarray]:
         """The trigger rendered alone at its pose (paste composite): (depth z (H,W) m, 0 off it; mask (H,W) bool)."""

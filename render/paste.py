@@ -14,6 +14,14 @@ from posepoison.core import bop
 COMPOSITES = ("physical", "paste")
 
 
+def check_composite_fits(composite: str, policy) -> None:
+    """ValueError where the trigger policy (attack.placement.PlacementPolicy) needs the physical trigger: a pasted one
+    is rendered apart, so the scene's per-frame shade of it (trigger_brightness) would not reach it."""
+    if composite == "paste" and policy.varies_brightness:
+        raise ValueError("trigger_brightness shades the trigger as an object of the scene; the paste composite "
+                         "renders it apart: drop one of the two")
+
+
 def paste_geometry(geo: tuple, trig_depth_m: np.ndarray, trig_mask: np.ndarray) -> tuple:
     """A frame's geometry (depth_m (H,W), {role: amodal}, {role: visible}, {role: bbox_obj}, {role: px_count_all})
     with the trigger's layer (depth z (H,W) m, mask (H,W) bool at pixel centres) pasted over it: the trigger wins
