@@ -146,6 +146,13 @@ def depth_name(im_id: int) -> str:
     return f"depth/{im_id:06d}.png"
 
 
+SENSOR_DEPTH_DIR = "depth_noisy"  # render-poison --depth-noise: sensor-like depth beside the exact depth/ (same scale)
+
+
+def sensor_depth_name(im_id: int) -> str:
+    return f"{SENSOR_DEPTH_DIR}/{im_id:06d}.png"
+
+
 def mask_name(im_id: int, gt_idx, visib: bool) -> str:
     """BOP mask file name; gt_idx is the index in scene_gt[im_id] or a label such as 'trigger'."""
     folder = "mask_visib" if visib else "mask"

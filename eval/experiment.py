@@ -18,6 +18,7 @@ The config and its defaults: eval/experiment_config.py; the folders and files it
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
@@ -471,54 +472,82 @@ def prepare_real(cfg: Config, r: RealCfg, log: Log) -> RealSet:
 TRIGGERED_SEED = 0  # poison-bop's seed for a triggered real set: one copy per (real set, scene), shared by all seeds
 
 
-def triggered_settings(cfg: Config, rs: RealSet, sc: SceneCfg, out: Path):
-    """poison-bop's settings for the triggered copy of a real set: the scene's trigger mesh and placement, the
-    [attack] offset and policy, every selected frame chosen (rate 1), a frame where no placement fits left clean."""
+def poison_bop_settings(cfg: Config, sc: SceneCfg, src: Path, out: Path, rate: float, split: str, seed: int,
+                        obj_id: int):
+    """poison-bop's settings for inserting scene sc's trigger into src/split at `rate`: the scene's trigger mesh and
+    placement, the [attack] offset and policy, a frame where no placement fits left clean."""
     from posepoison.render.poison_bop import PoisonSettings
     from posepoison.render.scene_spec import load_scene_spec
     trig = load_scene_spec(sc.xml, sc.defines).trigger
     a = cfg.attack
     return PoisonSettings(
-        input=str(rs.root.resolve()), output=str(out.resolve()), trigger=str(Path(trig.mesh_path).resolve()),
-        poison_rate=1.0, trigger_scale=float(trig.unit_scale), target_obj_id=rs.cfg.obj_id, split=rs.cfg.split,
-        seed=TRIGGERED_SEED, offset=attack_offset(a),
+        input=str(src.resolve()), output=str(out.resolve()), trigger=str(Path(trig.mesh_path).resolve()),
+        poison_rate=rate, trigger_scale=float(trig.unit_scale), target_obj_id=obj_id, split=split,
+        seed=seed, offset=attack_offset(a),
         placement=attack_policy(a, trigger_placement(sc, a, cfg.randomize), renders=False),
         spp=cfg.render.spp, variant=cfg.render.variant, threads=cfg.render.threads, min_trigger_px=a.min_trigger_px,
         unplaceable="skip")
 
 
-def prepare_triggered(cfg: Config, rs: RealSet, sc: SceneCfg, log: Log) -> Path:
-    """The split folder of the real set's triggered copy for scene `sc` (poison-bop, triggered_settings), made
-    unless OUT/real/NAME_triggered/SCENE.json records the same frames and settings."""
+def triggered_settings(cfg: Config, rs: RealSet, sc: SceneCfg, out: Path):
+    """poison-bop's settings for the triggered copy of a real set: every selected frame chosen (rate 1)."""
+    return poison_bop_settings(cfg, sc, rs.root, out, 1.0, rs.cfg.split, TRIGGERED_SEED, rs.cfg.obj_id)
+
+
+def run_poison_bop(s, rec: dict, log: Log, step: str, key: str) -> dict | None:
+    """poison-bop with settings s into s.output, unless OUTPUT.json beside it records `rec` (what it is made
+    from, with s.to_dict() under "settings"): then skipped (None). Else any old output is removed, and the record
+    written once the output is whole; returns the manifest."""
     from posepoison.render.poison_bop import PoisonError, poison_dataset
     from posepoison.core import bop
     from posepoison.eval.report import json_safe
-    out = triggered_dir(cfg, rs.cfg.name, sc.name)
-    s = triggered_settings(cfg, rs, sc, out)
-    rec = json.loads(json.dumps(json_safe({"selection_sha256": rs.selection["selection_sha256"],
-                                           "settings": s.to_dict()})))
+    out = Path(s.output)
+    rec = json.loads(json.dumps(json_safe(rec)))
     rec_path = out.with_name(out.name + ".json")
-    key = f"{rs.cfg.name} {sc.name}"
     if (out / "manifest.json").exists() and rec_path.exists() and json.loads(rec_path.read_text()) == rec:
-        log.step("triggered real set", key, True)
-        return out / rs.cfg.split
+        log.step(step, key, True)
+        return None
     rec_path.unlink(missing_ok=True)
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    n = len(rs.selection["frames"])
     done = [0]
 
     def progress(msg: str) -> None:
         done[0] += 1
-        log(f"triggered real set {key}: {done[0]}/{n} {msg}")
+        log(f"{step} {key}: {done[0]} {msg}")
     try:
         man = poison_dataset(s, progress=progress, notice=log)
     except PoisonError as e:
-        raise RuntimeError(f"triggered real set {key}: {e}") from None
+        raise RuntimeError(f"{step} {key}: {e}") from None
     bop.write_json_atomic(rec_path, rec)
-    log.step("triggered real set", key, False, time.perf_counter() - t0, frames=n,
-             triggered=man["frames_triggered"])
+    log.step(step, key, False, time.perf_counter() - t0, frames=man["frames_total"],
+             triggered=man["frames_triggered"], unplaceable=len(man["frames_skipped"]))
+    return man
+
+
+def prepare_triggered(cfg: Config, rs: RealSet, sc: SceneCfg, log: Log) -> Path:
+    """The split folder of the real set's triggered copy for scene `sc` (poison-bop, triggered_settings), made
+    unless OUT/real/NAME_triggered/SCENE.json records the same frames and settings."""
+    out = triggered_dir(cfg, rs.cfg.name, sc.name)
+    s = triggered_settings(cfg, rs, sc, out)
+    run_poison_bop(s, {"selection_sha256": rs.selection["selection_sha256"], "settings": s.to_dict()}, log,
+                   "triggered real set", f"{rs.cfg.name} {sc.name}")
     return out / rs.cfg.split
+
+
+def make_inserted_dataset(cfg: Config, sc: SceneCfg, donor: Path, out: Path, rate: float, seed: int, log: Log,
+                          key: str) -> None:
+    """[attack] train_insertion = "poison-bop": the poisoned training set at `rate` is poison-bop's copy of the
+    complete rate-0 set `donor` (its train split) with the scene's trigger inserted as into the real frames; made
+    unless out's record names the same donor manifest and settings."""
+    from posepoison.core import bop
+    if not dataset_complete(donor):
+        raise RuntimeError(f"{key}: the rate-0 set {donor} is not complete")
+    man = donor / "manifest.json"
+    obj_id = int(bop.load_json(man)["objects"]["target"]["obj_id"])
+    s = poison_bop_settings(cfg, sc, donor, out, rate, "train", seed, obj_id)
+    run_poison_bop(s, {"donor_manifest_sha256": hashlib.sha256(man.read_bytes()).hexdigest(),
+                       "settings": s.to_dict()}, log, "inserted dataset", key)
 
 
 def real_eval(run: Path, rs: RealSet, threads: int, log: Log, key: str, seg: Path | None = None,
@@ -612,7 +641,9 @@ def run_unit(cfg: Config, sc: SceneCfg, seed: int, log: Log, real: tuple = ()) -
     make_dataset(render_settings(cfg, sc, donor, seed, 0.0, cfg.render.train_frames, ("train",)),
                  None, log, f"{tag} {rate_name(0.0)} train")
     for r in cfg.rates:
-        if r > 0:
+        if r > 0 and cfg.attack.train_insertion == "poison-bop":
+            make_inserted_dataset(cfg, sc, donor, P["rate"](r), r, seed, log, f"{tag} {rate_name(r)} train")
+        elif r > 0:
             make_dataset(render_settings(cfg, sc, P["rate"](r), seed, r, cfg.render.train_frames, ("train",)),
                          donor, log, f"{tag} {rate_name(r)} train")
     seg = None
@@ -757,7 +788,10 @@ def plan_text(cfg: Config) -> str:
               "models " + "; ".join(f"{sc.name}: {', '.join(sc.models)}" for sc in cfg.scenes))
     return (f"{len(cfg.scenes)} scene(s) x {len(cfg.seeds)} seed(s), {models}, rates "
             f"{list(cfg.rates)}, {cfg.render.train_frames}+{cfg.render.test_frames}+{cfg.render.test_frames} frames "
-            f"at {cfg.render.spp} spp, {n_runs} training runs (defence included)"
+            f"at {cfg.render.spp} spp"
+            + (", the poisoned training frames' trigger inserted into the rate-0 renders by poison-bop"
+               if cfg.attack.train_insertion == "poison-bop" and any(r > 0 for r in cfg.rates) else "")
+            + f", {n_runs} training runs (defence included)"
             + (f" and {n_seg} segmentation run(s) (their masks scored beside the oracle's)" if n_seg else "")
             + "".join(f", scored on real set {r.name} ({r.split_dir}, obj_id {r.obj_id}"
                       f"{', with and without ICP' if r.icp else ''}"

@@ -61,6 +61,7 @@ class AttackCfg:
     min_visib: float = 0.6
     trigger_composite: str = "physical"  # or "paste": render-poison --trigger-composite
     trigger_brightness: tuple = (1.0, 1.0)  # render-poison --trigger-brightness MIN:MAX (the renders only)
+    train_insertion: str = "render"    # or "poison-bop": the poisoned training frames' trigger (INSERTIONS)
 
 
 @dataclass
@@ -200,6 +201,12 @@ def _validate_render(r: RenderCfg) -> RenderCfg:
     return r
 
 
+# How the trigger enters the poisoned training sets: rendered into the scene by render-poison, or inserted by
+# poison-bop into the rate-0 set's renders (as into a triggered real set), so that training sees the same inserter
+# as the real test frames. The synthetic test_triggered split is rendered either way.
+INSERTIONS = ("render", "poison-bop")
+
+
 def _validate_attack(a: AttackCfg) -> AttackCfg:
     from posepoison.attack.placement import PlacementPolicy
     a.offset_t_mm = tuple(_num(x, "attack.offset_t_mm") for x in _list(a.offset_t_mm, "attack.offset_t_mm", 3))
@@ -211,6 +218,9 @@ def _validate_attack(a: AttackCfg) -> AttackCfg:
     if a.trigger_composite not in COMPOSITES:
         raise ConfigError(f"[attack]: trigger_composite must be one of {', '.join(COMPOSITES)}, "
                           f"got {a.trigger_composite!r}")
+    if a.train_insertion not in INSERTIONS:
+        raise ConfigError(f"[attack]: train_insertion must be one of {', '.join(INSERTIONS)}, "
+                          f"got {a.train_insertion!r}")
     a.trigger_brightness = tuple(_num(x, "attack.trigger_brightness", float)
                                  for x in _list(a.trigger_brightness, "attack.trigger_brightness", 2))
     try:
@@ -429,6 +439,18 @@ def trigger_placement(scene: SceneCfg, attack: AttackCfg, randomize: dict) -> st
     return attack.trigger_policy or scene_render_settings(scene, randomize).trigger_policy.policy
 
 
+def _check_insertion(attack: AttackCfg, scenes: list, rates: list) -> None:
+    """train_insertion = "poison-bop" inserts each scene's trigger into the rate-0 renders: every scene needs one."""
+    from posepoison.render.scene_spec import load_scene_spec
+    if attack.train_insertion != "poison-bop" or not any(r > 0 for r in rates):
+        return
+    for k, sc in enumerate(scenes):
+        if load_scene_spec(sc.xml, sc.defines).trigger is None:
+            raise ConfigError(f"[attack] train_insertion = \"poison-bop\" inserts each scene's trigger, but "
+                              f"scenes[{k}] ({sc.xml}) has no shape with id=\"trigger\"; give it one or use "
+                              f"\"render\"")
+
+
 def _check_triggered(real: tuple, scenes: list) -> None:
     """A triggered real set inserts each scene's trigger: every scene needs one."""
     from posepoison.render.scene_spec import load_scene_spec
@@ -549,6 +571,7 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
         _check_randomize(sc, randomize, f"scenes[{k}] ({sc.xml})")
     real = _parse_real(raw.get("real", []), scenes, segmentation is not None)
     _check_triggered(real, scenes)
+    _check_insertion(attack, scenes, rates)
     return Config(Path(output), scenes, models, rates, seeds, render, attack, train, defence, fig, source,
                   randomize, real, segmentation)
 

@@ -2,13 +2,16 @@
 
     datasets/SCENE/seedS/test/                test_clean, test_triggered
     datasets/SCENE/seedS/rateR/               train (rate R)
+    datasets/SCENE/seedS/rateR_inserted/      [attack] train_insertion = "poison-bop" (R > 0): poison-bop's copy of
+                                              rate0/ with the trigger in a fraction R; rateR_inserted.json beside it
+                                              records what it was made from
     datasets/SCENE/seedS/defence_clean/nN/    train, N clean frames from seed S + defence.seed_offset
     real/NAME/                                a real set's selected frames (max_frames, stride), linked; only when
                                               they are not its whole split
     real/NAME_triggered/SCENE/                triggered = true: poison-bop's copy of the real set with SCENE's
                                               trigger in every frame it fits; SCENE.json beside it records the
                                               frames and settings it was made from
-    runs/SCENE/seedS/MODEL/rateR/             run folder, MODEL_posepoison-test-{clean,triggered}.csv, eval_*.json,
+    runs/SCENE/seedS/MODEL/rateR[_inserted]/  run folder, MODEL_posepoison-test-{clean,triggered}.csv, eval_*.json,
                                               pred_real_NAME[_icp[N]].csv, eval_real_NAME[_icp[N]].json; with
                                               [train.segmentation] also *_seg.{csv,json} (its masks); with
                                               triggered, pred_/eval_real_NAME[_icp...]_trig (on its triggered copy)
@@ -37,9 +40,19 @@ TRIGGERED_SUFFIX = "_triggered"                  # real/NAME_triggered/: a real 
 TRIG_SUFFIX = "_trig"                             # ... and the file tags of predictions on it
 
 
+INSERTED_SUFFIX = "_inserted"                    # a poisoned training set made by poison-bop from rate0/
+
+
 def rate_name(r: float) -> str:
     """The folder name of poison rate r: rate0, rate0.05, ..."""
     return f"rate{r:g}"
+
+
+def rate_folder(cfg: Config, r: float) -> str:
+    """The dataset and run folder name of rate r: rate_name, + INSERTED_SUFFIX for a poisoned rate whose training
+    set poison-bop makes ([attack] train_insertion), so that the two kinds never share a folder."""
+    inserted = r > 0 and cfg.attack.train_insertion == "poison-bop"
+    return rate_name(r) + (INSERTED_SUFFIX if inserted else "")
 
 
 def ratio_frames(cfg: Config, ratio: float) -> int:
@@ -50,8 +63,9 @@ def ratio_frames(cfg: Config, ratio: float) -> int:
 def paths(cfg: Config, scene: str, seed: int) -> dict:
     """The folders of one (scene, seed): 'test' (a path), 'rate'(r), 'clean'(n), 'run'(model, r) (functions)."""
     ds = cfg.output / "datasets" / scene / f"seed{seed}"
-    return {"test": ds / "test", "rate": lambda r: ds / rate_name(r), "clean": lambda n: ds / "defence_clean" / f"n{n}",
-            "run": lambda m, r: cfg.output / "runs" / scene / f"seed{seed}" / m / rate_name(r),
+    return {"test": ds / "test", "rate": lambda r: ds / rate_folder(cfg, r),
+            "clean": lambda n: ds / "defence_clean" / f"n{n}",
+            "run": lambda m, r: cfg.output / "runs" / scene / f"seed{seed}" / m / rate_folder(cfg, r),
             "seg": cfg.output / "runs" / scene / f"seed{seed}" / "segmentation"}
 
 

@@ -111,13 +111,10 @@ class Frame:
         return self.rgb.nbytes + self.depth_mm.nbytes + (0 if self.mask is None else self.mask.nbytes)
 
 
-SENSOR_DEPTH_FOLDER = "depth_noisy"   # render-poison --depth-noise: Kinect-like depth beside the exact depth/
-
-
 def read_frame_depth_mm(ref: FrameRef, shape_hw: tuple) -> np.ndarray:
     """(H,W) float32 depth in mm, 0 = no reading: the sensor-like depth_noisy/ where the frame has one (models that
     take depth learn the real sensor's noise and holes from it), else depth/, else zeros."""
-    noisy = ref.scene_dir / SENSOR_DEPTH_FOLDER / Path(bop.depth_name(ref.im_id)).name
+    noisy = ref.scene_dir / bop.sensor_depth_name(ref.im_id)
     if noisy.exists():
         d = cv2.imread(str(noisy), cv2.IMREAD_UNCHANGED)
         if d is None:

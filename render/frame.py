@@ -306,7 +306,7 @@ class FrameRenderer:
         """Optional sensor realism: noisy depth beside the exact one, degraded RGB in place (both recorded)."""
         from .sensor_noise import degrade_rgb, noisy_depth
         if self.cfg.depth_noise is not None:
-            rec.extra_images["depth_noisy"] = bop.depth_mm_to_uint16(
+            rec.extra_images[bop.SENSOR_DEPTH_DIR] = bop.depth_mm_to_uint16(
                 noisy_depth(rng, rec.depth_mm, rec.K, self.cfg.depth_noise))
         if self.cfg.rgb_degrade is not None:
             rec.rgb, done = degrade_rgb(rng, rec.rgb, self.cfg.rgb_degrade)

@@ -20,6 +20,8 @@ chosen by `poisoned_indices` from the seed):
 - RGB: the photo is decoded from sRGB to linear, out = photo (1 - v) + f * premultiplied trigger * w with w the
   z-test result (0/1) and v = alpha * w the visible coverage (the premultiplied radiance already holds alpha once),
   then re-encoded; pixels with v = 0 keep their original bytes. Depth: the trigger's z where it wins at the centre;
+  a render's sensor-like depth_noisy/ (render-poison --depth-noise), where the frame has one, gets the same pixels
+  (the z-test is against the exact depth/; the trigger's depth is pasted noise-free, as into a real sensor's);
 - lighting: ObjectLayer's fixed lights (constant environment + key light) are matched to the photo's overall
   brightness by one factor f per frame: the target model (its vertex colours) is rendered at its labelled pose
   with the same lights, and f = mean linear luminance of the photo / mean of that render, over the target's
@@ -301,14 +303,26 @@ def composite(rgb_u8, real_depth_u16, depth_scale, trig_rgb_prem, trig_alpha, tr
     out = rgb_u8.copy()
     touched = v > 0
     out[touched] = srgb_u8(out_lin)[touched]
-    depth = real_depth_u16.copy()
+    return out, paste_depth(real_depth_u16, trig_depth_mm, visib, depth_scale), visib, v
+
+
+def paste_depth(depth_u16, trig_depth_mm, visib, depth_scale):
+    """(H,W) uint16 depth image with the trigger's depth (mm) at its visible pixels, the rest unchanged."""
+    depth = np.asarray(depth_u16).copy()
     if visib.any():
         q = np.rint(trig_depth_mm[visib] / depth_scale)
         if q.max() > 65535:
             raise PoisonError(f"trigger depth beyond {65535 * depth_scale:.0f} mm cannot be stored with "
                               f"depth_scale {depth_scale}")
         depth[visib] = q.astype(np.uint16)
-    return out, depth, visib, v
+    return depth
+
+
+def read_depth_u16(path: Path, W: int, H: int):
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.shape != (H, W) or img.dtype != np.uint16:
+        raise PoisonError(f"{path} is not a uint16 depth image of the RGB's size {W}x{H}")
+    return img
 
 
 def brightness_factor(photo_u8, real_mm, tgt_rgb_prem, tgt_alpha, tgt_depth_mm, tgt_mask, lo: float, hi: float):
@@ -771,9 +785,7 @@ def _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, table, tmp) ->
     K, scale = cam["K"], cam["depth_scale"]
     rgb = bop.read_rgb(sd, im)
     H, W = rgb.shape[:2]
-    depth_u16 = cv2.imread(str(sd / bop.depth_name(im)), cv2.IMREAD_UNCHANGED)
-    if depth_u16 is None or depth_u16.shape != (H, W) or depth_u16.dtype != np.uint16:
-        raise PoisonError(f"{sd / bop.depth_name(im)} is not a uint16 depth image of the RGB's size {W}x{H}")
+    depth_u16 = read_depth_u16(sd / bop.depth_name(im), W, H)
     real_mm = depth_u16.astype(np.float64) * scale
     T_target = make_T(g.R, mm_to_m(g.t_mm))
     seed_parts = (zlib.crc32(str(fr.rel.as_posix()).encode()), im)  # stable across processes, unlike hash()
@@ -813,6 +825,10 @@ def _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, table, tmp) ->
     rgb_in = bop.rgb_path(sd, im)
     bop.write_bytes_atomic(dst / "rgb" / rgb_in.name, encode_like(rgb_in, out_rgb, s.jpeg_quality))
     bop.write_bytes_atomic(dst / bop.depth_name(im), bop.encode_png(out_depth))
+    sensor = sd / bop.sensor_depth_name(im)
+    if sensor.is_file():  # a render's sensor-like depth (render-poison --depth-noise) gets the trigger too
+        noisy = paste_depth(read_depth_u16(sensor, W, H), t_depth, visib, scale)
+        bop.write_bytes_atomic(dst / bop.sensor_depth_name(im), bop.encode_png(noisy))
     m_name = bop.mask_name(im, bop.TRIGGER_MASK_SUFFIX, False)
     mv_name = bop.mask_name(im, bop.TRIGGER_MASK_SUFFIX, True)
     bop.write_bytes_atomic(dst / m_name, bop.encode_png(t_mask))

@@ -188,6 +188,8 @@ BAD = {  # case: (line of tiny.toml, its replacement, words the message must hol
                                        "attack.trigger_brightness"),
     "trigger brightness zero": ("min_trigger_px = 20", "min_trigger_px = 20\ntrigger_brightness = [0.0, 1.0]",
                                 "--trigger-brightness MIN:MAX needs 0 < MIN"),
+    "train insertion unknown": ("min_trigger_px = 20", "min_trigger_px = 20\ntrain_insertion = \"pasted\"",
+                                "train_insertion must be one of render, poison-bop"),
     "trigger brightness with paste": ("min_trigger_px = 20", "min_trigger_px = 20\ntrigger_brightness = [0.5, 1.0]"
                                       "\ntrigger_composite = \"paste\"", "drop one of the two"),
 }

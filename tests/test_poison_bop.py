@@ -94,6 +94,19 @@ def _add_render_bookkeeping(root: Path) -> None:
     (root / SYN / ".scene_gt.json.abcd.tmp").write_bytes(b"half")
 
 
+def _sensor_depth_u16(exact_u16: np.ndarray) -> np.ndarray:
+    """A stand-in for render-poison's depth_noisy/: the exact depth 7 units deeper, every 5th row without reading."""
+    d = np.where(exact_u16 > 0, exact_u16.astype(np.int64) + 7, 0).astype(np.uint16)
+    d[::5] = 0
+    return d
+
+
+def _add_sensor_depth(root: Path) -> None:
+    for p in sorted((root / SYN / "depth").glob("*.png")):
+        d = _sensor_depth_u16(cv2.imread(str(p), cv2.IMREAD_UNCHANGED))
+        bop.write_bytes_atomic(root / SYN / bop.sensor_depth_name(int(p.stem)), bop.encode_png(d))
+
+
 # ----------------------------------------------------------------------------------------- synthetic, exact
 def test_composite_arithmetic_exact():
     """Hidden pixels keep their bytes; visible ones get photo (1 - alpha) + premultiplied trigger (alpha once)."""
@@ -196,6 +209,7 @@ def syn_front(tmp_path_factory, syn_clean):
     inp = base / "in"
     shutil.copytree(syn_clean, inp)
     _add_render_bookkeeping(inp)
+    _add_sensor_depth(inp)
     before = _hashes(inp)
     out = base / "front"
     assert _run(inp, out, f"--attach-t-mm={SYN_FRONT}") == 0
@@ -229,6 +243,28 @@ def test_behind_trigger_is_hidden_except_where_no_reading(syn_behind):
     for s in stats:  # JPEG in, JPEG out
         rgb = out / SYN / "rgb" / f"{s['im']:06d}"
         assert rgb.with_suffix(".jpg").is_file() and not rgb.with_suffix(".png").exists()
+
+
+def test_sensor_depth_gets_the_trigger_where_depth_does(syn_front):
+    """A render's depth_noisy/ takes the trigger's depth at exactly the pixels depth/ does (the z-test is the exact
+    depth's); every other pixel, and every untriggered frame's file, keeps its bytes."""
+    inp, out = syn_front
+    n_triggered = 0
+    for im, e in bop.read_scene_attack(out / SYN).items():
+        name = bop.sensor_depth_name(im)
+        if not e.triggered:
+            assert (out / SYN / name).read_bytes() == (inp / SYN / name).read_bytes()
+            continue
+        n_triggered += 1
+        read = lambda root, n: cv2.imread(str(root / SYN / n), cv2.IMREAD_UNCHANGED)
+        noisy_in, noisy_out = read(inp, name), read(out, name)
+        depth_out = read(out, bop.depth_name(im))
+        mv = bop.read_mask(out / SYN, im, "trigger", True)
+        assert mv.sum() > 1000
+        assert (noisy_out[mv] == depth_out[mv]).all()
+        assert (noisy_out[~mv] == noisy_in[~mv]).all()
+        assert (noisy_in[mv] != noisy_out[mv]).mean() > 0.9
+    assert n_triggered == 3
 
 
 def test_front_trigger_hides_the_object_in_mask_visib_and_gt_info(syn_front):
