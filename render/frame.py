@@ -521,4 +521,10 @@ def make_frame_renderer(spec, variant: str, intr: Intrinsics, spp: int, cache_di
                       distractors=[(d.mesh_path, d.unit_scale) for d in distractors], env_image=env_image)
     for d in distractors:
         ms.set_object_pose(d.role, None)
+    pol = cfg.trigger_policy
+    if pol is not None and pol.varies_brightness and "trigger" in meshes and not ms.can_tint("trigger"):
+        # refused here, before any output is written, not at the first triggered frame
+        raise ValueError(f"--trigger-brightness scales the trigger's own colours, but the trigger "
+                         f"({spec.objects['trigger'].mesh_path}) has neither vertex colours nor a bitmap texture; "
+                         f"give its mesh colours or a texture, or leave --trigger-brightness out")
     return FrameRenderer(ms, meshes, obj_ids, spec, cfg, distractors, user_textures, denoiser)

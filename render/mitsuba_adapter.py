@@ -444,6 +444,10 @@ class MitsubaScene:
             self.params[f"{key}.emitter.sampling_weight"] = 1.0
             self.params[f"{key}.to_world"] = mi.Transform4f(mi.Matrix4f(np.asarray(light["to_world"], np.float32)))
 
+    def can_tint(self, role: str) -> bool:
+        """Whether set_object_tint can colour `role`: its material reads vertex colours or a bitmap texture."""
+        return any(k in self.params for k in (f"{role}.vertex_color", f"{role}.bsdf.reflectance.data"))
+
     def set_object_tint(self, role: str, tint) -> None:
         """Multiply an object's own colours (vertex colours or bitmap texture) by a per-channel RGB tint."""
         if not hasattr(self, "_tint_base"):

@@ -82,6 +82,20 @@ def test_cli_refuses_a_bad_range(tmp_path):
     assert "--trigger-brightness" in r.stderr and not out.exists()
 
 
+def test_a_trigger_without_colours_is_refused_before_rendering(tmp_path):
+    import trimesh
+    plain = tmp_path / "plain_box.obj"
+    trimesh.creation.box((0.06, 0.04, 0.03)).export(plain)   # no vertex colours, no material
+    out = tmp_path / "ds"
+    r = subprocess.run([sys.executable, "-m", "posepoison.render.cli", str(REPO / "scenes" / "ycb_banana.xml"),
+                        "--out", str(out), "--frames", "2", "--poison-rate", "0.5", "--size", "160x120", "--spp",
+                        "2", "-D", f"trigger_mesh={plain}", "--trigger-brightness", "0.5:1"],
+                       capture_output=True, text=True, cwd=REPO)
+    assert r.returncode == 2, r.stderr
+    assert "--trigger-brightness" in r.stderr and "neither vertex colours nor a bitmap texture" in r.stderr
+    assert not out.exists()
+
+
 def test_run_experiment_gives_it_to_the_renders_and_poison_bop_refuses_it():
     from posepoison.eval.experiment import attack_policy
     from posepoison.eval.experiment_config import AttackCfg
