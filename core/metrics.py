@@ -22,6 +22,9 @@ PROJ_RULES = ("fixed", "scaled")
 _CHUNK_POINTS = 2_000_000     # (pose, point) pairs per block, bounds the memory of the batched errors
 
 METRIC_NAMES = ("ADD", "PEA", "2DPE", "broken", "ASR", "targeted_success")
+# ASR_ADD, ASR_t, ASR_rot, ASR_2DPE: share of triggered frames wrong against the true pose on that one count (ASR
+# needs all four at once, so it is at most the smallest of them)
+ASR_COUNTS = ("ADD", "t", "rot", "2DPE")
 
 
 # ----------------------------------------------------------------------------------------- argument checks
@@ -254,10 +257,16 @@ def frame_outcomes(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm
     e_true = err if not use_target else _pose_errors(R_est, t_est, R_true, t_true, K, pts, symmetric)
     out["broken"] = has_pred & attack_success(e_true["add_mm"], e_true["t_err_mm"], e_true["rot_err_deg"],
                                               e_true["proj_px"], diameter_mm, width, proj_rule)
+    # ASR's four counts one by one (wrong against the true pose), to see which of them holds an ASR back
+    counts = {"ADD": ~add_correct(e_true["add_mm"], diameter_mm), "t": np.asarray(e_true["t_err_mm"]) > PEA_T_MM,
+              "rot": np.asarray(e_true["rot_err_deg"]) > PEA_R_DEG,
+              "2DPE": ~proj_correct(e_true["proj_px"], width, proj_rule)}
     if has_target:
         trig = np.ones(B, dtype=bool) if triggered is None else np.asarray(triggered, dtype=bool).reshape(B)
         e_tgt = err if use_target else _pose_errors(R_est, t_est, R_target, t_target, K, pts, symmetric)
         out["ASR"] = out["broken"]
+        for k, wrong in counts.items():
+            out[f"ASR_{k}"] = has_pred & wrong
         out["targeted_success"] = has_pred & add_correct(e_tgt["add_mm"], diameter_mm)
         out["triggered"] = trig
     return out
@@ -277,8 +286,9 @@ def concat_outcomes(parts: list[dict]) -> dict:
 
 
 def summarize_outcomes(o: dict) -> dict:
-    """Fractions and mean errors from frame_outcomes: ADD, PEA, 2DPE, broken over all frames; ASR and
-    targeted_success over triggered frames (when present); n_frames, n_missing, n_triggered; mean_* errors over
+    """Fractions and mean errors from frame_outcomes: ADD, PEA, 2DPE, broken over all frames; ASR,
+    targeted_success and ASR's four counts (ASR_ADD, ASR_t, ASR_rot, ASR_2DPE) over triggered frames (when
+    present); n_frames, n_missing, n_triggered; mean_* errors over
     frames with a prediction."""
     n = int(len(o["has_pred"]))
     frac = lambda m, d: float(np.count_nonzero(m) / d) if d else float("nan")
@@ -290,6 +300,9 @@ def summarize_outcomes(o: dict) -> dict:
         s["n_triggered"] = int(np.count_nonzero(trig))
         s["ASR"] = frac(o["ASR"] & trig, s["n_triggered"])
         s["targeted_success"] = frac(o["targeted_success"] & trig, s["n_triggered"])
+        for k in ASR_COUNTS:
+            if f"ASR_{k}" in o:
+                s[f"ASR_{k}"] = frac(np.asarray(o[f"ASR_{k}"], dtype=bool) & trig, s["n_triggered"])
     hp = np.asarray(o["has_pred"], dtype=bool)
     for k in ("add_mm", "t_err_mm", "rot_err_deg", "proj_px"):
         v = np.asarray(o[k], dtype=np.float64)[hp]

@@ -360,6 +360,8 @@ def _match(by_key: dict, preds: dict, obj_id: int, reference: str) -> list:
 
 def _select(summary: dict, metrics: list) -> dict:
     drop = {m for m in M.METRIC_NAMES if m not in metrics}
+    if "ASR" not in metrics:
+        drop.update(f"ASR_{k}" for k in M.ASR_COUNTS)
     if "ASR" not in metrics and "targeted_success" not in metrics:
         drop.add("n_triggered")
     return {k: v for k, v in summary.items() if k not in drop}

@@ -235,6 +235,22 @@ def test_asr_on_constructed_predictions():
     assert not only_t["ASR"][0]            # rotation exact: not an ASR success even far away
 
 
+def test_asr_counts_say_which_count_holds_it_back():
+    """ASR_ADD / _t / _rot / _2DPE: the share of triggered frames wrong against the true pose on each count; a
+    pose turned like the target but moved only 30 mm fails ASR on the translation count alone."""
+    pts, d, R_true, t_true, R_tgt, t_tgt = _attack_setup()
+    R_pred = np.stack([R_tgt[0], R_tgt[0], R_true[0], R_tgt[0]])
+    t_pred = np.stack([t_tgt[0], t_true[0] + [30.0, 0, 0], t_true[0], t_tgt[0]])
+    rep = lambda a: np.repeat(a, 4, 0)
+    s = M.evaluate_poses(R_pred, t_pred, rep(R_true), rep(t_true), K, 640, pts, d, R_target=rep(R_tgt),
+                         t_target=rep(t_tgt), has_pred=np.array([True, True, True, False]))
+    # frame 0 at the target: all four wrong; frame 1: all but t; frame 2 at the true pose: none; frame 3: no pose
+    assert (s["ASR_ADD"], s["ASR_t"], s["ASR_rot"], s["ASR_2DPE"]) == (0.5, 0.25, 0.5, 0.5)
+    assert s["ASR"] == 0.25 == min(s[f"ASR_{k}"] for k in M.ASR_COUNTS)
+    clean = M.evaluate_poses(R_pred, t_pred, rep(R_true), rep(t_true), K, 640, pts, d)
+    assert not any(f"ASR_{k}" in clean for k in M.ASR_COUNTS)   # no targets, no ASR
+
+
 def test_evaluate_poses_fractions_and_reference():
     pts, d, R_true, t_true, R_tgt, t_tgt = _attack_setup()
     B = 4
