@@ -45,8 +45,9 @@ real: $(STAMP)
 	$(BIN)/run-experiment eval/configs/real_cat.toml
 	@echo "report: out/experiments/real_cat/report/results.md"
 
-# issue 13 section 2 (needs ../shared): DenseFusion-style on poisoned room renders (0 / 10 / 20 %), scored on every
-# 4th real linemod_cat frame as it is and with the mouse inserted by poison-bop (about 2 h here, estimated)
+# issue 13 section 2 (needs ../shared): DenseFusion-style on poisoned room renders (0 / 10 / 20 %, the mouse inserted
+# into the clean renders by poison-bop), scored on every 4th real linemod_cat frame as it is and with the mouse
+# inserted by poison-bop (about 1 h here, from the measured steps)
 real-backdoor: $(STAMP)
 	$(BIN)/run-experiment eval/configs/real_cat_backdoor.toml
 	@echo "report: out/experiments/real_cat_backdoor/report/results.md"

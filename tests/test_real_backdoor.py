@@ -144,19 +144,20 @@ LINEMOD_CAT = REPO.parent / "shared" / "datasets" / "linemod_cat"
 
 @pytest.mark.skipif(not LINEMOD_CAT.is_dir(), reason=f"{LINEMOD_CAT} absent")
 def test_real_cat_backdoor_config_reads_and_plans(capsys, monkeypatch):
-    """make real-backdoor's config: three rates of DenseFusion-style on the room renders with the real mouse, scored
-    on every 4th real frame as they are and triggered; the scene's trigger is the mouse at 1 m per unit."""
+    """make real-backdoor's config: three rates of DenseFusion-style on the room renders with the real mouse
+    inserted by poison-bop, scored on every 4th real frame as they are and triggered; the scene's trigger is the mouse at 1 m per unit."""
     from posepoison.eval.experiment_config import load_config
     from posepoison.render.scene_spec import load_scene_spec
     monkeypatch.chdir(REPO)
     assert run_main(BACKDOOR_CFG, "--dry-run") == 0
     out = capsys.readouterr().out
-    assert ("models densefusion, rates [0.0, 0.1, 0.2], 500+40+40 frames at 8 spp, 3 training runs (defence "
+    assert ("models densefusion, rates [0.0, 0.1, 0.2], 500+40+40 frames at 8 spp, the poisoned training frames' "
+            "trigger inserted into the rate-0 renders by poison-bop, 3 training runs (defence "
             "included), scored on real set linemod_cat (../shared/datasets/linemod_cat/test, obj_id 6; and with "
             "the trigger of each scene inserted by poison-bop (ADD-P, ASR))") in out, out
     cfg = load_config(BACKDOOR_CFG)
     (r,), (sc,) = cfg.real, cfg.scenes
-    assert r.triggered and r.stride == 4 and not r.icp
+    assert r.triggered and r.stride == 4 and not r.icp and cfg.attack.train_insertion == "poison-bop"
     trig = load_scene_spec(sc.xml, sc.defines).trigger
     assert trig.mesh_path.resolve() == (REPO.parent / "shared/assets/6dattack_mouse/mouse.gltf").resolve()
     assert trig.unit_scale == 1.0
