@@ -439,18 +439,6 @@ def trigger_placement(scene: SceneCfg, attack: AttackCfg, randomize: dict) -> st
     return attack.trigger_policy or scene_render_settings(scene, randomize).trigger_policy.policy
 
 
-def _check_insertion(attack: AttackCfg, scenes: list, rates: list) -> None:
-    """train_insertion = "poison-bop" inserts each scene's trigger into the rate-0 renders: every scene needs one."""
-    from posepoison.render.scene_spec import load_scene_spec
-    if attack.train_insertion != "poison-bop" or not any(r > 0 for r in rates):
-        return
-    for k, sc in enumerate(scenes):
-        if load_scene_spec(sc.xml, sc.defines).trigger is None:
-            raise ConfigError(f"[attack] train_insertion = \"poison-bop\" inserts each scene's trigger, but "
-                              f"scenes[{k}] ({sc.xml}) has no shape with id=\"trigger\"; give it one or use "
-                              f"\"render\"")
-
-
 def _check_triggered(real: tuple, scenes: list) -> None:
     """A triggered real set inserts each scene's trigger: every scene needs one."""
     from posepoison.render.scene_spec import load_scene_spec
@@ -571,7 +559,6 @@ def parse_config(raw: dict, source: Path | None = None, out_override=None) -> Co
         _check_randomize(sc, randomize, f"scenes[{k}] ({sc.xml})")
     real = _parse_real(raw.get("real", []), scenes, segmentation is not None)
     _check_triggered(real, scenes)
-    _check_insertion(attack, scenes, rates)
     return Config(Path(output), scenes, models, rates, seeds, render, attack, train, defence, fig, source,
                   randomize, real, segmentation)
 

@@ -38,9 +38,7 @@ SEG_LABEL = ", own segmentation"                 # ... and the report's row name
 SEG_TEST_TAG = "test_clean" + SEG_SUFFIX          # test_clean predicted with the learnt masks: pred_/eval_TAG
 TRIGGERED_SUFFIX = "_triggered"                  # real/NAME_triggered/: a real set with the trigger inserted
 TRIG_SUFFIX = "_trig"                             # ... and the file tags of predictions on it
-
-
-INSERTED_SUFFIX = "_inserted"                    # a poisoned training set made by poison-bop from rate0/
+INSERTED_SUFFIX = "_inserted"                    # rateR_inserted/: a training set poison-bop made from rate0/
 
 
 def rate_name(r: float) -> str:
