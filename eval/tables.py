@@ -27,8 +27,10 @@ REAL_COLUMNS = (("ADD", "ADD", "%"), ("ADD-S", "ADD-S", "%"), ("5cm5deg", "PEA",
 SYNTHETIC_SET = "test_clean (synthetic)"
 # (column, which eval, key): a triggered real set's table; -C on the real frames against the true pose, -P, ASR and
 # targeted on the same frames with the trigger inserted, against the attacker's target (each refinement a row)
+# ASR_t: ASR's translation count alone (moved more than 5 cm from the true pose), what holds a real ASR back
 BACKDOOR_COLUMNS = (("ADD-C", "clean", "ADD"), ("broken-C", "clean", "broken"), ("ADD-P", "triggered", "ADD"),
-                    ("ASR", "triggered", "ASR"), ("targeted", "triggered", "targeted_success"))
+                    ("ASR", "triggered", "ASR"), ("ASR_t", "triggered", "ASR_t"),
+                    ("targeted", "triggered", "targeted_success"))
 
 
 def _load(run: Path) -> dict | None:
@@ -327,7 +329,8 @@ def write_report(cfg, log) -> bool:
             bkeys, bcols = ("scene", "model", "set", "rate", "frames", "triggered"), tuple(c for c, _, _ in BACKDOOR_COLUMNS)
             btitle = ("The backdoor on real photographs: each model on a triggered [real] set's frames as they are (-C "
                       "against the true pose; broken-C: ASR's rule without the trigger) and with the scene's trigger "
-                      "inserted by poison-bop (-P, ASR, targeted against the attacker's target; `triggered` of the "
+                      "inserted by poison-bop (-P, ASR, targeted against the attacker's target; ASR_t: moved more than "
+                      "5 cm from the true pose, ASR's translation count alone; `triggered` of the "
                       "frames got one, the others stay clean); the network's pose, and with the set's ICP refinement "
                       f"where it has one (+ ICP), the oracle mask; %, {seeds}")
             md += f"\n## Backdoor on real sets\n\n{btitle}.\n\n" + to_markdown(back, bkeys, bcols)

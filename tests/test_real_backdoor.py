@@ -75,7 +75,7 @@ def test_triggered_rows_equal_predict_and_eval_by_hand(trig_exp, tmp_path):
         assert eval_main(["--pred", str(csv_p), "--data", str(data), "--json", str(js)]) == 0
         hand = json.loads(js.read_text())
         assert hand["n_triggered"] == n_trig == int(row["triggered"]) and int(row["frames"]) == 3
-        for col, key in (("ADD-P", "ADD"), ("ASR", "ASR"), ("targeted", "targeted_success")):
+        for col, key in (("ADD-P", "ADD"), ("ASR", "ASR"), ("ASR_t", "ASR_t"), ("targeted", "targeted_success")):
             assert float(row[col]) == pytest.approx(100 * hand[key], abs=1e-3), (rate, tag, col)
         clean = json.loads((run / f"eval_{tag}.json").read_text())  # -C: the same frames without the trigger
         assert float(row["ADD-C"]) == pytest.approx(100 * clean["ADD"], abs=1e-3)
