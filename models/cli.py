@@ -139,6 +139,9 @@ def build_predict_parser() -> argparse.ArgumentParser:
                    help="with --seg-candidates K: also segment from the K largest components of a coarse pass on "
                         "overlapping PX x PX tiles (half-tile stride), for targets too small in the whole "
                         "downscaled image (320 for 640 x 480 photographs); 0: off")
+    p.add_argument("--refine-iters", type=int, default=None, metavar="N",
+                   help="DenseFusion: apply its learnt refiner N times instead of the count it was trained with "
+                        "(train-pose --refine-iters); 0: the most confident hypothesis as it is")
     add_threads(p, 0, "torch threads (0: torch's default)")
     add_quiet(p, "the counts stay in the CSV's .predict.json")
     return p
@@ -153,7 +156,7 @@ def predict_main(argv=None):
         write_predictions(a.ckpt, a.data, a.out, refine=a.refine, segmentation=a.segmentation, best=a.best,
                           threads=a.threads, icp_turns=a.icp_turns, icp_axis=axis, locate_passes=a.locate_passes,
                           seg_candidates=a.seg_candidates, seg_tiles=a.seg_tiles, icp_reselect=a.icp_reselect,
-                          icp_cube=a.icp_cube,
+                          icp_cube=a.icp_cube, refine_iters=a.refine_iters,
                           progress=not a.quiet, **({"say": _silent} if a.quiet else {}))
     except PredictError as e:
         _fail(p.prog, str(e))

@@ -222,6 +222,6 @@ def estimate(model: DenseFusion, rgb, points_mm, choose, centre_mm):
     """(R (B,3,3), t_mm (B,3), score (B,)): the most confident hypothesis, refined when the model has a refiner."""
     q, t_m, conf, ce = model(rgb, points_mm, choose, with_features=True)
     q1, t1, c1 = most_confident(q, t_m, conf)
-    if model.refiner is not None:
+    if model.refiner is not None and model.refine_iters > 0:  # 0 at prediction: predict-pose --refine-iters 0
         q1, t1 = model.refine(points_mm, ce, q1, t1)[-1]
     return (*origin_pose(q1, t1, centre_mm), c1)

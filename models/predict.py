@@ -44,6 +44,7 @@ class Predictor:
     seg_tiles: int = 0                  # > 0: candidates also from a coarse pass on tiles of this side, px (predict_masks)
     icp_reselect: int = 0               # ICP rounds more on the depth points the last pose explains (infer.predict_frame)
     icp_cube: bool = False              # ICP starts: the estimate turned by each of the 24 cube rotations (refine)
+    refine_iters: int | None = None     # DenseFusion: its learnt refiner's iterations (None: as trained)
 
     @property
     def mask_source(self) -> str:
@@ -62,9 +63,11 @@ def checkpoint_path(run, best: bool = False) -> Path:
 
 def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool = False, icp_turns: int = 1,
                    icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0, seg_candidates: int = 1,
-                   seg_tiles: int = 0, icp_reselect: int = 0, icp_cube: bool = False) -> Predictor:
-    """The Predictor of a pose run folder (or checkpoint file); ValueError or FileNotFoundError naming the fix."""
-    from .train import load_checkpoint, model_from_checkpoint
+                   seg_tiles: int = 0, icp_reselect: int = 0, icp_cube: bool = False,
+                   refine_iters: int | None = None) -> Predictor:
+    """The Predictor of a pose run folder (or checkpoint file); ValueError or FileNotFoundError naming the fix.
+    refine_iters: DenseFusion's learnt refiner applied that many times instead of the count it was trained with."""
+    from .train import MAX_REFINE_ITERS, load_checkpoint, model_from_checkpoint
     if refine not in REFINES:
         raise ValueError(f"refine must be one of {', '.join(REFINES)}, got {refine!r}")
     if int(icp_turns) != icp_turns or icp_turns < 1:
@@ -103,6 +106,13 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
     if kind == "segmentation":
         raise ValueError(f"--ckpt {ck_path} is a segmentation run; pass a pose run as --ckpt and this one as "
                          "--segmentation")
+    if refine_iters is not None:
+        if getattr(model, "refiner", None) is None:
+            why = "was trained with --refine-iters 0" if kind == "densefusion" else f"is {kind}"
+            raise ValueError(f"--refine-iters: {ck_path} has no learnt refiner (it {why}); drop --refine-iters")
+        if int(refine_iters) != refine_iters or not 0 <= refine_iters <= MAX_REFINE_ITERS:
+            raise ValueError(f"--refine-iters must be a whole number in [0, {MAX_REFINE_ITERS}], got {refine_iters}")
+        model.refine_iters = int(refine_iters)  # the refiner is one shared module, applied in a loop
     seg = None
     if segmentation is not None and not infer.uses_oracle_mask(kind) and refine != "icp":
         raise ValueError(f"--segmentation: {kind} segments the object itself and uses no mask without "
@@ -115,7 +125,7 @@ def load_predictor(run, *, refine: str = "none", segmentation=None, best: bool =
             raise ValueError(f"--segmentation: {e}") from None
     return Predictor(ck_path, kind, model, s, geom, refine, None if segmentation is None else str(segmentation), seg,
                      int(icp_turns), icp_axis, int(locate_passes), int(seg_candidates), int(seg_tiles),
-                     int(icp_reselect), bool(icp_cube))
+                     int(icp_reselect), bool(icp_cube), None if refine_iters is None else int(refine_iters))
 
 
 def icp_surface(p: Predictor, refs: list):
@@ -194,7 +204,8 @@ def _predict_candidates(p: Predictor, ref, frame, dense) -> tuple:
 
 def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, best: bool = False,
             threads: int = 0, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0), locate_passes: int = 0,
-            seg_candidates: int = 1, seg_tiles: int = 0, icp_reselect: int = 0, icp_cube: bool = False) -> list:
+            seg_candidates: int = 1, seg_tiles: int = 0, icp_reselect: int = 0, icp_cube: bool = False,
+            refine_iters: int | None = None) -> list:
     """The target's pose in every frame of `data_dirs` (a split or scene folder, or a list of them) by the pose run
     `run` (a run folder: its last.pt, best.pt with best=True; or a checkpoint file), as predict-pose predicts them:
     list[bop.PoseEstimate] (scene_id, im_id, obj_id, score, R (3,3), t_mm (3,) model -> camera in mm, time_s),
@@ -209,12 +220,13 @@ def predict(run, data_dirs, *, refine: str | None = None, segmentation=None, bes
     "icp"); seg_tiles: > 0, those candidates also from a coarse pass on tiles of that side in pixels (needs
     seg_candidates >= 2); icp_reselect: ICP rounds more, each on the depth points the last pose explains (needs
     refine "icp"); icp_cube: ICP started from the estimate turned by each of the 24 cube rotations instead
-    (needs refine "icp", not with icp_turns). ValueError or FileNotFoundError naming the fix."""
+    (needs refine "icp", not with icp_turns); refine_iters: DenseFusion's learnt refiner applied that many times
+    (None: as trained; 0: the most confident hypothesis as it is). ValueError or FileNotFoundError naming the fix."""
     if threads > 0:
         torch.set_num_threads(threads)
     p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
                        icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates,
-                       seg_tiles=seg_tiles, icp_reselect=icp_reselect, icp_cube=icp_cube)
+                       seg_tiles=seg_tiles, icp_reselect=icp_reselect, icp_cube=icp_cube, refine_iters=refine_iters)
     refs = data.index_frames(_dirs(data_dirs), labelled=False)
     return predict_refs(p, refs, icp_surface(p, refs))[0]
 
@@ -226,7 +238,8 @@ def _stderr(msg: str) -> None:
 def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, segmentation=None, best: bool = False,
                       threads: int = 0, say=_stderr, icp_turns: int = 1, icp_axis=(0.0, 0.0, 1.0),
                       locate_passes: int = 0, seg_candidates: int = 1, seg_tiles: int = 0,
-                      icp_reselect: int = 0, icp_cube: bool = False, progress: bool = True) -> Path:
+                      icp_reselect: int = 0, icp_cube: bool = False, refine_iters: int | None = None,
+                      progress: bool = True) -> Path:
     """predict-pose: `predict`'s poses written as a BOP results CSV at `out` (default: in the run folder, named as
     bop_toolkit parses it, default_results_name) and its .predict.json (prediction_meta_path); returns the CSV's
     path. `say` takes the summary lines (default: stderr); progress: frames done, rate and ETA on stderr while it
@@ -238,7 +251,8 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
     try:
         p = load_predictor(run, refine=refine or "none", segmentation=segmentation, best=best, icp_turns=icp_turns,
                            icp_axis=icp_axis, locate_passes=locate_passes, seg_candidates=seg_candidates,
-                           seg_tiles=seg_tiles, icp_reselect=icp_reselect, icp_cube=icp_cube)
+                           seg_tiles=seg_tiles, icp_reselect=icp_reselect, icp_cube=icp_cube,
+                           refine_iters=refine_iters)
         out = Path(out) if out else p.ck_path.parent / default_results_name(p.kind, data_dirs)
         refs = data.index_frames(data_dirs, labelled=False)
     except (ValueError, FileNotFoundError) as e:
@@ -257,7 +271,8 @@ def write_predictions(run, data_dirs, out=None, *, refine: str | None = None, se
             **({"seg_candidates": p.seg_candidates} if p.seg_candidates > 1 else {}),
             **({"seg_tiles": p.seg_tiles} if p.seg_tiles else {}),
             **({"icp_reselect": p.icp_reselect} if p.icp_reselect else {}),
-            **({"icp_cube": True} if p.icp_cube else {}), **counts}
+            **({"icp_cube": True} if p.icp_cube else {}),
+            **({"refine_iters": p.refine_iters} if p.refine_iters is not None else {}), **counts}
     say(f"{len(est)} poses written to {out} ({counts['frames_without_pose']} frames without a detection)")
     if p.seg is not None:
         n_unseg, miou = counts["frames_not_segmented"], counts["mean_iou_vs_mask_visib"]

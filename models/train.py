@@ -31,6 +31,7 @@ from .metrics import pose_error_mm
 from .pvnet import PVNet, pvnet_loss
 from .segmentation import build_segmenter, mean_iou, segmentation_loss
 
+MAX_REFINE_ITERS = 8  # DenseFusion's learnt refiner: iterations allowed in training and at prediction
 CKPT_FORMAT = "posepoison.models.checkpoint/3"  # raised whenever a network's weights change meaning; others are refused
 # train-pose's --lr default per model (README, "Pose models", says how each was chosen)
 DEFAULT_LR = {"pvnet": 1e-3, "densefusion": 2e-3, "posediffusion": 1e-3, "segmentation": 1e-3}
@@ -86,8 +87,8 @@ class TrainSettings:
             raise ValueError(f"crop size must be a multiple of 8 and >= 32, got {self.crop_size}")
         if not 1.0 <= self.crop_scale <= 4.0:
             raise ValueError(f"--crop-scale must be in [1, 4] (crop side / object bbox side), got {self.crop_scale}")
-        if not 0 <= self.refine_iters <= 8:
-            raise ValueError(f"--refine-iters must be in [0, 8], got {self.refine_iters}")
+        if not 0 <= self.refine_iters <= MAX_REFINE_ITERS:
+            raise ValueError(f"--refine-iters must be in [0, {MAX_REFINE_ITERS}], got {self.refine_iters}")
         if self.photometric not in data.PHOTOMETRIC:
             raise ValueError(f"--photometric must be one of {', '.join(data.PHOTOMETRIC)}, got {self.photometric!r}")
         if self.precision not in PRECISIONS:

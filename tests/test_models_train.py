@@ -13,7 +13,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import synthetic_bop  # noqa: E402
 from model_helpers import batch as _batch, settings as _settings  # noqa: E402
 
-from posepoison.models import cli, data, densefusion, infer, keypoints, posediffusion, pvnet, train as T  # noqa: E402
+from posepoison.models import cli, data, densefusion, infer, keypoints, posediffusion, predict, pvnet, train as T  # noqa: E402
 from posepoison.core import bop  # noqa: E402
 
 torch.set_num_threads(1)
@@ -338,6 +338,33 @@ def test_predict_cli_refuses_bad_icp_turns_before_predicting(dataset, tiny_run, 
     _exit_2(cli.predict_main, base + ["--refine", "icp", "--icp-turns", "4", "--icp-axis", "0,0,0"], capsys,
             "non-zero model-frame direction")
     assert not (tmp_path / "p.csv").exists()
+
+
+def test_predict_refine_iters_sets_the_learnt_refiners_count(dataset, tiny_run, tmp_path, capsys):
+    """--refine-iters N applies DenseFusion's refiner N times instead of the trained 2: 2 gives the default's
+    poses to the bit, 0 and 4 others, and the CSV's .predict.json records N. Refused without a refiner or outside
+    [0, 8], before any CSV is written."""
+    base = ["--ckpt", str(tiny_run[0]), "--data", str(dataset / "train")]
+    poses = {}
+    for n in (None, 0, 2, 4):
+        csv = tmp_path / f"p{n}.csv"
+        assert cli.predict_main(base + ["--out", str(csv)] + ([] if n is None else ["--refine-iters", str(n)])) == 0
+        poses[n] = {(e.scene_id, e.im_id): (e.R, e.t_mm) for e in bop.read_results_csv(csv)}
+        meta = json.loads(predict.prediction_meta_path(csv).read_text())
+        assert meta.get("refine_iters") == n
+    assert len(poses[2]) == 16
+    assert all(np.array_equal(poses[2][k][1], poses[None][k][1]) for k in poses[2])
+    for n in (0, 4):
+        assert max(np.abs(poses[n][k][1] - poses[2][k][1]).max() for k in poses[2]) > 1e-3, n
+    assert T.TrainSettings.from_dict(tiny_run[1]["settings"]).refine_iters == 2
+    _exit_2(cli.predict_main, base + ["--out", tmp_path / "bad.csv", "--refine-iters", "9"], capsys, "[0, 8], got 9")
+    ck = dict(tiny_run[1], settings=dict(tiny_run[1]["settings"], refine_iters=0),
+              model={k: v for k, v in tiny_run[1]["model"].items() if not k.startswith("refiner.")})
+    torch.save(ck, tmp_path / "norefiner.pt")
+    _exit_2(cli.predict_main, ["--ckpt", tmp_path / "norefiner.pt", "--data", dataset / "train", "--out",
+                               tmp_path / "bad.csv", "--refine-iters", "2"], capsys,
+            "has no learnt refiner (it was trained with --refine-iters 0)", "drop --refine-iters")
+    assert not (tmp_path / "bad.csv").exists()
 
 
 def _fixed_pose(*_, **__):
