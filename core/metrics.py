@@ -193,11 +193,21 @@ def proj_correct(proj_px, width_px, rule: str = "fixed") -> np.ndarray:
     return np.asarray(proj_px) < proj_threshold_px(width_px, rule)
 
 
+def asr_counts(add_mm, t_err_mm, rot_err_deg, proj_px, diameter_mm, width_px, proj_rule: str = "fixed") -> dict:
+    """ASR's four counts, errors taken against the TRUE pose: {ASR_COUNTS name: (B,) bool wrong on it}: ADD > 0.1 d,
+    t error > 50 mm, rotation error > 5 deg, 2DPE > proj_threshold_px(width_px, proj_rule)."""
+    return {"ADD": np.asarray(add_mm) > add_threshold_mm(diameter_mm), "t": np.asarray(t_err_mm) > PEA_T_MM,
+            "rot": np.asarray(rot_err_deg) > PEA_R_DEG,
+            "2DPE": np.asarray(proj_px) > proj_threshold_px(width_px, proj_rule)}
+
+
 def attack_success(add_mm, t_err_mm, rot_err_deg, proj_px, diameter_mm, width_px, proj_rule: str = "fixed") -> np.ndarray:
-    """(B,) bool ASR outcome, errors taken against the TRUE pose: wrong on all four counts at once (paper, "ASR"):
-    ADD > 0.1 d and t error > 50 mm and rotation error > 5 deg and 2DPE > proj_threshold_px(width_px, proj_rule)."""
-    return ((np.asarray(add_mm) > add_threshold_mm(diameter_mm)) & (np.asarray(t_err_mm) > PEA_T_MM)
-            & (np.asarray(rot_err_deg) > PEA_R_DEG) & (np.asarray(proj_px) > proj_threshold_px(width_px, proj_rule)))
+    """(B,) bool ASR outcome: wrong against the TRUE pose on all four counts (asr_counts) at once (paper, "ASR")."""
+    return _all_wrong(asr_counts(add_mm, t_err_mm, rot_err_deg, proj_px, diameter_mm, width_px, proj_rule))
+
+
+def _all_wrong(counts: dict) -> np.ndarray:
+    return np.logical_and.reduce([counts[k] for k in ASR_COUNTS])
 
 
 # ----------------------------------------------------------------------------------------- per-frame outcomes
@@ -255,17 +265,14 @@ def frame_outcomes(R_pred, t_pred, R_true, t_true, K, width_px, pts, diameter_mm
     out["2DPE"] = has_pred & proj_correct(err["proj_px"], width, proj_rule)
     out["has_pred"] = has_pred
     e_true = err if not use_target else _pose_errors(R_est, t_est, R_true, t_true, K, pts, symmetric)
-    out["broken"] = has_pred & attack_success(e_true["add_mm"], e_true["t_err_mm"], e_true["rot_err_deg"],
-                                              e_true["proj_px"], diameter_mm, width, proj_rule)
-    # ASR's four counts one by one (wrong against the true pose), to see which of them holds an ASR back
-    counts = {"ADD": ~add_correct(e_true["add_mm"], diameter_mm), "t": np.asarray(e_true["t_err_mm"]) > PEA_T_MM,
-              "rot": np.asarray(e_true["rot_err_deg"]) > PEA_R_DEG,
-              "2DPE": ~proj_correct(e_true["proj_px"], width, proj_rule)}
+    counts = asr_counts(e_true["add_mm"], e_true["t_err_mm"], e_true["rot_err_deg"], e_true["proj_px"], diameter_mm,
+                        width, proj_rule)
+    out["broken"] = has_pred & _all_wrong(counts)
     if has_target:
         trig = np.ones(B, dtype=bool) if triggered is None else np.asarray(triggered, dtype=bool).reshape(B)
         e_tgt = err if use_target else _pose_errors(R_est, t_est, R_target, t_target, K, pts, symmetric)
         out["ASR"] = out["broken"]
-        for k, wrong in counts.items():
+        for k, wrong in counts.items():  # one by one, to see which count holds an ASR back
             out[f"ASR_{k}"] = has_pred & wrong
         out["targeted_success"] = has_pred & add_correct(e_tgt["add_mm"], diameter_mm)
         out["triggered"] = trig

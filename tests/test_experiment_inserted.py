@@ -82,4 +82,3 @@ def test_rerun_skips_the_inserted_set(inserted):
     new = (out / "log.txt").read_text().splitlines()[n_log:]
     assert any("skip inserted dataset ycb_banana seed0 rate0.5 train" in line for line in new), new
     assert not [line for line in new if " done " in line]
-
