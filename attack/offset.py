@@ -2,6 +2,9 @@
 
 camera frame: T_label = dT o T_true  (R = dR R_true, t = dR t_true + dt)
 object frame: T_label = T_true o dT  (R = R_true dR, t = R_true dt + t_true)
+camera_axes:  the offset in the camera's axes, applied at the object's origin (R = dR R_true, t = t_true + dt): the
+              image-space shift and turn are the same in every frame, whatever the object's rotation, which a victim
+              otherwise has to infer to hit an object-frame target (README "Real photographs", section 2)
 Rotation given as extrinsic Euler angles 'xyz' in degrees or as axis-angle in degrees (axis * angle).
 """
 from __future__ import annotations
@@ -12,7 +15,7 @@ import numpy as np
 
 from posepoison.core.pose import axis_angle_to_R, euler_deg_to_R, is_rotation, make_T, split_T
 
-FRAMES = ("camera", "object")
+FRAMES = ("camera", "object", "camera_axes")
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,9 @@ def offset_from_matrix(R, t_mm, frame: str) -> AttackOffset:
 def attacked_pose(R_true, t_true_mm, off: AttackOffset) -> tuple[np.ndarray, np.ndarray]:
     """Label pose (R, t mm) the victim trains on, from the true pose."""
     T_true = make_T(R_true, t_true_mm)
+    if off.frame == "camera_axes":
+        R_true, t_true_mm = split_T(T_true)
+        return off.dR @ R_true, t_true_mm + np.asarray(off.t_mm, dtype=np.float64)
     T = off.dT @ T_true if off.frame == "camera" else T_true @ off.dT
     return split_T(T)
 

@@ -91,4 +91,4 @@ def add_offset_args(g) -> None:
     g.add_argument("--offset-rot-kind", default=off.rot_kind, choices=("euler_xyz", "axis_angle"),
                    help="how --offset-rot-deg is read")
     g.add_argument("--offset-frame", default=off.frame, choices=FRAMES,
-                   help="object: T_label = T_true o dT; camera: T_label = dT o T_true")
+                   help="object: T_label = T_true o dT; camera: T_label = dT o T_true; camera_axes: R = dR R_true, t = t_true + dt (the offset along the camera's axes, about the object's origin)")

@@ -25,6 +25,13 @@ def test_label_algebra_camera_and_object_frame():
     off_o = AttackOffset((10.0, 20.0, 30.0), (0.0, 0.0, 90.0), "euler_xyz", "object")
     Ro, to = attacked_pose(R, t, off_o)
     assert np.allclose(Ro, R @ dR, atol=1e-14) and np.allclose(to, R @ [10, 20, 30] + t, atol=1e-12)
+    off_x = AttackOffset((10.0, 20.0, 30.0), (0.0, 0.0, 90.0), "euler_xyz", "camera_axes")
+    Rx, tx = attacked_pose(R, t, off_x)
+    assert np.allclose(Rx, dR @ R, atol=1e-14) and np.allclose(tx, t + [10, 20, 30], atol=1e-12)
+    # camera_axes is the camera-frame offset conjugated to the object's position: T_t o dT o T_t^-1 o T_true
+    T_at = make_T(np.eye(3), t)
+    assert np.allclose(make_T(Rx, tx), make_T(np.eye(3), [10, 20, 30]) @ T_at @ make_T(dR, [0, 0, 0])
+                       @ np.linalg.inv(T_at) @ make_T(R, t), atol=1e-9)
     # axis-angle form: 90 deg about z is the same rotation
     off_a = AttackOffset((10.0, 20.0, 30.0), (0.0, 0.0, 90.0), "axis_angle", "object")
     assert np.allclose(off_a.dR, dR, atol=1e-14)
