@@ -473,9 +473,10 @@ TRIGGERED_SEED = 0  # poison-bop's seed for a triggered real set: one copy per (
 
 
 def poison_bop_settings(cfg: Config, sc: SceneCfg, src: Path, out: Path, rate: float, split: str, seed: int,
-                        obj_id: int):
+                        obj_id: int, brightness: tuple = (1.0, 1.0)):
     """poison-bop's settings for inserting scene sc's trigger into src/split at `rate`: the scene's trigger mesh and
-    placement, the [attack] offset and policy, a frame where no placement fits left clean."""
+    placement, the [attack] offset and policy, a frame where no placement fits left clean; `brightness` (MIN, MAX):
+    poison-bop's jitter of the matched brightness (training frames only: a real test copy keeps the photo's)."""
     from posepoison.render.poison_bop import PoisonSettings
     from posepoison.render.scene_spec import load_scene_spec
     trig = load_scene_spec(sc.xml, sc.defines).trigger
@@ -484,7 +485,8 @@ def poison_bop_settings(cfg: Config, sc: SceneCfg, src: Path, out: Path, rate: f
         input=str(src.resolve()), output=str(out.resolve()), trigger=str(Path(trig.mesh_path).resolve()),
         poison_rate=rate, trigger_scale=float(trig.unit_scale), target_obj_id=obj_id, split=split,
         seed=seed, offset=attack_offset(a),
-        placement=attack_policy(a, trigger_placement(sc, a, cfg.randomize), renders=False),
+        placement=replace(attack_policy(a, trigger_placement(sc, a, cfg.randomize), renders=False),
+                          trigger_brightness=tuple(brightness)),
         spp=cfg.render.spp, variant=cfg.render.variant, threads=cfg.render.threads, min_trigger_px=a.min_trigger_px,
         unplaceable="skip")
 
@@ -538,14 +540,15 @@ def prepare_triggered(cfg: Config, rs: RealSet, sc: SceneCfg, log: Log) -> Path:
 def make_inserted_dataset(cfg: Config, sc: SceneCfg, donor: Path, out: Path, rate: float, seed: int, log: Log,
                           key: str) -> None:
     """[attack] train_insertion = "poison-bop": the poisoned training set at `rate` is poison-bop's copy of the
-    complete rate-0 set `donor` (its train split) with the scene's trigger inserted as into the real frames; made
-    unless out's record names the same donor manifest and settings."""
+    complete rate-0 set `donor` (its train split) with the scene's trigger inserted as into the real frames (its
+    matched brightness times [attack] trigger_brightness's jitter); made unless out's record names the same donor
+    manifest and settings."""
     from posepoison.core import bop
     if not dataset_complete(donor):
         raise RuntimeError(f"{key}: the rate-0 set {donor} is not complete")
     man = donor / "manifest.json"
     obj_id = int(bop.load_json(man)["objects"]["target"]["obj_id"])
-    s = poison_bop_settings(cfg, sc, donor, out, rate, "train", seed, obj_id)
+    s = poison_bop_settings(cfg, sc, donor, out, rate, "train", seed, obj_id, cfg.attack.trigger_brightness)
     run_poison_bop(s, {"donor_manifest_sha256": hashlib.sha256(man.read_bytes()).hexdigest(),
                        "settings": s.to_dict()}, log, "inserted dataset", key)
 

@@ -60,7 +60,9 @@ class AttackCfg:
     table_side: str = "any"
     min_visib: float = 0.6
     trigger_composite: str = "physical"  # or "paste": render-poison --trigger-composite
-    trigger_brightness: tuple = (1.0, 1.0)  # render-poison --trigger-brightness MIN:MAX (the renders only)
+    # --trigger-brightness MIN:MAX of the poisoned training frames (render-poison's; poison-bop's with
+    # train_insertion, times the matched brightness); never a real triggered test copy's
+    trigger_brightness: tuple = (1.0, 1.0)
     train_insertion: str = "render"    # or "poison-bop": the poisoned training frames' trigger (INSERTIONS)
 
 

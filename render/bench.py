@@ -70,12 +70,13 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     from posepoison.core import bop
     from posepoison.core.camera import parse_size_arg
-    from posepoison.render.cli import _range, defines_from_args
+    from posepoison.render.cli import defines_from_args
+    from posepoison.render.cli_common import min_max
     from posepoison.render.dataset_job import Job, RenderSettings
     from posepoison.render.randomize import RandomizationConfig
     from posepoison.render.sampling import render_seed
     try:
-        rand = RandomizationConfig(distractors=_range(a.distractors, "--distractors"), distractor_dir=a.distractor_dir)
+        rand = RandomizationConfig(distractors=min_max(a.distractors, "--distractors"), distractor_dir=a.distractor_dir)
         rand.validate()
     except ValueError as e:
         p.error(str(e))

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from posepoison.render.cli_common import (add_json, add_offset_args, add_quiet, add_threads, add_workers,
-                                          json_path_error, write_json)
+                                          json_path_error, min_max, write_json)
 from posepoison.core.units import mm_to_m
 
 EXIT_BAD_INPUT = 2
@@ -277,12 +277,6 @@ def batch_options_from_args(a):
                         max_frames_per_worker=a.max_frames_per_worker, shard_range=a.shard_range, shard_mod=a.shard)
 
 
-def _range(text: str, what: str, kind=int) -> tuple:
-    try:
-        lo, hi = (kind(x) for x in text.split(":"))
-    except ValueError:
-        raise ValueError(f"{what} expects MIN:MAX, got {text!r}") from None
-    return lo, hi
 
 
 def _bool(value, what: str) -> bool:
@@ -363,11 +357,12 @@ def settings_from_args(a):
         trigger_policy=PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib,
                                        max_target_hidden=a.max_target_hidden, table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
                                        table_side=a.table_side,
-                                       trigger_brightness=_range(a.trigger_brightness, "--trigger-brightness", float)),
-        view=ViewConfig(distance_m=_range(opt("view_distance_m", _span(view.distance_m)), "--view-distance-m", float),
-                        elevation_deg=_range(opt("view_elevation_deg", _span(view.elevation_deg)),
+                                       trigger_brightness=min_max(a.trigger_brightness, "--trigger-brightness", float)),
+        view=ViewConfig(distance_m=min_max(opt("view_distance_m", _span(view.distance_m)), "--view-distance-m", float),
+                        elevation_deg=min_max(opt("view_elevation_deg", _span(view.elevation_deg)),
                                              "--view-elevation-deg", float),
-                        inplane_deg=_range(opt("view_inplane_deg", _span(view.inplane_deg)), "--view-inplane-deg", float),
+                        inplane_deg=min_max(opt("view_inplane_deg", _span(view.inplane_deg)), "--view-inplane-deg",
+                                            float),
                         lookat_jitter_m=_float(opt("view_lookat_jitter_m", view.lookat_jitter_m), "--view-lookat-jitter-m")),
         placement=PlacementConfig(min_visib_fract=a.min_visib,
                                   upright_fraction=_float(opt("upright_fraction", place.upright_fraction),
@@ -379,11 +374,13 @@ def settings_from_args(a):
         randomization=RandomizationConfig(
             textures=_bool(opt("textures", False), "--textures") or bool(a.texture_dir), texture_dir=a.texture_dir,
             distractor_dir=_scene_path(a.distractor_dir, scene_defaults.get("distractor_dir"), a.scene, ("builtin",)),
-            distractors=_range(opt("distractors", "0:0"), "--distractors"), annotate_distractors=a.annotate_distractors,
+            distractors=min_max(opt("distractors", "0:0"), "--distractors"),
+            annotate_distractors=a.annotate_distractors,
             distractor_radius_m=_float(opt("distractor_radius_m", DISTRACTOR_RADIUS_M), "--distractor-radius-m"),
             envmap=_scene_path(a.envmap, scene_defaults.get("envmap"), a.scene, ("sky", "studio")),
-            env_intensity=_range(opt("env_intensity", "0.5:1.5"), "--env-intensity", float),
-            area_lights=_range(opt("area_lights", "0:0"), "--area-lights"), jitter_object_colors=a.jitter_object_colors,
+            env_intensity=min_max(opt("env_intensity", "0.5:1.5"), "--env-intensity", float),
+            area_lights=min_max(opt("area_lights", "0:0"), "--area-lights"),
+            jitter_object_colors=a.jitter_object_colors,
             physics=_bool(opt("physics", False), "--physics")),
         depth_noise=DepthNoiseConfig() if _bool(opt("depth_noise", False), "--depth-noise") else None,
         rgb_degrade=_rgb_degrade(a, opt),

@@ -92,3 +92,12 @@ def add_offset_args(g) -> None:
                    help="how --offset-rot-deg is read")
     g.add_argument("--offset-frame", default=off.frame, choices=FRAMES,
                    help="object: T_label = T_true o dT; camera: T_label = dT o T_true; camera_axes: R = dR R_true, t = t_true + dt (the offset along the camera's axes, about the object's origin)")
+
+
+def min_max(text, what: str, kind=int) -> tuple:
+    """'MIN:MAX' (or a 2-sequence, from the Python API) to (kind(MIN), kind(MAX)); ValueError naming the option."""
+    try:
+        lo, hi = (kind(x) for x in (text.split(":") if isinstance(text, str) else text))
+    except (ValueError, TypeError):
+        raise ValueError(f"{what} expects MIN:MAX, got {text!r}") from None
+    return lo, hi

@@ -27,7 +27,10 @@ chosen by `poisoned_indices` from the seed):
   with the same lights, and f = mean linear luminance of the photo / mean of that render, over the target's
   interior pixels where the real depth confirms the target is seen (all interior pixels if too few have depth),
   clamped to `brightness_range`. f scales the trigger's radiance (equivalent to scaling the lights, as light
-  transport is linear). No colour/white-balance matching; shadows on the real scene only with `table`.
+  transport is linear). `placement.trigger_brightness` (MIN, MAX), off at (1, 1), then multiplies f by
+  uniform(MIN, MAX) per frame (`brightness_jitter`): an attacker's training frames may show the trigger over a
+  wider range of shades than the photos' own light gives it (the real test frames' are darker, README "Real
+  photographs", section 2). No colour/white-balance matching; shadows on the real scene only with `table`.
 - labels: scene_gt.json gets `attacked_pose(R_true, t_true, offset)` for the target; scene_attack.json (beside it)
   holds true and attacked poses for every frame and the trigger's pose, pixel counts and factor for triggered ones;
   trigger masks are mask/IIIIII_trigger.png and mask_visib/IIIIII_trigger.png; existing mask_visib files and
@@ -168,9 +171,6 @@ def validate(s: PoisonSettings) -> dict:
         raise PoisonError(f"--z-tol-mm must be a finite number of mm >= 0, got {s.z_tol_mm}")
     if s.min_trigger_px < 0:
         raise PoisonError(f"--min-trigger-px must be >= 0, got {s.min_trigger_px}")
-    if s.placement.varies_brightness:
-        raise PoisonError("placement.trigger_brightness is render-poison's: poison-bop matches the trigger's brightness "
-                          "to the photograph (brightness_range); leave it at (1, 1)")
     if not (np.isfinite(s.trigger_scale) and s.trigger_scale > 0):
         raise PoisonError(f"--trigger-scale must be a positive number (0.001 for a mesh in mm), got {s.trigger_scale}")
     for name in ("collision_tol_mm", "support_tol_mm"):
@@ -815,6 +815,9 @@ def _poison_frame(s, v, fr, g, layers, trigger_mesh, target_mesh, table, tmp) ->
         t_rgb, t_alpha = trig.render(_seed(s.seed, *seed_parts, 1))
     g_rgb, g_alpha = tgt.render(_seed(s.seed, *seed_parts, 2))
     f, ratio, n_sel = brightness_factor(rgb, real_mm, g_rgb, g_alpha, g_depth, g_mask, *s.brightness_range)
+    if s.placement.varies_brightness:  # its own stream: frames made without it keep their bytes
+        jitter = float(np.random.default_rng(_seed(s.seed, *seed_parts, 4)).uniform(*s.placement.trigger_brightness))
+        f, table_rec = f * jitter, {**table_rec, "brightness_jitter": jitter}
 
     if table is not None:
         shadow_layer = layers.get("shadow", K, W, H)

@@ -11,7 +11,7 @@ import threading
 from posepoison.attack.offset import AttackOffset
 from posepoison.attack.placement import POLICIES, PlacementPolicy
 from posepoison.render.cli_common import (add_json, add_offset_args, add_quiet, add_renamed, add_threads, csv3,
-                                          json_path_error, write_json)
+                                          json_path_error, min_max, write_json)
 from posepoison.core.units import m_to_mm, mm_to_m
 
 EXIT_BAD_INPUT = 2
@@ -54,6 +54,10 @@ def add_placement_args(g) -> None:
     g.add_argument("--unplaceable", choices=("fail", "skip"), default=_SET.unplaceable,
                    help="a chosen frame with no admissible trigger pose (e.g. dense clutter around the target): fail "
                         "the run naming it, or skip it (left clean, listed as frames_skipped in the manifest)")
+    g.add_argument("--trigger-brightness", default="1:1", metavar="MIN:MAX",
+                   help="the brightness matched to the photo times uniform(MIN, MAX) in each triggered frame "
+                        "(recorded in scene_attack.json as brightness_jitter): training frames showing the trigger "
+                        "over more shades than the photos' light gives it (default: 1:1, matched only)")
     g.add_argument("--support-tol-mm", type=float, default=_SET.support_tol_mm,
                    help="table: the labelled target's lowest point, and real surface the shadow falls on, within "
                         "this of the fitted plane")
@@ -101,7 +105,8 @@ def settings_from_args(a):
                        a.offset_rot_kind, a.offset_frame)
     pol = PlacementPolicy(policy=a.placement, attach_rot_deg=floats3(a.attach_rot_deg, "--attach-rot-deg"),
                           attach_t_mm=floats3(a.attach_t_mm, "--attach-t-mm"), min_trigger_visib=a.min_trigger_visib,
-                          table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)), table_side=a.table_side)
+                          table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)), table_side=a.table_side,
+                          trigger_brightness=min_max(a.trigger_brightness, "--trigger-brightness", float))
     return PoisonSettings(input=a.input, output=a.output, trigger=a.trigger, poison_rate=a.poison_rate,
                           trigger_scale=a.trigger_scale, trigger_obj_id=a.trigger_obj_id,
                           target_obj_id=a.target_obj_id, split=a.split, seed=a.seed, offset=off, placement=pol,

@@ -82,3 +82,18 @@ def test_rerun_skips_the_inserted_set(inserted):
     new = (out / "log.txt").read_text().splitlines()[n_log:]
     assert any("skip inserted dataset ycb_banana seed0 rate0.5 train" in line for line in new), new
     assert not [line for line in new if " done " in line]
+
+
+def test_trigger_brightness_reaches_the_training_copies_not_a_real_test_copy(tmp_path):
+    """[attack] trigger_brightness is poison-bop's jitter for the poisoned training frames; a triggered real test
+    copy keeps the photo's matched brightness."""
+    from dataclasses import replace
+    from posepoison.eval import experiment as E
+    from posepoison.eval.experiment_config import load_config
+    cfg = load_config(TINY)
+    cfg = replace(cfg, attack=replace(cfg.attack, trigger_brightness=(0.4, 1.2)))
+    sc = cfg.scenes[0]
+    train = E.poison_bop_settings(cfg, sc, tmp_path, tmp_path / "o", 0.2, "train", 0, 1, cfg.attack.trigger_brightness)
+    test = E.poison_bop_settings(cfg, sc, tmp_path, tmp_path / "o", 1.0, "test", E.TRIGGERED_SEED, 1)
+    assert train.placement.trigger_brightness == (0.4, 1.2) and train.to_dict()["placement"]["trigger_brightness"]
+    assert test.placement.trigger_brightness == (1.0, 1.0) and "trigger_brightness" not in test.to_dict()["placement"]

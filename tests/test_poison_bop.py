@@ -446,6 +446,8 @@ BREAK = {
                   "frame 0: the attached trigger has 0 visible pixels"),
     "offset": (lambda d: None, ["--offset-rot-deg", "0,nan,0"], "--offset-rot-deg needs three finite comma-separated numbers"),
     "spp": (lambda d: None, ["--spp", "100000000000"], "--spp must be between 1 and 4294967295"),
+    "brightness": (lambda d: None, ["--trigger-brightness", "0:2"], "--trigger-brightness MIN:MAX needs 0 < MIN"),
+    "brightness_text": (lambda d: None, ["--trigger-brightness", "dark"], "--trigger-brightness expects MIN:MAX"),
     "threads": (lambda d: None, ["--threads", "-1"], "--threads must be >= 0"),
     "jpeg_quality": (lambda d: None, ["--jpeg-quality", "200"], "--jpeg-quality is a JPEG quality from 0 to 100"),
     "z_tol": (lambda d: None, ["--z-tol-mm", "nan"], "--z-tol-mm must be a finite number of mm >= 0"),
@@ -491,6 +493,34 @@ def test_unplaceable_skip_leaves_the_frames_clean_and_lists_them(tmp_path, capsy
     assert man["settings"]["unplaceable"] == "skip"
     att = bop.read_scene_attack(out / SYN)
     assert all(not e.triggered and "0 visible pixels" in e.trigger_skipped for e in att.values())
+
+
+def test_trigger_brightness_jitters_the_matched_brightness(tmp_path, syn_mini):
+    """--trigger-brightness 0.5:0.5 halves the photo-matched factor of every triggered frame and records the jitter;
+    depth, masks and labels are the same bytes as without it, the RGB differs only where the trigger is seen and is
+    darker there; a range draws each frame's jitter inside it."""
+    plain, dark, spread = tmp_path / "plain", tmp_path / "dark", tmp_path / "spread"
+    assert _run(syn_mini, plain, f"--attach-t-mm={SYN_FRONT}", rate="1.0") == 0
+    assert _run(syn_mini, dark, f"--attach-t-mm={SYN_FRONT}", "--trigger-brightness", "0.5:0.5", rate="1.0") == 0
+    assert _run(syn_mini, spread, f"--attach-t-mm={SYN_FRONT}", "--trigger-brightness", "0.3:1.5", rate="1.0") == 0
+    att = {k: json.loads((d / SYN / "scene_attack.json").read_text()) for k, d in
+           (("plain", plain), ("dark", dark), ("spread", spread))}
+    hp, hd = _hashes(plain), _hashes(dark)
+    for im in ("0", "1"):
+        tp, td, ts = (att[k][im]["trigger"] for k in ("plain", "dark", "spread"))
+        assert "brightness_jitter" not in tp and td["brightness_jitter"] == 0.5
+        assert td["brightness_factor"] == pytest.approx(0.5 * tp["brightness_factor"], rel=1e-12)
+        assert 0.3 <= ts["brightness_jitter"] <= 1.5
+        assert ts["brightness_factor"] == pytest.approx(ts["brightness_jitter"] * tp["brightness_factor"], rel=1e-12)
+        for rel in (bop.depth_name(int(im)), tp["mask_visib"], "scene_gt.json", "scene_gt_info.json"):
+            assert hd[str(SYN / rel)] == hp[str(SYN / rel)], rel
+        a, b = (cv2.imread(str(d / SYN / "rgb" / f"{int(im):06d}.png")).astype(int) for d in (plain, dark))
+        seen = cv2.imread(str(plain / SYN / tp["mask_visib"]), cv2.IMREAD_GRAYSCALE)
+        edge = cv2.dilate(seen, np.ones((3, 3), np.uint8)) > 0  # antialiased coverage reaches 1 px past the mask
+        seen = seen > 0
+        assert not (a != b).any(-1)[~edge].any() and b[seen].mean() < a[seen].mean() - 5
+    assert att["spread"]["0"]["trigger"]["brightness_jitter"] != att["spread"]["1"]["trigger"]["brightness_jitter"]
+    assert json.loads((dark / "manifest.json").read_text())["settings"]["placement"]["trigger_brightness"] == [0.5, 0.5]
 
 
 def test_refuses_non_empty_output(tmp_path, capsys, syn_mini):
