@@ -96,14 +96,11 @@ def test_a_trigger_without_colours_is_refused_before_rendering(tmp_path):
     assert not out.exists()
 
 
-def test_run_experiment_gives_it_to_the_renders_and_poison_bop_refuses_it():
+def test_run_experiment_gives_it_to_the_renders_not_to_the_real_copies_placement():
+    """The renders' policy takes [attack] trigger_brightness; the policy for poison-bop's copies of real frames keeps
+    the photograph's own brightness (poison-bop's jitter reaches only its training copies: test_experiment_inserted)."""
     from posepoison.eval.experiment import attack_policy
     from posepoison.eval.experiment_config import AttackCfg
-    from posepoison.render.poison_bop import PoisonError, PoisonSettings, validate
     a = AttackCfg(trigger_brightness=(0.25, 1.0))
     assert attack_policy(a, "table").trigger_brightness == (0.25, 1.0)
     assert not attack_policy(a, "table", renders=False).varies_brightness  # the photo's brightness instead
-    s = PoisonSettings(input="in", output="out", trigger="t.ply", poison_rate=0.5,
-                       placement=PlacementPolicy(trigger_brightness=(0.5, 1.0)))
-    with pytest.raises(PoisonError, match="trigger_brightness is render-poison's"):
-        validate(s)
