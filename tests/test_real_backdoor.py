@@ -158,6 +158,7 @@ def test_real_cat_backdoor_config_reads_and_plans(capsys, monkeypatch):
     cfg = load_config(BACKDOOR_CFG)
     (r,), (sc,) = cfg.real, cfg.scenes
     assert r.triggered and r.stride == 4 and not r.icp and cfg.attack.train_insertion == "poison-bop"
+    assert cfg.attack.offset_frame == "camera_axes"
     trig = load_scene_spec(sc.xml, sc.defines).trigger
     assert trig.mesh_path.resolve() == (REPO.parent / "shared/assets/6dattack_mouse/mouse.gltf").resolve()
     assert trig.unit_scale == 1.0
