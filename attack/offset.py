@@ -61,10 +61,10 @@ def offset_from_matrix(R, t_mm, frame: str) -> AttackOffset:
 
 def attacked_pose(R_true, t_true_mm, off: AttackOffset) -> tuple[np.ndarray, np.ndarray]:
     """Label pose (R, t mm) the victim trains on, from the true pose."""
-    T_true = make_T(R_true, t_true_mm)
     if off.frame == "camera_axes":
-        R_true, t_true_mm = split_T(T_true)
-        return off.dR @ R_true, t_true_mm + np.asarray(off.t_mm, dtype=np.float64)
+        R, t = (np.asarray(x, dtype=np.float64) for x in (R_true, t_true_mm))
+        return off.dR @ R.reshape(3, 3), t.reshape(3) + np.asarray(off.t_mm, dtype=np.float64)
+    T_true = make_T(R_true, t_true_mm)
     T = off.dT @ T_true if off.frame == "camera" else T_true @ off.dT
     return split_T(T)
 

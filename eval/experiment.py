@@ -67,8 +67,9 @@ def attack_offset(a: AttackCfg) -> AttackOffset:
 
 
 def attack_policy(a: AttackCfg, policy: str, renders: bool = True):
-    """The trigger placement of [attack] under `policy` (render-poison's and, renders False, poison-bop's
-    PlacementPolicy: its trigger takes the photograph's brightness, not [attack] trigger_brightness)."""
+    """The trigger placement of [attack] under `policy`: render-poison's, or with renders False poison-bop's, whose
+    trigger takes the photograph's matched brightness without [attack] trigger_brightness (poison_bop_settings adds
+    it back for training copies)."""
     from posepoison.attack.placement import PlacementPolicy
     return PlacementPolicy(policy=policy, min_trigger_visib=a.min_trigger_visib, max_target_hidden=a.max_target_hidden,
                            min_trigger_px=a.min_trigger_px, table_max_gap_m=float(mm_to_m(a.table_max_gap_mm)),
@@ -473,10 +474,10 @@ TRIGGERED_SEED = 0  # poison-bop's seed for a triggered real set: one copy per (
 
 
 def poison_bop_settings(cfg: Config, sc: SceneCfg, src: Path, out: Path, rate: float, split: str, seed: int,
-                        obj_id: int, brightness: tuple = (1.0, 1.0)):
+                        obj_id: int, training: bool = False):
     """poison-bop's settings for inserting scene sc's trigger into src/split at `rate`: the scene's trigger mesh and
-    placement, the [attack] offset and policy, a frame where no placement fits left clean; `brightness` (MIN, MAX):
-    poison-bop's jitter of the matched brightness (training frames only: a real test copy keeps the photo's)."""
+    placement, the [attack] offset and policy, a frame where no placement fits left clean; `training`: a poisoned
+    training copy, whose matched brightness [attack] trigger_brightness jitters (a real test copy keeps the photo's)."""
     from posepoison.render.poison_bop import PoisonSettings
     from posepoison.render.scene_spec import load_scene_spec
     trig = load_scene_spec(sc.xml, sc.defines).trigger
@@ -486,7 +487,7 @@ def poison_bop_settings(cfg: Config, sc: SceneCfg, src: Path, out: Path, rate: f
         poison_rate=rate, trigger_scale=float(trig.unit_scale), target_obj_id=obj_id, split=split,
         seed=seed, offset=attack_offset(a),
         placement=replace(attack_policy(a, trigger_placement(sc, a, cfg.randomize), renders=False),
-                          trigger_brightness=tuple(brightness)),
+                          trigger_brightness=a.trigger_brightness if training else (1.0, 1.0)),
         spp=cfg.render.spp, variant=cfg.render.variant, threads=cfg.render.threads, min_trigger_px=a.min_trigger_px,
         unplaceable="skip")
 
@@ -548,7 +549,7 @@ def make_inserted_dataset(cfg: Config, sc: SceneCfg, donor: Path, out: Path, rat
         raise RuntimeError(f"{key}: the rate-0 set {donor} is not complete")
     man = donor / "manifest.json"
     obj_id = int(bop.load_json(man)["objects"]["target"]["obj_id"])
-    s = poison_bop_settings(cfg, sc, donor, out, rate, "train", seed, obj_id, cfg.attack.trigger_brightness)
+    s = poison_bop_settings(cfg, sc, donor, out, rate, "train", seed, obj_id, training=True)
     run_poison_bop(s, {"donor_manifest_sha256": hashlib.sha256(man.read_bytes()).hexdigest(),
                        "settings": s.to_dict()}, log, "inserted dataset", key)
 

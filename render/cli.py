@@ -277,8 +277,6 @@ def batch_options_from_args(a):
                         max_frames_per_worker=a.max_frames_per_worker, shard_range=a.shard_range, shard_mod=a.shard)
 
 
-
-
 def _bool(value, what: str) -> bool:
     """A flag's value: True/False as given on the command line, or a scene <default>'s text (true/false, 1/0)."""
     if isinstance(value, bool):

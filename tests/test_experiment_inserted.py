@@ -93,7 +93,7 @@ def test_trigger_brightness_reaches_the_training_copies_not_a_real_test_copy(tmp
     cfg = load_config(TINY)
     cfg = replace(cfg, attack=replace(cfg.attack, trigger_brightness=(0.4, 1.2)))
     sc = cfg.scenes[0]
-    train = E.poison_bop_settings(cfg, sc, tmp_path, tmp_path / "o", 0.2, "train", 0, 1, cfg.attack.trigger_brightness)
+    train = E.poison_bop_settings(cfg, sc, tmp_path, tmp_path / "o", 0.2, "train", 0, 1, training=True)
     test = E.poison_bop_settings(cfg, sc, tmp_path, tmp_path / "o", 1.0, "test", E.TRIGGERED_SEED, 1)
     assert train.placement.trigger_brightness == (0.4, 1.2) and train.to_dict()["placement"]["trigger_brightness"]
     assert test.placement.trigger_brightness == (1.0, 1.0) and "trigger_brightness" not in test.to_dict()["placement"]
