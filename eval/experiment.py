@@ -238,7 +238,7 @@ def check_run_settings(run: Path, s) -> None:
 
 
 # [train] keys whose None means "train-pose's default"
-OPTIONAL_TRAIN_KEYS = ("crop_scale", "precision", "refine_iters")
+OPTIONAL_TRAIN_KEYS = ("crop_scale", "precision", "refine_iters", "ema")
 
 
 def train_settings(model: str, t: TrainCfg, data: list, out: Path, seed: int):

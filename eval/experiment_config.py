@@ -75,6 +75,7 @@ class TrainCfg:
     crop_scale: float | None = None    # crop side / object bbox side; None: train-pose's default
     precision: str | None = None       # "fp32", "bf16" or "auto"; None: train-pose's default ("auto")
     refine_iters: int | None = None    # DenseFusion's learnt refiner; None: train-pose's default (2)
+    ema: float | None = None           # train-pose --ema (per-step decay of the weights' average); None: off
     width: int = 32
     n_points: int = 500
     val_fraction: float = 0.1
@@ -247,6 +248,10 @@ def _validate_train(t: TrainCfg, where: str) -> TrainCfg:
         t.crop_scale = _num(t.crop_scale, f"{where}.crop_scale", float, 1, 4)
     if t.refine_iters is not None:
         t.refine_iters = _num(t.refine_iters, f"{where}.refine_iters", int, 0, 8)
+    if t.ema is not None:
+        t.ema = _num(t.ema, f"{where}.ema", float, 0)
+        if t.ema >= 1:
+            raise ConfigError(f"{where}.ema must be in [0, 1) (a per-step decay such as 0.998), got {t.ema}")
     if t.precision is not None:
         from posepoison.models.train import PRECISIONS
         if t.precision not in PRECISIONS:

@@ -75,6 +75,9 @@ def build_train_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=PRECISIONS, default=TrainSettings.precision,
                    help="training arithmetic: bf16 autocast (about 2x faster where the CPU has native bfloat16), "
                         "fp32, or auto (bf16 where native); recorded in settings.json")
+    p.add_argument("--ema", type=float, default=TrainSettings.ema, metavar="DECAY",
+                   help="keep an exponential moving average of the weights with this per-step decay (e.g. 0.998) and "
+                        "validate, save and predict with it (0: off, the default)")
     p.add_argument("--resume", action="store_true", help="continue RUN/last.pt (settings come from the checkpoint)")
     add_threads(p, 0, "torch threads (0: torch's default)")
     add_quiet(p, "the per-epoch lines stay in RUN/log.jsonl")
@@ -90,7 +93,7 @@ def train_main(argv=None):
                    lr=a.lr, seed=a.seed, workers=a.workers, val_fraction=a.val_fraction, crop_size=a.crop_size,
                    **({} if a.crop_scale is None else {"crop_scale": a.crop_scale}),
                    width=a.width, n_points=a.n_points, augment=not a.no_augment, photometric=a.photometric,
-                   precision=a.precision, refine_iters=a.refine_iters,
+                   precision=a.precision, refine_iters=a.refine_iters, ema=a.ema,
                    progress=not a.quiet, log=_silent if a.quiet else print)
     except (ValueError, FileNotFoundError, KeyError) as e:
         _fail(p.prog, str(e))

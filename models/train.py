@@ -75,6 +75,9 @@ class TrainSettings:
     cache_mb: float = 2048.0
     refine_iters: int = 2      # DenseFusion: iterations of its learnt refiner (0: none)
     precision: str = "auto"    # training arithmetic: "fp32", "bf16" (see PRECISIONS), "auto": bf16 where native
+    # per-step decay of an exponential moving average of the weights (0: off); when on, validation, best.pt, last.pt's
+    # "model" and so every prediction use the average, and last.pt keeps the trained weights apart for --resume
+    ema: float = 0.0
 
     def validate(self) -> None:
         if self.model not in KINDS:
@@ -93,6 +96,8 @@ class TrainSettings:
             raise ValueError(f"--photometric must be one of {', '.join(data.PHOTOMETRIC)}, got {self.photometric!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"--ema must be in [0, 1) (a per-step decay such as 0.998; 0: off), got {self.ema}")
 
     def resolved(self) -> "TrainSettings":
         """These settings as the run records them: precision "auto" replaced by what this machine trains with, and
@@ -197,12 +202,17 @@ def geometry_from_dict(d: dict) -> ObjectGeometry:
                           float(d["diameter_mm"]), bool(d["symmetric"]))
 
 
-def save_checkpoint(path, s: TrainSettings, model, opt, epoch: int, step: int, geom: ObjectGeometry, history: list) -> None:
-    """Tensors and plain values only (see module docstring); written atomically."""
+def save_checkpoint(path, s: TrainSettings, model, opt, epoch: int, step: int, geom: ObjectGeometry, history: list,
+                    trained=None) -> None:
+    """Tensors and plain values only (see module docstring); written atomically. `model` holds the weights every
+    reader predicts with; `trained`, when given (an --ema run: `model` is the average), the optimiser's own weights,
+    which only --resume reads ("trained_model")."""
     import io
     ck = {"format": CKPT_FORMAT, "settings": asdict(s.resolved()), "epoch": int(epoch), "step": int(step),
           "model": model.state_dict(), "optimizer": opt.state_dict(), "geometry": geometry_to_dict(geom),
           "history": history}
+    if trained is not None:
+        ck["trained_model"] = trained.state_dict()
     buf = io.BytesIO()
     torch.save(ck, buf)
     bop.write_bytes_atomic(path, buf.getvalue())
@@ -339,6 +349,22 @@ def check_run_folder(out, data_dirs, resume: bool) -> None:
                          "another --out for a new run")
 
 
+def weight_average(model, decay: float, ck, where):
+    """torch's AveragedModel keeping an exponential moving average of `model`'s weights and BatchNorm statistics
+    (per step: avg = decay avg + (1 - decay) w; the first update copies), or None at decay 0. Resumed from a
+    checkpoint `ck`, it starts from the average saved there. Why: the average of the last few epochs' weights is a
+    flatter solution than the last step's, which is what weight averaging buys on data unlike the training set
+    (SWA, SWAD); README "Pose models" says what it measured."""
+    if decay <= 0:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+    average = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+    if ck is not None and "trained_model" in ck:  # without it (a fine-tuning start) the first update copies
+        load_weights(average.module, ck["model"], TrainSettings.from_dict(ck["settings"]).model, where)
+        average.n_averaged.fill_(max(int(ck["step"]), 1))  # not 0: the next update averages, not copies
+    return average
+
+
 def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=print) -> list:
     """Train (or resume) a run in s.out; returns the per-epoch history. A fresh run (resume=False) refuses a folder
     that holds another run's files (see check_run_folder)."""
@@ -360,10 +386,12 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
     opt = torch.optim.Adam(model.parameters(), lr=s.lr, weight_decay=s.weight_decay)
     start_epoch, step, history = 0, 0, []
     if ck is not None:
-        load_weights(model, ck["model"], s.model, out / "last.pt")
+        load_weights(model, ck.get("trained_model", ck["model"]), s.model, out / "last.pt")
         opt.load_state_dict(ck["optimizer"])
         start_epoch, step, history = int(ck["epoch"]), int(ck["step"]), list(ck["history"])
         log(f"resumed {out}/last.pt after epoch {start_epoch}")
+    average = weight_average(model, s.ema, ck, out / "last.pt")
+    scored = model if average is None else average.module  # what validation, best.pt and prediction use
     tr, va, geom = prepare(s)
     bop.write_json_atomic(out / "settings.json", {**asdict(s), "n_train": len(tr), "n_val": len(va),
                                                    "obj_id": geom.obj_id})
@@ -388,6 +416,8 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if average is not None:
+                average.update_parameters(model)
             step += 1
             logs = {"loss": float(loss.detach()), **logs}
             for k, v in logs.items():
@@ -399,12 +429,13 @@ def train(s: TrainSettings, resume: bool = False, progress: bool = True, log=pri
                **{k: v / max(steps_per_epoch, 1) for k, v in sums.items()},
                "time_s": time.perf_counter() - t0, "data_wait_s": t_data}
         if va:
-            rec["val"] = evaluate(s.model, model, s, va, geom)
+            rec["val"] = evaluate(s.model, scored, s, va, geom)
         history.append(rec)
-        save_checkpoint(out / "last.pt", s, model, opt, epoch + 1, step, geom, history)
+        trained = None if average is None else model
+        save_checkpoint(out / "last.pt", s, scored, opt, epoch + 1, step, geom, history, trained)
         if va and val_score(rec["val"]) > best:
             best = val_score(rec["val"])
-            save_checkpoint(out / "best.pt", s, model, opt, epoch + 1, step, geom, history)
+            save_checkpoint(out / "best.pt", s, scored, opt, epoch + 1, step, geom, history, trained)
         with open(out / "log.jsonl", "a") as f:
             f.write(json.dumps(rec) + "\n")
         v = rec.get("val")

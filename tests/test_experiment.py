@@ -176,6 +176,7 @@ BAD = {  # case: (line of tiny.toml, its replacement, words the message must hol
     "bad crop scale": ("crop_size = 64", "crop_size = 64\ncrop_scale = 0.5", "train.crop_scale must be >= 1"),
     "bad precision": ("crop_size = 64", 'crop_size = 64\nprecision = "fp16"', "train.precision must be one of"),
     "bad refine iters": ("crop_size = 64", "crop_size = 64\nrefine_iters = -1", "train.refine_iters must be >= 0"),
+    "bad ema": ("crop_size = 64", "crop_size = 64\nema = 1.0", "train.ema must be in [0, 1)"),
     "defence without a poisoned rate": ("rates = [0.0, 0.5]", "rates = [0.0]", "add a rate > 0"),
     "segmentation key unknown": ("[defence]", "[train.segmentation]\nepochz = 1\n\n[defence]",
                                  "unknown key(s) 'epochz' in [train.segmentation]"),

@@ -177,6 +177,48 @@ def test_resume_is_bit_identical(dataset, tmp_path, model):
     assert settings["precision"] == T.resolve_precision("auto")  # what the run used, not "auto"
 
 
+def test_weight_average_is_the_exponential_moving_average_of_weights_and_batchnorm_statistics():
+    net = torch.nn.Sequential(torch.nn.Linear(2, 3), torch.nn.BatchNorm1d(3))
+    avg = T.weight_average(net, 0.9, None, "x")
+    seen = []
+    for k in range(4):  # the network's weights at four optimiser steps
+        with torch.no_grad():
+            for p in list(net.parameters()) + [net[1].running_mean, net[1].running_var]:
+                p.fill_(float(k + 1))
+        seen.append(float(k + 1))
+        avg.update_parameters(net)
+    want = seen[0]  # the first update copies, then avg = 0.9 avg + 0.1 w
+    for w in seen[1:]:
+        want = 0.9 * want + 0.1 * w
+    for t in list(avg.module.parameters()) + [avg.module[1].running_mean, avg.module[1].running_var]:
+        assert torch.allclose(t, torch.full_like(t, want), atol=1e-6), (t, want)
+    assert T.weight_average(net, 0.0, None, "x") is None
+
+
+@pytest.mark.slow
+def test_ema_run_predicts_with_the_average_and_trains_as_without_it(dataset, tmp_path):
+    """--ema leaves the optimiser's path as it is (the trained weights equal a run without it, bit for bit), saves
+    and validates the average, and resumes exactly."""
+    quiet = dict(progress=False, log=lambda *_: None)
+    T.train(_settings(dataset, tmp_path / "p", "densefusion", epochs=2), **quiet)
+    plain = T.load_checkpoint(tmp_path / "p" / "run")
+    h_full = T.train(_settings(dataset, tmp_path / "a", "densefusion", epochs=2, ema=0.9), **quiet)
+    full = T.load_checkpoint(tmp_path / "a" / "run")
+    assert _state_equal(full["trained_model"], plain["model"]) and "trained_model" not in plain
+    assert not _state_equal(full["model"], plain["model"])  # the average, not the last step
+    assert full["settings"]["ema"] == 0.9 and plain["settings"]["ema"] == 0.0
+    T.train(_settings(dataset, tmp_path / "b", "densefusion", epochs=1, ema=0.9), **quiet)
+    h_rest = T.train(_settings(dataset, tmp_path / "b", "densefusion", epochs=2, ema=0.9), resume=True, **quiet)
+    rest = T.load_checkpoint(tmp_path / "b" / "run")
+    assert _state_equal(rest["model"], full["model"]) and _state_equal(rest["trained_model"], full["trained_model"])
+    assert json.dumps(h_full[-1]["val"]) == json.dumps(h_rest[-1]["val"])
+    # what predict-pose loads is the average
+    _, net, _, _ = T.model_from_checkpoint(full)
+    assert _state_equal(net.state_dict(), full["model"])
+    with pytest.raises(ValueError, match="--ema"):
+        _settings(dataset, tmp_path / "c", "densefusion", ema=1.0).validate()
+
+
 class _Evil:
     def __reduce__(self):
         return (print, ("this must never run",))
