@@ -349,16 +349,35 @@ def check_run_folder(out, data_dirs, resume: bool) -> None:
                          "another --out for a new run")
 
 
+def ema_decay_at(decay: float, n_averaged: int) -> float:
+    """The decay of the update after `n_averaged` earlier ones: min(decay, (1 + n) / (10 + n)), the warm-up of
+    TensorFlow's and timm's weight EMA. Without it a run of 1,400 steps at 0.998 kept 6 % of its random initial
+    weights in the average (validation ADD 0 % where the trained weights had 80 %); with it the average spans about
+    the last n / 9 steps until it reaches `decay`."""
+    n = float(n_averaged)
+    return min(decay, (1.0 + n) / (10.0 + n))
+
+
 def weight_average(model, decay: float, ck, where):
     """torch's AveragedModel keeping an exponential moving average of `model`'s weights and BatchNorm statistics
-    (per step: avg = decay avg + (1 - decay) w; the first update copies), or None at decay 0. Resumed from a
-    checkpoint `ck`, it starts from the average saved there. Why: the average of the last few epochs' weights is a
-    flatter solution than the last step's, which is what weight averaging buys on data unlike the training set
-    (SWA, SWAD); README "Pose models" says what it measured."""
+    (per step: avg = d avg + (1 - d) w with d = ema_decay_at(decay, updates so far); the first update copies), or
+    None at decay 0. Resumed from a checkpoint `ck`, it starts from the average saved there. Why: the average of the
+    last steps' weights is a flatter solution than the last step's, which is what weight averaging buys on data
+    unlike the training set (SWA, SWAD); README "Pose models" says what it measured."""
     if decay <= 0:
         return None
-    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-    average = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+    from torch.optim.swa_utils import AveragedModel
+
+    @torch.no_grad()
+    def ema_update(avg_params, params, n_averaged):
+        w = 1.0 - ema_decay_at(decay, int(n_averaged))
+        if torch.is_floating_point(avg_params[0]):
+            torch._foreach_lerp_(avg_params, params, w)
+        else:  # BatchNorm's integer batch counters
+            for a, p in zip(avg_params, params):
+                a.copy_(a * (1.0 - w) + p * w)
+
+    average = AveragedModel(model, multi_avg_fn=ema_update, use_buffers=True)
     if ck is not None and "trained_model" in ck:  # without it (a fine-tuning start) the first update copies
         load_weights(average.module, ck["model"], TrainSettings.from_dict(ck["settings"]).model, where)
         average.n_averaged.fill_(max(int(ck["step"]), 1))  # not 0: the next update averages, not copies

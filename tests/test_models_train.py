@@ -187,9 +187,11 @@ def test_weight_average_is_the_exponential_moving_average_of_weights_and_batchno
                 p.fill_(float(k + 1))
         seen.append(float(k + 1))
         avg.update_parameters(net)
-    want = seen[0]  # the first update copies, then avg = 0.9 avg + 0.1 w
-    for w in seen[1:]:
-        want = 0.9 * want + 0.1 * w
+    want = seen[0]  # the first update copies, then avg = d avg + (1 - d) w with d = min(0.9, (1 + n) / (10 + n))
+    for n, w in enumerate(seen[1:], start=1):
+        d = min(0.9, (1 + n) / (10 + n))
+        want = d * want + (1 - d) * w
+    assert T.ema_decay_at(0.9, 1) == 2 / 11 and T.ema_decay_at(0.9, 10 ** 6) == 0.9
     for t in list(avg.module.parameters()) + [avg.module[1].running_mean, avg.module[1].running_var]:
         assert torch.allclose(t, torch.full_like(t, want), atol=1e-6), (t, want)
     assert T.weight_average(net, 0.0, None, "x") is None
