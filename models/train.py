@@ -351,9 +351,9 @@ def check_run_folder(out, data_dirs, resume: bool) -> None:
 
 def ema_decay_at(decay: float, n_averaged: int) -> float:
     """The decay of the update after `n_averaged` earlier ones: min(decay, (1 + n) / (10 + n)), the warm-up of
-    TensorFlow's and timm's weight EMA. Without it a run of 1,400 steps at 0.998 kept 6 % of its random initial
-    weights in the average (validation ADD 0 % where the trained weights had 80 %); with it the average spans about
-    the last n / 9 steps until it reaches `decay`."""
+    TensorFlow's and timm's weight EMA. Without it, at 0.998, the average of a 1,400-step run held 31 % of the
+    random initial weights at step 590 (validation ADD 0 % where the trained weights had 80 %) and 6 % at the end;
+    with it the average spans about the last n / 9 steps until it reaches `decay`."""
     n = float(n_averaged)
     return min(decay, (1.0 + n) / (10.0 + n))
 
